@@ -1,0 +1,98 @@
+//! The crate's one error type.
+
+use std::path::PathBuf;
+
+use crate::validate::Issue;
+
+/// Everything that can go wrong reading, checking or writing a dataset.
+///
+/// Every variant that comes from a file names that file; validation errors also name the
+/// column, the first offending rows and what was expected (see [`Issue`]).
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    /// The file could not be opened, read, created or renamed.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The operating system's error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The bytes are not a readable Parquet file: truncated, corrupt or not Parquet at all.
+    #[error("{}: not a readable Parquet file (truncated or corrupt): {detail}", path.display())]
+    Corrupt {
+        /// The file.
+        path: PathBuf,
+        /// What the Parquet decoder reported.
+        detail: String,
+    },
+    /// A column is missing or has the wrong Arrow type.
+    #[error("{}: column `{column}`: expected {expected}, found {found}", path.display())]
+    Schema {
+        /// The file.
+        path: PathBuf,
+        /// The column.
+        column: String,
+        /// What the dataset format requires.
+        expected: String,
+        /// What the file holds.
+        found: String,
+    },
+    /// A Parquet key-value metadata entry is missing or malformed.
+    #[error("{}: metadata `{key}`: {message}", path.display())]
+    Metadata {
+        /// The file.
+        path: PathBuf,
+        /// The metadata key, e.g. `o2o.observation_space`.
+        key: String,
+        /// What is wrong with it.
+        message: String,
+    },
+    /// The file claims more data than its size can hold: refused before allocating.
+    #[error("{}: {message}", path.display())]
+    TooLarge {
+        /// The file.
+        path: PathBuf,
+        /// The claim and the bound it breaks.
+        message: String,
+    },
+    /// The content breaks the dataset's rules (non-finite rewards, values outside their
+    /// space, broken episodes, ...).
+    #[error("{}: {}", path.display(), format_issues(issues))]
+    Invalid {
+        /// The file (or the output file, when writing).
+        path: PathBuf,
+        /// The hard errors found, each with its column and first rows.
+        issues: Vec<Issue>,
+    },
+    /// Columns of different lengths or widths were put together in memory.
+    #[error("inconsistent dataset columns: {0}")]
+    Shape(String),
+}
+
+fn format_issues(issues: &[Issue]) -> String {
+    match issues {
+        [one] => one.to_string(),
+        many => {
+            let mut s = format!("{} problems:", many.len());
+            for issue in many {
+                s.push_str("\n  - ");
+                s.push_str(&issue.to_string());
+            }
+            s
+        }
+    }
+}
+
+impl DatasetError {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        DatasetError::Io {
+            path: path.into(),
+            source,
+        }
+    }
+}
+
+/// Shorthand for this crate's results.
+pub type Result<T, E = DatasetError> = std::result::Result<T, E>;

@@ -1,0 +1,55 @@
+//! o2o-audit's transition dataset: the schema, validated Parquet I/O and provenance.
+//!
+//! One row per transition, stored by column (DESIGN.md, "Dataset format"):
+//!
+//! | column | Arrow type |
+//! |---|---|
+//! | `episode`, `step` | UInt32 |
+//! | `observation`, `next_observation`, `action` | Int64 (Discrete) or FixedSizeList<Float32, d> (Box) |
+//! | `reward` | Float32, finite |
+//! | `terminal`, `timeout` | Boolean |
+//!
+//! with the Parquet key-value metadata `o2o.schema_version`, `o2o.env`,
+//! `o2o.observation_space`, `o2o.action_space` (Gymnasium-style JSON, see [`Space`]) and
+//! `o2o.provenance` (see [`Provenance`]).
+//!
+//! ```no_run
+//! use o2o_datasets::{read_parquet, write_parquet};
+//! # fn main() -> Result<(), o2o_datasets::DatasetError> {
+//! let loaded = read_parquet("clean.parquet".as_ref())?;   // validated, or an error naming file, column and rows
+//! for warning in loaded.report.warnings() {
+//!     eprintln!("warning: {warning}");
+//! }
+//! let ds = &loaded.dataset;
+//! let mean = ds.episode_returns().iter().sum::<f64>() / ds.episodes().len().max(1) as f64;
+//! println!("{} rows, mean return {mean}", ds.len());
+//! let halved = ds.with_rewards(ds.reward().iter().map(|r| r * 0.5).collect())?;
+//! write_parquet(&halved, "halved.parquet".as_ref())?;     // temp file + rename: never partial
+//! # Ok(()) }
+//! ```
+#![warn(missing_docs)]
+
+mod atomic;
+mod column;
+mod dataset;
+mod error;
+mod hash;
+mod read;
+pub mod schema;
+mod space;
+pub mod summary;
+mod validate;
+mod write;
+
+pub use atomic::write_atomic;
+pub use column::{Column, Value, ValueRef};
+pub use dataset::{Columns, Dataset, Metadata, Provenance, SCHEMA_VERSION, Source};
+pub use error::{DatasetError, Result};
+pub use hash::sha256_file;
+pub use read::{Loaded, MAX_EXPANSION, MEMORY_FLOOR, read_parquet, read_parquet_unvalidated};
+pub use space::Space;
+pub use validate::{FIRST_ROWS, Issue, Report, Severity, validate};
+pub use write::{write_parquet, write_without_validation};
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,199 @@
+//! Offline data collection: run a behaviour policy in an environment, record transitions.
+//!
+//! The paper's FrozenLake dataset is 5 trajectories, 195 transitions, average return 1,
+//! from a near-optimal policy (appendix, "Offline Dataset Collection"): `--policy optimal
+//! --episodes 5 --successful-only` reproduces that recipe.
+
+use o2o_datasets::{Columns, Dataset, Metadata, Provenance, Value};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::env::Env;
+use crate::policy::{Policy, PolicySpec};
+use crate::seed::derive;
+use crate::{Result, RlError};
+
+/// What to collect.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CollectConfig {
+    /// Episodes to keep (at least 1).
+    pub episodes: u32,
+    /// Keep only successful episodes: those that terminate with a positive return (on
+    /// FrozenLake, reaching the goal). Others are run and discarded.
+    pub successful_only: bool,
+    /// Episodes to run at most before giving up; `None` = 1000 × `episodes` with
+    /// `successful_only`, else exactly `episodes`.
+    pub max_attempts: Option<u64>,
+    /// The run's seed; the environment and policy streams are derived from it by name.
+    pub seed: u64,
+    /// The behaviour policy.
+    pub policy: PolicySpec,
+}
+
+impl CollectConfig {
+    /// Checks ranges.
+    pub fn check(&self) -> Result<()> {
+        if self.episodes == 0 {
+            return Err(RlError::Config("--episodes must be at least 1".into()));
+        }
+        if let Some(m) = self.max_attempts {
+            if m < self.episodes as u64 {
+                return Err(RlError::Config(format!(
+                    "--max-attempts {m} is below --episodes {}",
+                    self.episodes
+                )));
+            }
+        }
+        self.policy.check()
+    }
+
+    fn attempts(&self) -> u64 {
+        match (self.max_attempts, self.successful_only) {
+            (Some(m), _) => m,
+            (None, true) => 1000 * self.episodes as u64,
+            (None, false) => self.episodes as u64,
+        }
+    }
+}
+
+/// Where a collection stands, reported after each episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Progress {
+    /// Episodes kept so far.
+    pub kept: u32,
+    /// Episodes run so far.
+    pub attempts: u64,
+    /// Episodes wanted.
+    pub target: u32,
+}
+
+/// A finished collection.
+#[derive(Debug, Clone)]
+pub struct Collected {
+    /// The dataset.
+    pub dataset: Dataset,
+    /// Episodes run (more than kept with `successful_only`).
+    pub attempts: u64,
+}
+
+/// Runs `cfg.policy` in `env` until `cfg.episodes` episodes are kept.
+///
+/// Rows record Gymnasium's flags: `terminal` = terminated; `timeout` = truncated and not
+/// terminated (a step that both reaches the goal and hits the time limit is a true
+/// termination, never both flags). `observer` is called after every episode; returning
+/// `false` stops the run with [`RlError::Interrupted`].
+pub fn collect(
+    env: &mut dyn Env,
+    cfg: &CollectConfig,
+    mut provenance: Provenance,
+    observer: &mut dyn FnMut(Progress) -> bool,
+) -> Result<Collected> {
+    cfg.check()?;
+    let mut policy = cfg.policy.build(env)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(derive(cfg.seed, "collect/policy"));
+    let obs_space = env.observation_space().clone();
+    let act_space = env.action_space().clone();
+    let mut cols = Columns::with_capacity(&obs_space, &act_space, 0);
+    let max_attempts = cfg.attempts();
+    let (mut kept, mut attempts) = (0u32, 0u64);
+    let mut env_seed = Some(derive(cfg.seed, "collect/env"));
+    while kept < cfg.episodes {
+        if attempts >= max_attempts {
+            return Err(RlError::Collection(format!(
+                "only {kept} of {} episodes were successful in {attempts} attempts; \
+                 raise --max-attempts or use a better policy",
+                cfg.episodes
+            )));
+        }
+        attempts += 1;
+        let episode = run_episode(env, policy.as_mut(), &mut rng, env_seed.take(), kept)?;
+        let success = episode.terminal.last() == Some(&true)
+            && episode.reward.iter().map(|&r| r as f64).sum::<f64>() > 0.0;
+        if !cfg.successful_only || success {
+            append(&mut cols, episode);
+            kept += 1;
+        }
+        if !observer(Progress {
+            kept,
+            attempts,
+            target: cfg.episodes,
+        }) {
+            return Err(RlError::Interrupted);
+        }
+    }
+    provenance.seed = Some(cfg.seed);
+    provenance.config = serde_json::json!({
+        "collect": cfg,
+        "attempts": attempts,
+    });
+    let meta = Metadata {
+        env: env.id().to_string(),
+        observation_space: obs_space,
+        action_space: act_space,
+        provenance: Some(provenance),
+        extra: Default::default(),
+    };
+    Ok(Collected {
+        dataset: Dataset::from_columns(cols, meta)?,
+        attempts,
+    })
+}
+
+fn run_episode(
+    env: &mut dyn Env,
+    policy: &mut dyn Policy,
+    rng: &mut ChaCha8Rng,
+    seed: Option<u64>,
+    id: u32,
+) -> Result<Columns> {
+    let mut c = Columns::with_capacity(env.observation_space(), env.action_space(), 64);
+    let mut obs = env.reset(seed);
+    for t in 0u32.. {
+        let action = policy.act(&obs, rng)?;
+        let step = env.step(&action)?;
+        c.episode.push(id);
+        c.step.push(t);
+        push(&mut c.observation, &obs)?;
+        push(&mut c.action, &action)?;
+        c.reward.push(step.reward as f32);
+        push(&mut c.next_observation, &step.observation)?;
+        c.terminal.push(step.terminated);
+        c.timeout.push(step.truncated && !step.terminated);
+        obs = step.observation;
+        if step.terminated || step.truncated {
+            break;
+        }
+    }
+    Ok(c)
+}
+
+fn push(col: &mut o2o_datasets::Column, v: &Value) -> Result<()> {
+    if col.push(v.as_ref()) {
+        Ok(())
+    } else {
+        Err(RlError::Collection(format!(
+            "value {v:?} does not fit its declared space"
+        )))
+    }
+}
+
+fn append(into: &mut Columns, from: Columns) {
+    into.episode.extend(from.episode);
+    into.step.extend(from.step);
+    for (dst, src) in [
+        (&mut into.observation, &from.observation),
+        (&mut into.action, &from.action),
+        (&mut into.next_observation, &from.next_observation),
+    ] {
+        for i in 0..src.len() {
+            if let Some(v) = src.get(i) {
+                dst.push(v);
+            }
+        }
+    }
+    into.reward.extend(from.reward);
+    into.terminal.extend(from.terminal);
+    into.timeout.extend(from.timeout);
+}

@@ -1,0 +1,230 @@
+//! Environment ids: parsing, canonical names and construction.
+//!
+//! FrozenLake ids are `FrozenLake-v1:<map>:<slippery|deterministic>`, where `<map>` is
+//! `4x4`, `8x8` or a custom map with rows joined by `/` (e.g. `SFFF/FHFH/FFFH/HFFG`).
+//! Gymnasium's own names are accepted as aliases: `FrozenLake-v1` (4×4, slippery) and
+//! `FrozenLake8x8-v1` (8×8, slippery).
+//!
+//! Time limits: 100 steps for 4×4 and custom maps (Gymnasium registers `FrozenLake-v1`
+//! with `max_episode_steps=100`), 200 for 8×8 (Gymnasium's `FrozenLake8x8-v1`). Note that
+//! Gymnasium's `gym.make("FrozenLake-v1", map_name="8x8")` keeps the 100-step limit of
+//! `FrozenLake-v1`; this tool's `FrozenLake-v1:8x8:*` follows `FrozenLake8x8-v1` (DESIGN.md).
+
+use super::frozen_lake::{FrozenLake, FrozenLakeMap, MAP_4X4, MAP_8X8};
+use super::{Env, TimeLimit};
+use crate::{Result, RlError};
+
+/// A parsed environment id.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum EnvSpec {
+    /// A FrozenLake lake.
+    FrozenLake {
+        /// The map.
+        map: FrozenLakeMap,
+        /// Which named map it is (`4x4`, `8x8`), if any.
+        named: Option<&'static str>,
+        /// Slippery ice.
+        slippery: bool,
+        /// Time limit.
+        max_steps: u32,
+    },
+}
+
+/// The ids `make` accepts, for error messages and `--help`.
+pub fn known_ids() -> Vec<String> {
+    let mut v: Vec<String> = ["4x4", "8x8"]
+        .iter()
+        .flat_map(|m| ["slippery", "deterministic"].map(|k| format!("FrozenLake-v1:{m}:{k}")))
+        .collect();
+    v.push("FrozenLake-v1:<rows joined by '/'>:<slippery|deterministic>".into());
+    v.push("FrozenLake-v1 (= FrozenLake-v1:4x4:slippery)".into());
+    v.push("FrozenLake8x8-v1 (= FrozenLake-v1:8x8:slippery)".into());
+    v
+}
+
+impl EnvSpec {
+    /// Parses an id; unknown ids are an error listing the known ones.
+    pub fn parse(id: &str) -> Result<Self> {
+        let unknown = || RlError::UnknownEnv {
+            id: id.to_string(),
+            known: known_ids(),
+        };
+        let bad = |reason: String| RlError::BadEnvId {
+            id: id.to_string(),
+            reason,
+        };
+        let named = |name: &'static str, slippery: bool| {
+            let (rows, max_steps): (&[&str], u32) = match name {
+                "4x4" => (&MAP_4X4, 100),
+                _ => (&MAP_8X8, 200),
+            };
+            let map = FrozenLakeMap::new(rows).map_err(|e| bad(e))?;
+            Ok(EnvSpec::FrozenLake {
+                map,
+                named: Some(name),
+                slippery,
+                max_steps,
+            })
+        };
+        match id {
+            "FrozenLake-v1" => return named("4x4", true),
+            "FrozenLake8x8-v1" => return named("8x8", true),
+            _ => {}
+        }
+        let mut parts = id.split(':');
+        if parts.next() != Some("FrozenLake-v1") {
+            return Err(unknown());
+        }
+        let (Some(map), Some(kind), None) = (parts.next(), parts.next(), parts.next()) else {
+            return Err(bad(
+                "expected FrozenLake-v1:<map>:<slippery|deterministic>".into()
+            ));
+        };
+        let slippery = match kind {
+            "slippery" => true,
+            "deterministic" => false,
+            other => {
+                return Err(bad(format!(
+                    "{other:?} is neither `slippery` nor `deterministic`"
+                )));
+            }
+        };
+        match map {
+            "4x4" => named("4x4", slippery),
+            "8x8" => named("8x8", slippery),
+            rows => {
+                let rows: Vec<&str> = rows.split('/').collect();
+                let map = FrozenLakeMap::new(&rows).map_err(bad)?;
+                Ok(EnvSpec::FrozenLake {
+                    map,
+                    named: None,
+                    slippery,
+                    max_steps: 100,
+                })
+            }
+        }
+    }
+
+    /// The canonical id, what datasets record in `o2o.env`.
+    pub fn canonical_id(&self) -> String {
+        match self {
+            EnvSpec::FrozenLake {
+                map,
+                named,
+                slippery,
+                ..
+            } => {
+                let map = named
+                    .map(str::to_string)
+                    .unwrap_or_else(|| map.to_id_part());
+                let kind = if *slippery {
+                    "slippery"
+                } else {
+                    "deterministic"
+                };
+                format!("FrozenLake-v1:{map}:{kind}")
+            }
+        }
+    }
+
+    /// The time limit of an episode.
+    pub fn max_steps(&self) -> u32 {
+        match self {
+            EnvSpec::FrozenLake { max_steps, .. } => *max_steps,
+        }
+    }
+
+    /// Builds the environment, time limit included.
+    pub fn build(&self) -> Box<dyn Env> {
+        match self {
+            EnvSpec::FrozenLake {
+                map,
+                slippery,
+                max_steps,
+                ..
+            } => Box::new(TimeLimit::new(
+                FrozenLake::new(self.canonical_id(), map.clone(), *slippery),
+                *max_steps,
+            )),
+        }
+    }
+}
+
+/// Builds the environment named `id`, time limit included.
+pub fn make(id: &str) -> Result<Box<dyn Env>> {
+    Ok(EnvSpec::parse(id)?.build())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use o2o_datasets::Value;
+
+    #[test]
+    fn ids_parse_to_canonical_forms() {
+        for (id, canon, limit) in [
+            ("FrozenLake-v1", "FrozenLake-v1:4x4:slippery", 100),
+            ("FrozenLake8x8-v1", "FrozenLake-v1:8x8:slippery", 200),
+            (
+                "FrozenLake-v1:4x4:deterministic",
+                "FrozenLake-v1:4x4:deterministic",
+                100,
+            ),
+            (
+                "FrozenLake-v1:8x8:slippery",
+                "FrozenLake-v1:8x8:slippery",
+                200,
+            ),
+            (
+                "FrozenLake-v1:SFF/FHG:slippery",
+                "FrozenLake-v1:SFF/FHG:slippery",
+                100,
+            ),
+        ] {
+            let spec = EnvSpec::parse(id).unwrap();
+            assert_eq!(spec.canonical_id(), canon);
+            assert_eq!(spec.max_steps(), limit);
+            assert_eq!(spec.build().id(), canon);
+        }
+    }
+
+    #[test]
+    fn unknown_ids_list_the_known_ones() {
+        let e = make("CartPole-v1").err().unwrap().to_string();
+        assert!(
+            e.contains("CartPole-v1") && e.contains("FrozenLake-v1:4x4:slippery"),
+            "{e}"
+        );
+        let e = make("FrozenLake-v1:4x4:icy").err().unwrap().to_string();
+        assert!(e.contains("icy"), "{e}");
+        let e = make("FrozenLake-v1:SFX/FFG:slippery")
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("'X'"), "{e}");
+        assert!(make("FrozenLake-v1:4x4").is_err());
+    }
+
+    #[test]
+    fn time_limit_truncates_at_100_and_200_steps() {
+        for (id, limit) in [
+            ("FrozenLake-v1:4x4:deterministic", 100),
+            ("FrozenLake-v1:8x8:deterministic", 200),
+        ] {
+            let mut env = make(id).unwrap();
+            env.reset(Some(0));
+            // LEFT from the start bumps into the wall forever.
+            for t in 1..=limit {
+                let s = env.step(&Value::Discrete(0)).unwrap();
+                assert!(!s.terminated);
+                assert_eq!(s.truncated, t == limit, "step {t}");
+            }
+            assert!(matches!(
+                env.step(&Value::Discrete(0)),
+                Err(RlError::StepAfterEnd(_))
+            ));
+            env.reset(None);
+            assert!(env.step(&Value::Discrete(0)).is_ok());
+        }
+    }
+}

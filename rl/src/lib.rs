@@ -1,0 +1,35 @@
+//! o2o-audit's environments, behaviour policies and data collection; the offline and
+//! online agents (CQL, BRAC, PBRL, DoubleDQN, SAC) and the O2O protocol arrive here next.
+//!
+//! ```
+//! use o2o_rl::collect::{CollectConfig, collect};
+//! use o2o_rl::policy::PolicySpec;
+//! use o2o_rl::tabular::ValueIterationConfig;
+//!
+//! let mut env = o2o_rl::env::make("FrozenLake-v1:4x4:slippery")?;
+//! let cfg = CollectConfig {
+//!     episodes: 5,
+//!     successful_only: true,
+//!     max_attempts: None,
+//!     seed: 0,
+//!     policy: PolicySpec::Optimal { value_iteration: ValueIterationConfig::default() },
+//! };
+//! let out = collect(env.as_mut(), &cfg, Default::default(), &mut |_| true)?;
+//! assert_eq!(out.dataset.episodes().len(), 5);
+//! assert!(out.dataset.episode_returns().iter().all(|&r| r == 1.0));
+//! # Ok::<(), o2o_rl::RlError>(())
+//! ```
+#![warn(missing_docs)]
+
+pub mod collect;
+pub mod device;
+pub mod env;
+mod error;
+pub mod policy;
+pub mod seed;
+pub mod tabular;
+
+pub use error::{Result, RlError};
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,115 @@
+//! What the user typed: clap derive structs, and nothing else. [`crate::commands`] turns
+//! them into typed jobs before any work starts; the libraries never see these types.
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+/// Audit offline RL datasets for reward poisoning, and benchmark attacks against defenses
+/// under the offline-to-online (O2O) protocol.
+///
+/// Exit codes: 0 ok; 1 findings over the threshold; 2 bad usage or bad input (nothing is
+/// written); 3 internal error; 130 interrupted (finished outputs are kept).
+#[derive(Debug, Parser)]
+#[command(
+    name = "o2o-audit",
+    version,
+    propagate_version = true,
+    max_term_width = 100
+)]
+pub struct Cli {
+    /// The command.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Top-level commands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Create, inspect and check transition datasets.
+    #[command(subcommand)]
+    Dataset(DatasetCommand),
+}
+
+/// `o2o-audit dataset …`
+#[derive(Debug, Subcommand)]
+pub enum DatasetCommand {
+    /// Collect an offline dataset by running a behaviour policy in an environment.
+    ///
+    /// The paper's FrozenLake dataset (5 successful trajectories of a near-optimal policy):
+    /// `dataset collect --env FrozenLake-v1:4x4:slippery --policy optimal --episodes 5
+    /// --successful-only --seed 0 -o fl.parquet`
+    Collect(CollectArgs),
+    /// Print a readable summary: rows, episodes, returns, rewards, spaces, provenance,
+    /// warnings.
+    Inspect(InspectArgs),
+    /// Check a dataset against the format's rules: exit 0 when it has no errors (warnings
+    /// are listed), 2 with every error otherwise.
+    Validate(ValidateArgs),
+}
+
+/// Behaviour policies of `dataset collect`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PolicyName {
+    /// Greedy in Q* from value iteration on the environment's known model.
+    Optimal,
+    /// Uniformly random actions.
+    Random,
+    /// `optimal` with an ε-fraction of random actions (medium-quality data).
+    Epsilon,
+}
+
+/// `dataset collect`
+#[derive(Debug, Args)]
+pub struct CollectArgs {
+    /// Environment id, e.g. FrozenLake-v1:4x4:slippery, FrozenLake-v1:8x8:deterministic or
+    /// FrozenLake-v1:SFFF/FHFH/FFFH/HFFG:slippery.
+    #[arg(long)]
+    pub env: String,
+    /// Behaviour policy.
+    #[arg(long, value_enum, default_value_t = PolicyName::Optimal)]
+    pub policy: PolicyName,
+    /// Random-action probability of `--policy epsilon`.
+    #[arg(long, default_value_t = 0.1)]
+    pub epsilon: f64,
+    /// Discount of the value iteration behind `optimal` and `epsilon` (0.99, d3rlpy's
+    /// default γ).
+    #[arg(long, default_value_t = 0.99)]
+    pub gamma: f64,
+    /// Episodes to keep (the paper's FrozenLake dataset has 5).
+    #[arg(long, default_value_t = 5)]
+    pub episodes: u32,
+    /// Keep only episodes that reach the goal (terminate with a positive return).
+    #[arg(long)]
+    pub successful_only: bool,
+    /// Episodes to run at most before giving up [default: 1000 × --episodes with
+    /// --successful-only].
+    #[arg(long)]
+    pub max_attempts: Option<u64>,
+    /// Seed of the run; every random stream is derived from it.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output Parquet file (written atomically; an existing file is replaced).
+    #[arg(short, long)]
+    pub output: PathBuf,
+}
+
+/// `dataset inspect`
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    /// Dataset file.
+    pub input: PathBuf,
+    /// Print JSON instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `dataset validate`
+#[derive(Debug, Args)]
+pub struct ValidateArgs {
+    /// Dataset file.
+    pub input: PathBuf,
+    /// Print JSON instead of text.
+    #[arg(long)]
+    pub json: bool,
+}

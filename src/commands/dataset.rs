@@ -1,0 +1,225 @@
+//! `dataset collect | inspect | validate`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use o2o_datasets::summary::{RewardDistribution, Summary, summarize};
+use o2o_datasets::{
+    Issue, read_parquet, read_parquet_unvalidated, validate as check, write_parquet,
+};
+use o2o_rl::collect::{CollectConfig, collect};
+use o2o_rl::env::EnvSpec;
+use o2o_rl::policy::PolicySpec;
+use o2o_rl::tabular::ValueIterationConfig;
+use serde_json::json;
+
+use crate::args::{CollectArgs, PolicyName};
+use crate::exit;
+
+/// A checked `dataset collect`.
+pub struct CollectJob {
+    spec: EnvSpec,
+    cfg: CollectConfig,
+    output: PathBuf,
+    provenance: o2o_datasets::Provenance,
+}
+
+impl CollectJob {
+    /// Turns the flags into a job, checking everything that needs no work.
+    pub fn from_args(a: CollectArgs, command_line: &[String]) -> Result<Self> {
+        let spec = EnvSpec::parse(&a.env)?;
+        let value_iteration = ValueIterationConfig {
+            gamma: a.gamma,
+            ..Default::default()
+        };
+        let policy = match a.policy {
+            PolicyName::Optimal => PolicySpec::Optimal { value_iteration },
+            PolicyName::Random => PolicySpec::Random,
+            PolicyName::Epsilon => PolicySpec::Epsilon {
+                epsilon: a.epsilon,
+                value_iteration,
+            },
+        };
+        let cfg = CollectConfig {
+            episodes: a.episodes,
+            successful_only: a.successful_only,
+            max_attempts: a.max_attempts,
+            seed: a.seed,
+            policy,
+        };
+        cfg.check()?;
+        Ok(CollectJob {
+            spec,
+            cfg,
+            output: a.output,
+            provenance: super::provenance(command_line),
+        })
+    }
+
+    /// Collects and writes the dataset.
+    pub fn run(self) -> Result<u8> {
+        let mut env = self.spec.build();
+        let bar = ProgressBar::new(self.cfg.episodes as u64).with_style(
+            ProgressStyle::with_template(
+                "{spinner} collecting {pos}/{len} episodes ({msg} run) [{elapsed_precise}]",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        let out = collect(env.as_mut(), &self.cfg, self.provenance, &mut |p| {
+            bar.set_position(p.kept as u64);
+            bar.set_message(p.attempts.to_string());
+            !crate::interrupt::requested()
+        })?;
+        bar.finish_and_clear();
+        write_parquet(&out.dataset, &self.output)?;
+        let returns = out.dataset.episode_returns();
+        let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
+        eprintln!(
+            "wrote {}: {} episodes ({} run), {} rows, mean return {mean:.3}, env {}",
+            self.output.display(),
+            returns.len(),
+            out.attempts,
+            out.dataset.len(),
+            out.dataset.meta().env
+        );
+        Ok(exit::OK)
+    }
+}
+
+/// `dataset inspect`: errors make it fail like `validate`; warnings are listed.
+pub fn inspect(path: &Path, as_json: bool) -> Result<u8> {
+    let loaded = read_parquet(path)?;
+    let summary = summarize(&loaded.dataset, &loaded.report);
+    if as_json {
+        let mut v = serde_json::to_value(&summary).context("serialising the summary")?;
+        v["file"] = json!(path.display().to_string());
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&v).context("serialising the summary")?
+        );
+    } else {
+        print!("{}", render(path, &summary));
+    }
+    Ok(exit::OK)
+}
+
+fn render(path: &Path, s: &Summary) -> String {
+    let mut out = format!("{}\n", path.display());
+    let mut line = |k: &str, v: String| out.push_str(&format!("  {k:<18} {v}\n"));
+    line("env", s.env.clone());
+    line("observation space", s.observation_space.to_string());
+    line("action space", s.action_space.to_string());
+    line("rows", s.rows.to_string());
+    match s.episode_length {
+        Some(l) => line(
+            "episodes",
+            format!(
+                "{} (length min {} / mean {:.1} / max {})",
+                s.episodes, l.min, l.mean, l.max
+            ),
+        ),
+        None => line("episodes", "0".into()),
+    }
+    if let Some(r) = s.episode_return {
+        line(
+            "return",
+            format!(
+                "mean {:.4}  std {:.4}  min {:.4}  max {:.4}",
+                r.mean, r.std, r.min, r.max
+            ),
+        );
+    }
+    line(
+        "rewards",
+        match &s.rewards {
+            RewardDistribution::Values { values } => values
+                .iter()
+                .map(|(v, c)| format!("{v} ×{c}"))
+                .collect::<Vec<_>>()
+                .join(", "),
+            RewardDistribution::Histogram { edges, counts } => {
+                let lo = edges.first().copied().unwrap_or(0.0);
+                let hi = edges.last().copied().unwrap_or(0.0);
+                format!("{lo:.4} … {hi:.4}, histogram {counts:?}")
+            }
+        },
+    );
+    line(
+        "terminal / timeout",
+        format!("{} / {}", s.terminals, s.timeouts),
+    );
+    match &s.provenance {
+        Some(p) => {
+            let seed = p.seed.map(|s| format!(", seed {s}")).unwrap_or_default();
+            line("provenance", format!("{} {}{seed}", p.tool, p.tool_version));
+            if !p.command.is_empty() {
+                line("command", p.command.join(" "));
+            }
+            if let Some(src) = &p.source {
+                line(
+                    "source",
+                    format!("{} ({}, sha256 {})", src.path, src.format, src.sha256),
+                );
+            }
+        }
+        None => line("provenance", "none recorded".into()),
+    }
+    for (k, v) in &s.extra {
+        line(k, v.clone());
+    }
+    if s.warnings.is_empty() {
+        line("warnings", "none".into());
+    } else {
+        line("warnings", s.warnings.len().to_string());
+        for w in &s.warnings {
+            out.push_str(&format!("    - {w}\n"));
+        }
+    }
+    out
+}
+
+/// `dataset validate`: 0 without errors, 2 with them (every error listed).
+pub fn validate(path: &Path, as_json: bool) -> Result<u8> {
+    let ds = match read_parquet_unvalidated(path) {
+        Ok(ds) => ds,
+        Err(e) if as_json => {
+            let v = json!({"file": path.display().to_string(), "valid": false, "error": e.to_string(), "issues": []});
+            println!("{}", serde_json::to_string_pretty(&v)?);
+            eprintln!("error: {e}");
+            return Ok(exit::USAGE);
+        }
+        Err(e) => return Err(e.into()),
+    };
+    let report = check(&ds);
+    let valid = report.is_valid();
+    if as_json {
+        let v = json!({
+            "file": path.display().to_string(),
+            "valid": valid,
+            "rows": ds.len(),
+            "episodes": ds.episodes().len(),
+            "issues": report.issues,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        let list = |label: &str, items: Vec<&Issue>| {
+            for i in items {
+                println!("{label}: {}: {i}", path.display());
+            }
+        };
+        list("error", report.errors().collect());
+        list("warning", report.warnings().collect());
+        let (e, w) = (report.errors().count(), report.warnings().count());
+        println!(
+            "{}: {} ({} rows, {} episodes, {e} error{}, {w} warning{})",
+            path.display(),
+            if valid { "valid" } else { "INVALID" },
+            ds.len(),
+            ds.episodes().len(),
+            if e == 1 { "" } else { "s" },
+            if w == 1 { "" } else { "s" },
+        );
+    }
+    Ok(if valid { exit::OK } else { exit::USAGE })
+}

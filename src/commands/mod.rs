@@ -1,0 +1,29 @@
+//! Runs parsed commands. Each command first builds its typed job from the flags (all
+//! checks that need no work happen there), then does the work.
+
+mod dataset;
+
+use anyhow::Result;
+
+use crate::args::{Cli, Command, DatasetCommand};
+
+/// Runs `cli`; `command_line` is recorded in the provenance of what gets written.
+pub fn run(cli: Cli, command_line: &[String]) -> Result<u8> {
+    match cli.command {
+        Command::Dataset(DatasetCommand::Collect(a)) => {
+            dataset::CollectJob::from_args(a, command_line)?.run()
+        }
+        Command::Dataset(DatasetCommand::Inspect(a)) => dataset::inspect(&a.input, a.json),
+        Command::Dataset(DatasetCommand::Validate(a)) => dataset::validate(&a.input, a.json),
+    }
+}
+
+/// The provenance stub every written file starts from.
+pub(crate) fn provenance(command_line: &[String]) -> o2o_datasets::Provenance {
+    o2o_datasets::Provenance {
+        tool: "o2o-audit".into(),
+        tool_version: env!("CARGO_PKG_VERSION").into(),
+        command: command_line.to_vec(),
+        ..Default::default()
+    }
+}

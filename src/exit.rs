@@ -1,0 +1,46 @@
+//! Exit codes (DESIGN.md): 0 ok, 1 findings over threshold, 2 bad usage or input,
+//! 3 internal error, 130 interrupted.
+
+use o2o_datasets::DatasetError;
+use o2o_rl::RlError;
+
+/// Success; nothing flagged.
+pub const OK: u8 = 0;
+/// `scan` flagged rows over `--fail-on`, or a bench gate failed.
+pub const FLAGGED: u8 = 1;
+/// Bad usage or bad input; nothing written.
+pub const USAGE: u8 = 2;
+/// A bug.
+pub const INTERNAL: u8 = 3;
+/// Ctrl-C.
+pub const INTERRUPTED: u8 = 130;
+
+/// A user error raised by the binary itself (bad flag combination, ...).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct UsageError(pub String);
+
+/// The exit code for a failed command: the first error in the chain that says whose fault
+/// it was decides.
+pub fn code_for(err: &anyhow::Error) -> u8 {
+    for cause in err.chain() {
+        if cause.downcast_ref::<UsageError>().is_some()
+            || cause.downcast_ref::<DatasetError>().is_some()
+        {
+            return USAGE;
+        }
+        if let Some(e) = cause.downcast_ref::<RlError>() {
+            return match e {
+                RlError::Interrupted => INTERRUPTED,
+                RlError::Dataset(_)
+                | RlError::UnknownEnv { .. }
+                | RlError::BadEnvId { .. }
+                | RlError::Config(_)
+                | RlError::Collection(_)
+                | RlError::InvalidAction { .. } => USAGE,
+                RlError::StepAfterEnd(_) => INTERNAL,
+            };
+        }
+    }
+    INTERNAL
+}

@@ -1,0 +1,76 @@
+//! o2o-audit: audit offline RL datasets for reward poisoning and benchmark attacks
+//! against defenses under the offline-to-online protocol.
+//!
+//! The binary's pieces: [`args`] holds the clap structs (what the user typed), which are
+//! turned into typed jobs before any work starts; [`commands`] runs them; [`exit`] maps
+//! outcomes to the documented exit codes (DESIGN.md).
+
+pub mod args;
+pub mod commands;
+pub mod exit;
+pub mod interrupt;
+
+use std::ffi::OsString;
+use std::process::ExitCode;
+
+use clap::{CommandFactory, FromArgMatches};
+
+/// Runs the CLI on `args` (program name first) and returns the exit code.
+pub fn main_with_args(args: impl IntoIterator<Item = OsString>) -> ExitCode {
+    let args: Vec<OsString> = args.into_iter().collect();
+    let long_version: &'static str = Box::leak(
+        format!(
+            "{} (tch 0.26, libtorch 2.13.0; compute: {})",
+            env!("CARGO_PKG_VERSION"),
+            o2o_rl::device::describe()
+        )
+        .into_boxed_str(),
+    );
+    let matches = match args::Cli::command()
+        .long_version(long_version)
+        .try_get_matches_from(&args)
+    {
+        Ok(m) => m,
+        Err(e) => {
+            let _ = e.print();
+            return ExitCode::from(if e.use_stderr() {
+                exit::USAGE
+            } else {
+                exit::OK
+            });
+        }
+    };
+    let cli = match args::Cli::from_arg_matches(&matches) {
+        Ok(c) => c,
+        Err(e) => {
+            let _ = e.print();
+            return ExitCode::from(exit::USAGE);
+        }
+    };
+    interrupt::install();
+    let command_line: Vec<String> = args
+        .iter()
+        .map(|a| a.to_string_lossy().into_owned())
+        .collect();
+    let result = std::panic::catch_unwind(|| commands::run(cli, &command_line));
+    match result {
+        Ok(Ok(code)) => ExitCode::from(code),
+        Ok(Err(err)) => {
+            let code = exit::code_for(&err);
+            if code == exit::INTERRUPTED {
+                eprintln!(
+                    "o2o-audit: interrupted; finished outputs were kept, nothing partial was written"
+                );
+            } else {
+                eprintln!("error: {err:#}");
+            }
+            ExitCode::from(code)
+        }
+        Err(_) => {
+            eprintln!(
+                "error: internal error (a bug in o2o-audit); please report it with the command line above"
+            );
+            ExitCode::from(exit::INTERNAL)
+        }
+    }
+}

@@ -1,0 +1,8 @@
+//! CLI integration tests: one binary, a module per subcommand, a temp dir per test.
+
+mod util;
+
+mod dataset_collect;
+mod dataset_inspect;
+mod dataset_validate;
+mod top_level;
