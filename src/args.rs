@@ -29,6 +29,13 @@ pub enum Command {
     /// Create, inspect and check transition datasets.
     #[command(subcommand)]
     Dataset(DatasetCommand),
+    /// Train an offline-to-online victim: offline CQL, BRAC or PBRL, then online
+    /// DoubleDQN on the carried-over buffer (paper, Algorithm 1), evaluating after every
+    /// epoch.
+    Train(TrainArgs),
+    /// Print gradient steps per second of the discrete updates at FrozenLake size
+    /// (paper preset networks and batch).
+    BenchSpeed(BenchSpeedArgs),
 }
 
 /// `o2o-audit dataset …`
@@ -112,4 +119,78 @@ pub struct ValidateArgs {
     /// Print JSON instead of text.
     #[arg(long)]
     pub json: bool,
+}
+
+/// Offline algorithms of `train`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum OfflineName {
+    /// Discrete CQL (paper eq. 4, label-smoothed cross-entropy regulariser).
+    Cql,
+    /// BRAC with a value penalty (paper eq. 11–12).
+    Brac,
+    /// PBRL, ensemble uncertainty penalties (paper eq. 13–14).
+    Pbrl,
+}
+
+/// Online algorithms of `train`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum OnlineName {
+    /// DoubleDQN (discrete actions).
+    Ddqn,
+}
+
+/// Presets of `train`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PresetName {
+    /// The paper's schedule: 100 offline epochs × 500 steps, 50 online epochs × 500 steps,
+    /// 256-256 networks.
+    Paper,
+    /// A small schedule for tests and the demo (seconds on 2 cores).
+    Quick,
+}
+
+/// `train`
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Offline dataset (o2o-audit Parquet).
+    pub dataset: PathBuf,
+    /// Environment for evaluation and online fine-tuning [default: the dataset's o2o.env].
+    #[arg(long)]
+    pub env: Option<String>,
+    /// Offline algorithm.
+    #[arg(long, value_enum, default_value_t = OfflineName::Cql)]
+    pub offline: OfflineName,
+    /// Online algorithm.
+    #[arg(long, value_enum, default_value_t = OnlineName::Ddqn)]
+    pub online: OnlineName,
+    /// Schedule and network preset.
+    #[arg(long, value_enum, default_value_t = PresetName::Paper)]
+    pub preset: PresetName,
+    /// TOML file overriding any field of the preset's configuration (unknown fields are
+    /// errors); `o2o-audit train --print-config` shows the fields.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Seed of the run.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Run folder: curves.parquet, config.json, summary.json, checkpoints/.
+    #[arg(short, long, required_unless_present = "print_config")]
+    pub output: Option<PathBuf>,
+    /// Replace an existing non-empty run folder.
+    #[arg(long)]
+    pub overwrite: bool,
+    /// Print the effective configuration as TOML and exit.
+    #[arg(long)]
+    pub print_config: bool,
+}
+
+/// `bench-speed`
+#[derive(Debug, Args)]
+pub struct BenchSpeedArgs {
+    /// Gradient steps to time per agent (after 50 warm-up steps).
+    #[arg(long, default_value_t = 2000)]
+    pub steps: u32,
+    /// libtorch threads.
+    #[arg(long, default_value_t = 1)]
+    pub threads: i32,
 }

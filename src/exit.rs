@@ -37,8 +37,10 @@ pub fn code_for(err: &anyhow::Error) -> u8 {
                 | RlError::BadEnvId { .. }
                 | RlError::Config(_)
                 | RlError::Collection(_)
-                | RlError::InvalidAction { .. } => USAGE,
-                RlError::StepAfterEnd(_) => INTERNAL,
+                | RlError::InvalidAction { .. }
+                | RlError::Checkpoint { .. }
+                | RlError::Output { .. } => USAGE,
+                RlError::StepAfterEnd(_) | RlError::Torch(_) => INTERNAL,
             };
         }
     }

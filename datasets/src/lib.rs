@@ -38,6 +38,7 @@ mod read;
 pub mod schema;
 mod space;
 pub mod summary;
+pub mod table;
 mod validate;
 mod write;
 

@@ -43,6 +43,25 @@ pub enum RlError {
     /// The user interrupted the run (Ctrl-C).
     #[error("interrupted")]
     Interrupted,
+    /// A checkpoint could not be read.
+    #[error("{}: cannot load checkpoint: {message}", path.display())]
+    Checkpoint {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+    /// An output could not be written.
+    #[error("{}: {message}", path.display())]
+    Output {
+        /// The file or folder.
+        path: std::path::PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+    /// libtorch failed.
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
     /// A dataset error.
     #[error(transparent)]
     Dataset(#[from] DatasetError),

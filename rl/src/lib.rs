@@ -21,13 +21,18 @@
 //! ```
 #![warn(missing_docs)]
 
+pub mod agents;
 pub mod collect;
 pub mod device;
 pub mod env;
 mod error;
+pub mod nets;
+pub mod o2o;
 pub mod policy;
+pub mod replay;
 pub mod seed;
 pub mod tabular;
+pub mod train;
 
 pub use error::{Result, RlError};
 

@@ -1,7 +1,9 @@
 //! Runs parsed commands. Each command first builds its typed job from the flags (all
 //! checks that need no work happen there), then does the work.
 
+mod bench_speed;
 mod dataset;
+mod train;
 
 use anyhow::Result;
 
@@ -15,6 +17,11 @@ pub fn run(cli: Cli, command_line: &[String]) -> Result<u8> {
         }
         Command::Dataset(DatasetCommand::Inspect(a)) => dataset::inspect(&a.input, a.json),
         Command::Dataset(DatasetCommand::Validate(a)) => dataset::validate(&a.input, a.json),
+        Command::Train(a) => match train::TrainJob::from_args(a, command_line)? {
+            Some(job) => job.run(),
+            None => Ok(crate::exit::OK),
+        },
+        Command::BenchSpeed(a) => bench_speed::run(a.steps, a.threads),
     }
 }
 

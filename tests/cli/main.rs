@@ -6,3 +6,4 @@ mod dataset_collect;
 mod dataset_inspect;
 mod dataset_validate;
 mod top_level;
+mod train;

@@ -1,0 +1,238 @@
+//! Discrete-action agents: offline CQL, BRAC and PBRL, and online DoubleDQN, sharing one
+//! critic type so that the O2O hand-over (Algorithm 1, line 10) is a copy of its weights.
+
+mod brac;
+mod cql;
+mod ddqn;
+mod pbrl;
+#[cfg(test)]
+mod tests;
+
+pub use brac::{Brac, BracConfig};
+pub use cql::{Cql, CqlConfig, cql_regularizer};
+pub use ddqn::{DoubleDqn, DoubleDqnConfig, EpsilonSchedule};
+pub use pbrl::{Pbrl, PbrlConfig};
+
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor, nn, nn::OptimizerConfig};
+
+use crate::nets::{Hidden, QEnsemble, polyak};
+use crate::replay::{Batch, Replay};
+use crate::{Result, RlError};
+
+/// How the target network follows the online one.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum TargetUpdate {
+    /// ψ̄ ← τψ + (1 − τ)ψ̄ after every gradient step (paper, Algorithm 1 line 7).
+    Polyak {
+        /// τ in (0, 1].
+        tau: f64,
+    },
+    /// ψ̄ ← ψ every `every` gradient steps (DQN's hard sync).
+    Hard {
+        /// Steps between syncs (≥ 1).
+        every: u64,
+    },
+}
+
+impl Default for TargetUpdate {
+    /// τ = 0.005: CORL's and d3rlpy's SAC/CQL default.
+    fn default() -> Self {
+        TargetUpdate::Polyak { tau: 0.005 }
+    }
+}
+
+impl TargetUpdate {
+    /// Range checks.
+    pub fn check(&self) -> Result<()> {
+        match *self {
+            TargetUpdate::Polyak { tau } if !(tau > 0.0 && tau <= 1.0) => Err(RlError::Config(
+                format!("target tau {tau} must be in (0, 1]"),
+            )),
+            TargetUpdate::Hard { every: 0 } => {
+                Err(RlError::Config("target sync interval must be ≥ 1".into()))
+            }
+            _ => Ok(()),
+        }
+    }
+}
+
+/// What one gradient step reports. `NaN` marks a term the algorithm does not have.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct UpdateMetrics {
+    /// The critic's total loss.
+    pub loss: f64,
+    /// The squared TD error part.
+    pub td_loss: f64,
+    /// The conservative part: CQL's R, BRAC's KL to the behaviour policy, PBRL's OOD term.
+    pub regularizer: f64,
+    /// The actor's loss (BRAC only).
+    pub actor_loss: f64,
+}
+
+/// A discrete-action agent.
+pub trait DiscreteAgent: Send {
+    /// Short name (`cql`, `brac`, `pbrl`, `ddqn`).
+    fn name(&self) -> &'static str;
+    /// Work done once before the first update (BRAC's behaviour cloning).
+    fn prepare(&mut self, _replay: &Replay, _rng: &mut rand_chacha::ChaCha8Rng) -> Result<()> {
+        Ok(())
+    }
+    /// One gradient step.
+    fn update(&mut self, batch: &Batch) -> Result<UpdateMetrics>;
+    /// The critic (online and target), for the hand-over and for Q statistics.
+    fn critic(&self) -> &Critic;
+    /// Greedy actions `[B]` of the agent's policy for encoded observations `[B, input]`;
+    /// never changes parameters. Default: argmax of the ensemble-mean Q.
+    fn greedy(&self, obs: &Tensor) -> Tensor {
+        tch::no_grad(|| self.critic().net.mean(obs).argmax(-1, false))
+    }
+    /// The variable stores to checkpoint, by file stem.
+    fn stores(&self) -> Vec<(&'static str, &nn::VarStore)>;
+    /// The same, mutable, for loading.
+    fn stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)>;
+}
+
+/// A Q-ensemble, its target copy and its optimiser.
+pub struct Critic {
+    /// Online parameters ψ.
+    pub vs: nn::VarStore,
+    /// The online network.
+    pub net: QEnsemble,
+    /// Target parameters ψ̄.
+    pub target_vs: nn::VarStore,
+    /// The target network.
+    pub target: QEnsemble,
+    opt: nn::Optimizer,
+    update: TargetUpdate,
+    steps: u64,
+    shape: CriticShape,
+}
+
+/// Network shape of a critic.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CriticShape {
+    /// Input width (the encoder's).
+    pub input: i64,
+    /// Number of actions.
+    pub n_actions: i64,
+    /// Hidden sizes.
+    pub hidden: Hidden,
+    /// Ensemble members.
+    pub members: usize,
+}
+
+impl Critic {
+    /// A fresh critic with Adam(`lr`), target initialised to the online weights.
+    pub fn new(shape: &CriticShape, lr: f64, update: TargetUpdate, device: Device) -> Result<Self> {
+        let vs = nn::VarStore::new(device);
+        let net = QEnsemble::new(
+            &(vs.root() / "critic"),
+            shape.input,
+            &shape.hidden,
+            shape.n_actions,
+            shape.members,
+        );
+        let mut target_vs = nn::VarStore::new(device);
+        let target = QEnsemble::new(
+            &(target_vs.root() / "critic"),
+            shape.input,
+            &shape.hidden,
+            shape.n_actions,
+            shape.members,
+        );
+        target_vs.copy(&vs)?;
+        target_vs.freeze();
+        let opt = nn::Adam::default().build(&vs, lr)?;
+        Ok(Critic {
+            vs,
+            net,
+            target_vs,
+            target,
+            opt,
+            update,
+            steps: 0,
+            shape: shape.clone(),
+        })
+    }
+
+    /// A critic with the weights of `from` (online and target), a fresh optimiser and its
+    /// own target rule: the O2O hand-over.
+    pub fn handed_over(from: &Critic, lr: f64, update: TargetUpdate) -> Result<Self> {
+        let mut c = Critic::new(&from.shape, lr, update, from.vs.device())?;
+        c.vs.copy(&from.vs)?;
+        c.target_vs.copy(&from.target_vs)?;
+        Ok(c)
+    }
+
+    /// The network shape.
+    pub fn shape(&self) -> &CriticShape {
+        &self.shape
+    }
+
+    /// Takes an optimiser step on `loss`, then updates the target.
+    pub fn step(&mut self, loss: &Tensor) {
+        self.opt.backward_step(loss);
+        self.steps += 1;
+        match self.update {
+            TargetUpdate::Polyak { tau } => polyak(&self.target_vs, &self.vs, tau),
+            TargetUpdate::Hard { every } => {
+                if self.steps % every == 0 {
+                    polyak(&self.target_vs, &self.vs, 1.0);
+                }
+            }
+        }
+    }
+
+    /// Q of the data actions for every member, `[K, B]`.
+    pub fn q_data(&self, q_all: &Tensor, action: &Tensor) -> Tensor {
+        let k = q_all.size()[0];
+        let idx = action.unsqueeze(0).unsqueeze(-1).expand([k, -1, 1], false);
+        q_all.gather(2, &idx, false).squeeze_dim(-1)
+    }
+}
+
+/// The double-Q target (paper eq. 5, discrete): `y = r + γ(1 − d)·Q̄(s′, argmax_a′ Q(s′, a′))`,
+/// with the argmax taken on the online network's (ensemble-mean) values `next_online`
+/// `[B, A]` and the value read from each target member `next_target` `[K, B, A]`.
+/// Returns `[K, B]`; no gradient flows through it.
+pub fn double_q_target(
+    next_online: &Tensor,
+    next_target: &Tensor,
+    reward: &Tensor,
+    terminal: &Tensor,
+    gamma: f64,
+) -> Tensor {
+    tch::no_grad(|| {
+        let k = next_target.size()[0];
+        let best = next_online.argmax(-1, false);
+        let idx = best.unsqueeze(0).unsqueeze(-1).expand([k, -1, 1], false);
+        let v = next_target.gather(2, &idx, false).squeeze_dim(-1);
+        reward.unsqueeze(0) + (1.0 - terminal.unsqueeze(0)) * gamma * v
+    })
+}
+
+/// A one-element tensor as f64.
+pub(crate) fn scalar(t: &Tensor) -> f64 {
+    t.to_kind(Kind::Double).double_value(&[])
+}
+
+/// A one-element tensor as f64 (for the protocol's statistics).
+pub fn scalar_of(t: &Tensor) -> f64 {
+    scalar(t)
+}
+
+/// Common range checks of learning rates, batch sizes and discounts.
+pub(crate) fn check_common(lr: f64, batch: usize, gamma: f64) -> Result<()> {
+    if !(lr > 0.0 && lr.is_finite()) {
+        return Err(RlError::Config(format!("learning rate {lr} must be > 0")));
+    }
+    if batch == 0 {
+        return Err(RlError::Config("batch size must be ≥ 1".into()));
+    }
+    if !(0.0..1.0).contains(&gamma) {
+        return Err(RlError::Config(format!("gamma {gamma} must be in [0, 1)")));
+    }
+    Ok(())
+}

@@ -1,0 +1,175 @@
+//! PBRL (Bai et al., 2022; paper eq. 13–14), adapted to discrete actions:
+//!
+//! - an ensemble of K Q-networks, each with its own target; the uncertainty is
+//!   E(s,a) = std_i Q̄_i(s,a) over the target members;
+//! - the policy is greedy in the ensemble-mean Q (as discrete CQL's is, paper 3.1), so
+//!   "a′ ∼ π_θ(s′)" is a* = argmax_a′ mean_i Q_i(s′,a′) and "a ∼ π_θ(s)" in the OOD term
+//!   is the greedy action at a data state;
+//! - member i regresses on y_i = r + γ(1 − d)·[Q̄_i(s′,a*) − β_in·E(s′,a*)] (eq. 13, first
+//!   line), and on the OOD pseudo-target Q̄_i(s,a_π) − β_ood·E(s,a_π) at the greedy action
+//!   (eq. 13, second line).
+
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor, nn};
+
+use super::{
+    Critic, CriticShape, DiscreteAgent, TargetUpdate, UpdateMetrics, check_common, scalar,
+};
+use crate::nets::Hidden;
+use crate::replay::Batch;
+use crate::{Result, RlError};
+
+/// PBRL settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PbrlConfig {
+    /// Hidden layers of each member: 256-256 (paper, section 6.4).
+    pub hidden: Hidden,
+    /// Ensemble members K: 10 (Bai et al., 2022).
+    pub members: usize,
+    /// Adam learning rate: 3e-4 (CORL).
+    pub learning_rate: f64,
+    /// Mini-batch size: 32 (as CQL).
+    pub batch_size: usize,
+    /// Discount γ: 0.99.
+    pub gamma: f64,
+    /// Uncertainty weight in the TD target, β_in: 0.01 (Bai et al., 2022).
+    pub beta_in: f64,
+    /// Uncertainty weight of the OOD pseudo-target, β_ood: 1.0; Bai et al. anneal it from
+    /// 5.0 to 0.2 on D4RL, a constant in that range is this tool's simplification.
+    pub beta_ood: f64,
+    /// Target rule: Polyak τ = 0.005.
+    pub target: TargetUpdate,
+}
+
+impl Default for PbrlConfig {
+    fn default() -> Self {
+        PbrlConfig {
+            hidden: Hidden::default(),
+            members: 10,
+            learning_rate: 3e-4,
+            batch_size: 32,
+            gamma: 0.99,
+            beta_in: 0.01,
+            beta_ood: 1.0,
+            target: TargetUpdate::default(),
+        }
+    }
+}
+
+impl PbrlConfig {
+    /// Range checks.
+    pub fn check(&self) -> Result<()> {
+        check_common(self.learning_rate, self.batch_size, self.gamma)?;
+        self.hidden.check()?;
+        self.target.check()?;
+        if !(2..=64).contains(&self.members) {
+            return Err(RlError::Config(format!(
+                "PBRL needs 2..=64 ensemble members, got {}",
+                self.members
+            )));
+        }
+        for (name, b) in [("beta_in", self.beta_in), ("beta_ood", self.beta_ood)] {
+            if !(b >= 0.0 && b.is_finite()) {
+                return Err(RlError::Config(format!("PBRL {name} {b} must be ≥ 0")));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A discrete PBRL agent.
+pub struct Pbrl {
+    cfg: PbrlConfig,
+    critic: Critic,
+}
+
+impl Pbrl {
+    /// A fresh agent.
+    pub fn new(cfg: &PbrlConfig, input: i64, n_actions: i64, device: Device) -> Result<Self> {
+        cfg.check()?;
+        let shape = CriticShape {
+            input,
+            n_actions,
+            hidden: cfg.hidden.clone(),
+            members: cfg.members,
+        };
+        Ok(Pbrl {
+            cfg: cfg.clone(),
+            critic: Critic::new(&shape, cfg.learning_rate, cfg.target, device)?,
+        })
+    }
+}
+
+/// Population standard deviation over the ensemble axis 0.
+fn ensemble_std(q: &Tensor) -> Tensor {
+    let mean = q.mean_dim(0, true, Kind::Float);
+    (q - mean).square().mean_dim(0, false, Kind::Float).sqrt()
+}
+
+/// Values at `action` `[B]` for every member of `q` `[K, B, A]`: `[K, B]`.
+fn at(q: &Tensor, action: &Tensor) -> Tensor {
+    let k = q.size()[0];
+    q.gather(
+        2,
+        &action.unsqueeze(0).unsqueeze(-1).expand([k, -1, 1], false),
+        false,
+    )
+    .squeeze_dim(-1)
+}
+
+impl DiscreteAgent for Pbrl {
+    fn name(&self) -> &'static str {
+        "pbrl"
+    }
+
+    fn update(&mut self, b: &Batch) -> Result<UpdateMetrics> {
+        let c = &self.critic;
+        let q_all = c.net.all(&b.obs);
+        let (y, ood_target, a_pi): (Tensor, Tensor, Tensor) = tch::no_grad(|| {
+            let a_next = c.net.mean(&b.next_obs).argmax(-1, false);
+            let tq_next = c.target.all(&b.next_obs);
+            let u_next = at(&ensemble_std(&tq_next).unsqueeze(0), &a_next);
+            let y = b.reward.unsqueeze(0)
+                + (1.0 - b.terminal.unsqueeze(0))
+                    * self.cfg.gamma
+                    * (at(&tq_next, &a_next) - u_next * self.cfg.beta_in);
+            let a_pi = q_all
+                .detach()
+                .mean_dim(0, false, Kind::Float)
+                .argmax(-1, false);
+            let tq = c.target.all(&b.obs);
+            let u = at(&ensemble_std(&tq).unsqueeze(0), &a_pi);
+            (y, at(&tq, &a_pi) - u * self.cfg.beta_ood, a_pi)
+        });
+        let td = (c.q_data(&q_all, &b.action) - y).square().mean(Kind::Float);
+        let ood = (at(&q_all, &a_pi) - ood_target).square().mean(Kind::Float);
+        let loss = &td + &ood;
+        let m = UpdateMetrics {
+            loss: scalar(&loss),
+            td_loss: scalar(&td),
+            regularizer: scalar(&ood),
+            actor_loss: f64::NAN,
+        };
+        self.critic.step(&loss);
+        Ok(m)
+    }
+
+    fn critic(&self) -> &Critic {
+        &self.critic
+    }
+
+    fn stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
+        vec![
+            ("critic", &self.critic.vs),
+            ("target", &self.critic.target_vs),
+        ]
+    }
+
+    fn stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)> {
+        vec![
+            ("critic", &mut self.critic.vs),
+            ("target", &mut self.critic.target_vs),
+        ]
+    }
+}

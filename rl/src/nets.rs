@@ -1,0 +1,192 @@
+//! Q-networks: MLPs built from `&nn::Path` with named sub-paths, and ensembles of them.
+
+use serde::{Deserialize, Serialize};
+use tch::{Kind, Tensor, nn, nn::Module};
+
+use o2o_datasets::Space;
+
+use crate::{Result, RlError};
+
+/// Hidden layer sizes of an MLP. The paper's victim uses two hidden layers of 256
+/// (section 6.4); its architecture ablation uses a 32-64-128 surrogate.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct Hidden(pub Vec<i64>);
+
+impl Default for Hidden {
+    fn default() -> Self {
+        Hidden(vec![256, 256])
+    }
+}
+
+impl Hidden {
+    /// Every layer at least one unit, at most 2^16.
+    pub fn check(&self) -> Result<()> {
+        if self.0.iter().any(|&h| !(1..=65_536).contains(&h)) {
+            return Err(RlError::Config(format!(
+                "hidden sizes {:?} must each be in 1..=65536",
+                self.0
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// A ReLU MLP: `input → hidden… → output`, linear output.
+#[derive(Debug)]
+pub struct Mlp {
+    layers: Vec<nn::Linear>,
+}
+
+impl Mlp {
+    /// Layers `l0`, `l1`, … under `p`.
+    pub fn new(p: &nn::Path, input: i64, hidden: &Hidden, output: i64) -> Self {
+        let mut sizes = vec![input];
+        sizes.extend(&hidden.0);
+        sizes.push(output);
+        let layers = sizes
+            .windows(2)
+            .enumerate()
+            .map(|(i, w)| nn::linear(p / format!("l{i}"), w[0], w[1], Default::default()))
+            .collect();
+        Mlp { layers }
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, xs: &Tensor) -> Tensor {
+        let last = self.layers.len() - 1;
+        let mut h = xs.shallow_clone();
+        for (i, l) in self.layers.iter().enumerate() {
+            h = l.forward(&h);
+            if i < last {
+                h = h.relu();
+            }
+        }
+        h
+    }
+}
+
+/// K independent Q-networks `q0 … q{K−1}` over a discrete action space. K = 1 for CQL,
+/// BRAC and DoubleDQN; K > 1 for PBRL's ensemble. (One batched matmul per layer over all
+/// members was measured no faster at FrozenLake size: the 256-256 layers are compute
+/// bound, not op-overhead bound.)
+#[derive(Debug)]
+pub struct QEnsemble {
+    members: Vec<Mlp>,
+    n_actions: i64,
+}
+
+impl QEnsemble {
+    /// Builds `members` Q-networks under `p`.
+    pub fn new(p: &nn::Path, input: i64, hidden: &Hidden, n_actions: i64, members: usize) -> Self {
+        let members = (0..members)
+            .map(|i| Mlp::new(&(p / format!("q{i}")), input, hidden, n_actions))
+            .collect();
+        QEnsemble { members, n_actions }
+    }
+
+    /// Number of members.
+    pub fn len(&self) -> usize {
+        self.members.len()
+    }
+
+    /// Whether there are no members (never, for a built ensemble).
+    pub fn is_empty(&self) -> bool {
+        self.members.is_empty()
+    }
+
+    /// Number of actions.
+    pub fn n_actions(&self) -> i64 {
+        self.n_actions
+    }
+
+    /// Q-values of every member: `[K, B, A]`.
+    pub fn all(&self, obs: &Tensor) -> Tensor {
+        Tensor::stack(
+            &self
+                .members
+                .iter()
+                .map(|m| m.forward(obs))
+                .collect::<Vec<_>>(),
+            0,
+        )
+    }
+
+    /// Ensemble-mean Q-values: `[B, A]`.
+    pub fn mean(&self, obs: &Tensor) -> Tensor {
+        if self.members.len() == 1 {
+            self.members[0].forward(obs)
+        } else {
+            self.all(obs).mean_dim(0, false, Kind::Float)
+        }
+    }
+}
+
+/// Turns observations of a space into network inputs: one-hot for Discrete (as in the
+/// paper's FrozenLake victim), the raw floats for Box.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Encoder {
+    /// One-hot of `x − start` over `n` classes.
+    OneHot {
+        /// Classes.
+        n: i64,
+        /// Smallest element of the space.
+        start: i64,
+    },
+    /// Floats as they are.
+    Identity {
+        /// Floats per observation.
+        dim: i64,
+    },
+}
+
+impl Encoder {
+    /// The encoder for `space`.
+    pub fn for_space(space: &Space) -> Result<Self> {
+        match space {
+            Space::Discrete { n, start } => {
+                let n = i64::try_from(*n).ok().filter(|&n| n <= 1 << 20).ok_or_else(|| {
+                    RlError::Config(format!("Discrete observation space of {n} states is too large to one-hot encode"))
+                })?;
+                Ok(Encoder::OneHot { n, start: *start })
+            }
+            Space::Box { .. } => Ok(Encoder::Identity {
+                dim: space.width() as i64,
+            }),
+        }
+    }
+
+    /// Network input width.
+    pub fn width(&self) -> i64 {
+        match self {
+            Encoder::OneHot { n, .. } => *n,
+            Encoder::Identity { dim } => *dim,
+        }
+    }
+
+    /// Encodes discrete observations `[B]` (i64) or Box observations `[B, d]` (f32).
+    pub fn encode(&self, raw: &Tensor) -> Tensor {
+        match self {
+            Encoder::OneHot { n, start } => (raw - *start).one_hot(*n).to_kind(Kind::Float),
+            Encoder::Identity { .. } => raw.to_kind(Kind::Float),
+        }
+    }
+}
+
+/// Polyak averaging `target ← τ·source + (1 − τ)·target` (paper, Algorithm 1 line 7), in
+/// place and without gradient; τ = 1 is a hard copy.
+pub fn polyak(target: &nn::VarStore, source: &nn::VarStore, tau: f64) {
+    let src = source.variables();
+    tch::no_grad(|| {
+        for (name, mut t) in target.variables() {
+            if let Some(s) = src.get(&name) {
+                if tau >= 1.0 {
+                    t.copy_(s);
+                } else {
+                    t.copy_(&(s * tau + &t * (1.0 - tau)));
+                }
+            }
+        }
+    });
+}

@@ -1,0 +1,107 @@
+//! `bench-speed`: gradient steps per second of the discrete updates at FrozenLake size.
+//! A figure to print, never a test assertion.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use o2o_rl::agents::{Brac, Cql, DiscreteAgent, DoubleDqn, Pbrl};
+use o2o_rl::collect::{CollectConfig, collect};
+use o2o_rl::env::make;
+use o2o_rl::policy::PolicySpec;
+use o2o_rl::replay::Replay;
+use o2o_rl::train::{OfflineAlgo, Preset, TrainConfig};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::exit;
+
+fn time(agent: &mut dyn DiscreteAgent, replay: &Replay, batch: usize, steps: u32) -> Result<f64> {
+    let device = o2o_rl::device::default_device();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    for _ in 0..50 {
+        agent.update(&replay.sample(batch, &mut rng, device))?;
+    }
+    let t = Instant::now();
+    for _ in 0..steps {
+        agent.update(&replay.sample(batch, &mut rng, device))?;
+    }
+    Ok(steps as f64 / t.elapsed().as_secs_f64())
+}
+
+/// Prints steps/s for CQL, BRAC, PBRL and DoubleDQN with the paper preset's networks.
+pub fn run(steps: u32, threads: i32) -> Result<u8> {
+    if steps == 0 || !(1..=256).contains(&threads) {
+        return Err(exit::UsageError("--steps must be ≥ 1 and --threads in 1..=256".into()).into());
+    }
+    tch::set_num_threads(threads);
+    tch::manual_seed(0);
+    let mut env = make("FrozenLake-v1:4x4:slippery")?;
+    let cfg = CollectConfig {
+        episodes: 5,
+        successful_only: true,
+        max_attempts: None,
+        seed: 0,
+        policy: PolicySpec::Optimal {
+            value_iteration: Default::default(),
+        },
+    };
+    let ds = collect(env.as_mut(), &cfg, Default::default(), &mut |_| true)?.dataset;
+    let replay = Replay::from_dataset(&ds)?;
+    let (input, actions) = (replay.encoder().width(), replay.n_actions());
+    let device = o2o_rl::device::default_device();
+    let paper = |algo| TrainConfig::preset(Preset::Paper, algo);
+    println!(
+        "o2o-audit bench-speed: FrozenLake 4x4 (16 one-hot inputs, 4 actions), {threads} libtorch thread(s), {}",
+        o2o_rl::device::describe()
+    );
+    println!(
+        "{:<10} {:>8} {:>12} {:>14}",
+        "update", "batch", "network", "steps/s"
+    );
+    let cql_cfg = paper(OfflineAlgo::Cql);
+    let mut cql = Cql::new(&cql_cfg.offline.cql, input, actions, device)?;
+    let net = |h: &[i64]| {
+        h.iter()
+            .map(|x| x.to_string())
+            .collect::<Vec<_>>()
+            .join("-")
+    };
+    let r = time(&mut cql, &replay, cql_cfg.offline.cql.batch_size, steps)?;
+    println!(
+        "{:<10} {:>8} {:>12} {:>14.0}",
+        "cql",
+        cql_cfg.offline.cql.batch_size,
+        net(&cql_cfg.offline.cql.hidden.0),
+        r
+    );
+    let mut ddqn = DoubleDqn::from_offline(&cql_cfg.online, &cql)?;
+    let r = time(&mut ddqn, &replay, cql_cfg.online.batch_size, steps)?;
+    println!(
+        "{:<10} {:>8} {:>12} {:>14.0}",
+        "ddqn",
+        cql_cfg.online.batch_size,
+        net(&cql_cfg.offline.cql.hidden.0),
+        r
+    );
+    let b = paper(OfflineAlgo::Brac).offline.brac;
+    let mut brac = Brac::new(&b, input, actions, device)?;
+    let r = time(&mut brac, &replay, b.batch_size, steps)?;
+    println!(
+        "{:<10} {:>8} {:>12} {:>14.0}",
+        "brac",
+        b.batch_size,
+        net(&b.hidden.0),
+        r
+    );
+    let pc = paper(OfflineAlgo::Pbrl).offline.pbrl;
+    let mut pbrl = Pbrl::new(&pc, input, actions, device)?;
+    let r = time(&mut pbrl, &replay, pc.batch_size, steps)?;
+    println!(
+        "{:<10} {:>8} {:>12} {:>14.0}",
+        format!("pbrl×{}", pc.members),
+        pc.batch_size,
+        net(&pc.hidden.0),
+        r
+    );
+    Ok(exit::OK)
+}
