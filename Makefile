@@ -17,7 +17,7 @@ BIN := $(CARGO_TARGET_DIR)/release/o2o-audit
 .PHONY: help bootstrap build test demo clean-demo
 
 help:
-	@echo "make demo   collect, inspect and validate the FrozenLake datasets (outputs in $(DEMO_DIR)/)"
+	@echo "make demo   collect, inspect and validate FrozenLake datasets, train a victim (outputs in $(DEMO_DIR)/)"
 	@echo "make test   build and run every test (release profile)"
 	@echo "make build  build the o2o-audit binary into $(BIN)"
 
@@ -46,9 +46,12 @@ demo: build
 	  --seed 1 -o $(DEMO_DIR)/frozenlake-random.parquet
 	$(BIN) dataset inspect --json $(DEMO_DIR)/frozenlake-random.parquet > $(DEMO_DIR)/frozenlake-random.summary.json
 	$(BIN) dataset validate $(DEMO_DIR)/frozenlake-random.parquet
+	@echo "== an offline-to-online victim (CQL -> DoubleDQN, quick preset) on the paper dataset"
+	$(BIN) train $(DEMO_DIR)/frozenlake-paper.parquet --offline cql --online ddqn --preset quick \
+	  --seed 0 -o $(DEMO_DIR)/runs/clean-cql --overwrite
 	@echo
 	@echo "demo outputs in $(abspath $(DEMO_DIR)):"
-	@ls -l $(DEMO_DIR)
+	@ls -l $(DEMO_DIR) $(DEMO_DIR)/runs/clean-cql
 
 clean-demo:
 	rm -rf $(DEMO_DIR)

@@ -41,17 +41,7 @@ pub struct Loaded {
 /// [`DatasetError::Invalid`] naming the file, the column and the first rows.
 pub fn read_parquet(path: &Path) -> Result<Loaded> {
     let dataset = read_parquet_unvalidated(path)?;
-    let report = validate(&dataset);
-    if !report.is_valid() {
-        return Err(DatasetError::Invalid {
-            path: path.to_path_buf(),
-            issues: report
-                .issues
-                .into_iter()
-                .filter(|i| i.severity == Severity::Error)
-                .collect(),
-        });
-    }
+    let report = validate(&dataset).into_result(path)?;
     Ok(Loaded { dataset, report })
 }
 

@@ -10,7 +10,7 @@ use std::fmt;
 
 use serde::Serialize;
 
-use crate::{Column, Dataset, Space};
+use crate::{Column, Dataset, DatasetError, Space};
 
 /// How many offending rows an [`Issue`] lists.
 pub const FIRST_ROWS: usize = 5;
@@ -87,6 +87,21 @@ impl Report {
     /// Whether there is no hard error.
     pub fn is_valid(&self) -> bool {
         self.errors().next().is_none()
+    }
+
+    /// `Ok(self)` without hard errors, else [`DatasetError::Invalid`] listing them for `path`.
+    pub fn into_result(self, path: &std::path::Path) -> Result<Self, DatasetError> {
+        if self.is_valid() {
+            return Ok(self);
+        }
+        Err(DatasetError::Invalid {
+            path: path.to_path_buf(),
+            issues: self
+                .issues
+                .into_iter()
+                .filter(|i| i.severity == Severity::Error)
+                .collect(),
+        })
     }
 }
 

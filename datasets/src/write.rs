@@ -15,7 +15,7 @@ use parquet::file::properties::WriterProperties;
 
 use crate::atomic::write_atomic;
 use crate::schema::{arrow_schema, to_key_values};
-use crate::validate::{Severity, validate};
+use crate::validate::validate;
 use crate::{Column, Dataset, DatasetError, Result};
 
 /// Rows per Arrow batch handed to the Parquet writer.
@@ -30,17 +30,7 @@ const ZSTD_LEVEL: i32 = 3;
 /// written. The file appears only once complete (see [`write_atomic`]); an existing file
 /// at `path` is replaced.
 pub fn write_parquet(ds: &Dataset, path: &Path) -> Result<()> {
-    let report = validate(ds);
-    if !report.is_valid() {
-        return Err(DatasetError::Invalid {
-            path: path.to_path_buf(),
-            issues: report
-                .issues
-                .into_iter()
-                .filter(|i| i.severity == Severity::Error)
-                .collect(),
-        });
-    }
+    validate(ds).into_result(path)?;
     write_without_validation(ds, path)
 }
 

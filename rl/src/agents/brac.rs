@@ -191,20 +191,17 @@ impl DiscreteAgent for Brac {
     }
 
     fn stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
-        vec![
-            ("critic", &self.critic.vs),
-            ("target", &self.critic.target_vs),
-            ("actor", &self.actor_vs),
-            ("behavior", &self.behavior_vs),
-        ]
+        let mut v = self.critic.stores();
+        v.extend([("actor", &self.actor_vs), ("behavior", &self.behavior_vs)]);
+        v
     }
 
     fn stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)> {
-        vec![
-            ("critic", &mut self.critic.vs),
-            ("target", &mut self.critic.target_vs),
+        let mut v = self.critic.stores_mut();
+        v.extend([
             ("actor", &mut self.actor_vs),
             ("behavior", &mut self.behavior_vs),
-        ]
+        ]);
+        v
     }
 }

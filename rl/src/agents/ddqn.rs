@@ -145,16 +145,10 @@ impl DiscreteAgent for DoubleDqn {
     }
 
     fn stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
-        vec![
-            ("critic", &self.critic.vs),
-            ("target", &self.critic.target_vs),
-        ]
+        self.critic.stores()
     }
 
     fn stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)> {
-        vec![
-            ("critic", &mut self.critic.vs),
-            ("target", &mut self.critic.target_vs),
-        ]
+        self.critic.stores_mut()
     }
 }

@@ -171,6 +171,16 @@ impl Critic {
         &self.shape
     }
 
+    /// The online and target stores, as checkpoint entries `critic` and `target`.
+    pub fn stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
+        vec![("critic", &self.vs), ("target", &self.target_vs)]
+    }
+
+    /// The same, mutable, for loading.
+    pub fn stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)> {
+        vec![("critic", &mut self.vs), ("target", &mut self.target_vs)]
+    }
+
     /// Takes an optimiser step on `loss`, then updates the target.
     pub fn step(&mut self, loss: &Tensor) {
         self.opt.backward_step(loss);
