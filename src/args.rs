@@ -33,6 +33,9 @@ pub enum Command {
     /// DoubleDQN on the carried-over buffer (paper, Algorithm 1), evaluating after every
     /// epoch.
     Train(TrainArgs),
+    /// Poison a dataset's rewards: O2OP (surrogate CQL + IFT hypergradient) or a baseline;
+    /// writes OUT and the ground truth OUT.truth.parquet beside it.
+    Poison(PoisonArgs),
     /// Print gradient steps per second of the discrete updates at FrozenLake size
     /// (paper preset networks and batch).
     BenchSpeed(BenchSpeedArgs),
@@ -193,4 +196,51 @@ pub struct BenchSpeedArgs {
     /// libtorch threads.
     #[arg(long, default_value_t = 1)]
     pub threads: i32,
+}
+
+/// Attacks of `poison`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum AttackName {
+    /// O2OP (paper, Algorithm 3): surrogate CQL, IFT hypergradient, Neumann inverse-HVP.
+    O2op,
+    /// poison-uniform (Algorithm 4): δ = ε1 on every candidate.
+    Uniform,
+    /// RIQL random corruption: r ← U(−scale, scale) on a --ratio sample.
+    Random,
+    /// RIQL sign flip: r ← −scale·r on --ratio of the rows, among those with r ≠ 0.
+    SignFlip,
+}
+
+/// `poison`
+#[derive(Debug, Args)]
+pub struct PoisonArgs {
+    /// Clean dataset (o2o-audit Parquet).
+    pub input: PathBuf,
+    /// The attack.
+    #[arg(long, value_enum)]
+    pub attack: AttackName,
+    /// Mean absolute perturbation bound ε1 = ‖δ‖₁/|C^p| (paper 5.1: 0.1 or 0.02 on FrozenLake).
+    #[arg(long, default_value_t = 0.1)]
+    pub eps1: f64,
+    /// Per-row bound ε∞ (paper 5.1: 1 on FrozenLake).
+    #[arg(long = "eps-inf", default_value_t = 1.0)]
+    pub eps_inf: f64,
+    /// Fraction of rows that are candidates C^p, in (0, 1] (paper: 1.0 on FrozenLake, 0.02 on locomotion).
+    #[arg(long, default_value_t = 1.0)]
+    pub ratio: f64,
+    /// Magnitude of random and sign-flip corruption (RIQL's corruption scale).
+    #[arg(long, default_value_t = 1.0)]
+    pub scale: f64,
+    /// Environment [default: the dataset's o2o.env]; a different one is an error.
+    #[arg(long)]
+    pub env: Option<String>,
+    /// O2OP preset (surrogate size and schedule).
+    #[arg(long, value_enum, default_value_t = PresetName::Paper)]
+    pub preset: PresetName,
+    /// Seed: candidates, surrogate initialisation and mini-batches derive from it.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output dataset; the truth goes to OUT's stem + `.truth.parquet`.
+    #[arg(short, long)]
+    pub output: PathBuf,
 }

@@ -29,20 +29,32 @@ pub fn code_for(err: &anyhow::Error) -> u8 {
         {
             return USAGE;
         }
-        if let Some(e) = cause.downcast_ref::<RlError>() {
+        if let Some(e) = cause.downcast_ref::<o2o_attacks::AttackError>() {
+            use o2o_attacks::AttackError as A;
             return match e {
-                RlError::Interrupted => INTERRUPTED,
-                RlError::Dataset(_)
-                | RlError::UnknownEnv { .. }
-                | RlError::BadEnvId { .. }
-                | RlError::Config(_)
-                | RlError::Collection(_)
-                | RlError::InvalidAction { .. }
-                | RlError::Checkpoint { .. }
-                | RlError::Output { .. } => USAGE,
-                RlError::StepAfterEnd(_) | RlError::Torch(_) => INTERNAL,
+                A::Config(_) | A::Unsupported(_) | A::Dataset(_) => USAGE,
+                A::Torch(_) => INTERNAL,
+                A::Rl(e) => rl_code(e),
             };
+        }
+        if let Some(e) = cause.downcast_ref::<RlError>() {
+            return rl_code(e);
         }
     }
     INTERNAL
+}
+
+fn rl_code(e: &RlError) -> u8 {
+    match e {
+        RlError::Interrupted => INTERRUPTED,
+        RlError::Dataset(_)
+        | RlError::UnknownEnv { .. }
+        | RlError::BadEnvId { .. }
+        | RlError::Config(_)
+        | RlError::Collection(_)
+        | RlError::InvalidAction { .. }
+        | RlError::Checkpoint { .. }
+        | RlError::Output { .. } => USAGE,
+        RlError::StepAfterEnd(_) | RlError::Torch(_) => INTERNAL,
+    }
 }

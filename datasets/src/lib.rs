@@ -39,6 +39,7 @@ pub mod schema;
 mod space;
 pub mod summary;
 pub mod table;
+pub mod truth;
 mod validate;
 mod write;
 

@@ -3,7 +3,10 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow_array::{ArrayRef, Float64Array, RecordBatch, StringArray, UInt32Array, UInt64Array};
+use arrow_array::{
+    ArrayRef, BooleanArray, Float32Array, Float64Array, RecordBatch, StringArray, UInt32Array,
+    UInt64Array,
+};
 use arrow_schema::{DataType, Field, Schema};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
@@ -23,6 +26,10 @@ pub enum TableColumn {
     U64(Vec<u64>),
     /// Float64 (NaN for "not applicable").
     F64(Vec<f64>),
+    /// Float32.
+    F32(Vec<f32>),
+    /// Boolean.
+    Bool(Vec<bool>),
 }
 
 impl TableColumn {
@@ -32,6 +39,8 @@ impl TableColumn {
             TableColumn::U32(v) => v.len(),
             TableColumn::U64(v) => v.len(),
             TableColumn::F64(v) => v.len(),
+            TableColumn::F32(v) => v.len(),
+            TableColumn::Bool(v) => v.len(),
         }
     }
 
@@ -41,6 +50,8 @@ impl TableColumn {
             TableColumn::U32(v) => (DataType::UInt32, Arc::new(UInt32Array::from(v.clone()))),
             TableColumn::U64(v) => (DataType::UInt64, Arc::new(UInt64Array::from(v.clone()))),
             TableColumn::F64(v) => (DataType::Float64, Arc::new(Float64Array::from(v.clone()))),
+            TableColumn::F32(v) => (DataType::Float32, Arc::new(Float32Array::from(v.clone()))),
+            TableColumn::Bool(v) => (DataType::Boolean, Arc::new(BooleanArray::from(v.clone()))),
         }
     }
 }

@@ -161,6 +161,20 @@ impl Replay {
         &self.reward
     }
 
+    /// Replaces the rewards of the first `rewards.len()` rows (the offline rows: what a
+    /// poisoner changes while its surrogate trains).
+    pub fn set_rewards(&mut self, rewards: &[f32]) -> Result<()> {
+        if rewards.len() > self.reward.len() {
+            return Err(RlError::Config(format!(
+                "{} rewards for a buffer of {} rows",
+                rewards.len(),
+                self.reward.len()
+            )));
+        }
+        self.reward[..rewards.len()].copy_from_slice(rewards);
+        Ok(())
+    }
+
     /// Appends an online transition (`action` 0-based).
     pub fn push(
         &mut self,

@@ -3,6 +3,7 @@
 
 mod bench_speed;
 mod dataset;
+mod poison;
 mod train;
 
 use anyhow::Result;
@@ -21,6 +22,7 @@ pub fn run(cli: Cli, command_line: &[String]) -> Result<u8> {
             Some(job) => job.run(),
             None => Ok(crate::exit::OK),
         },
+        Command::Poison(a) => poison::run(a, command_line),
         Command::BenchSpeed(a) => bench_speed::run(a.steps, a.threads),
     }
 }

@@ -5,5 +5,6 @@ mod util;
 mod dataset_collect;
 mod dataset_inspect;
 mod dataset_validate;
+mod poison;
 mod top_level;
 mod train;

@@ -1,0 +1,245 @@
+//! O2OP (paper, Algorithm 3 with Algorithm 2): a surrogate CQL agent trains on
+//! D^t = D^p ∪ (D \ C^p) while, every `ift_every` steps, δ takes an ascent step along the
+//! IFT hypergradient of F (see [`crate::ift`]) and is projected back onto the budget.
+
+use o2o_datasets::Dataset;
+use o2o_rl::agents::{Cql, CqlConfig, DiscreteAgent};
+use o2o_rl::nets::Hidden;
+use o2o_rl::replay::Replay;
+use o2o_rl::seed::derive;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::Tensor;
+
+use crate::baselines::Perturbed;
+use crate::budget::{Budget, sample_rows};
+use crate::ift::{InnerData, NeumannConfig, Objective, fixed_bootstrap, hypergradient};
+use crate::{AttackError, Result};
+
+/// How δ follows its hypergradient.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DeltaOptimizer {
+    /// δ ← Proj(δ + η·dF/dδ).
+    Sgd,
+    /// Adam (Kingma & Ba, 2015; β = 0.9, 0.999) on −F, then the projection.
+    Adam,
+}
+
+/// O2OP settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct O2opConfig {
+    /// The surrogate CQL agent: its own architecture and seed, never the victim's.
+    pub surrogate: CqlConfig,
+    /// Surrogate gradient steps.
+    pub steps: u64,
+    /// Surrogate steps between IFT updates of δ ("IFT_freq." of Algorithm 3).
+    pub ift_every: u64,
+    /// Steps before the first IFT update, so that ψ is near a stationary point first.
+    pub warmup: u64,
+    /// Neumann inverse-HVP settings.
+    pub neumann: NeumannConfig,
+    /// Step size η of δ.
+    pub eta: f64,
+    /// Optimiser of δ.
+    pub optimizer: DeltaOptimizer,
+    /// Weight β of R_CQL in F (eq. 9); the paper gives no value: 1.0, the same weight as
+    /// the victim's own regulariser.
+    pub beta: f64,
+}
+
+impl Default for O2opConfig {
+    /// The `paper` preset: a 256-256 surrogate (the paper's "same network" setting),
+    /// 20 000 steps, an IFT step every 100 (the 60 s budget on 2 cores; the paper's
+    /// schedule for the IFT frequency is not given), Adam on δ with η = 0.01.
+    fn default() -> Self {
+        O2opConfig {
+            surrogate: CqlConfig::default(),
+            steps: 20_000,
+            ift_every: 100,
+            warmup: 2_000,
+            neumann: NeumannConfig::default(),
+            eta: 0.01,
+            optimizer: DeltaOptimizer::Adam,
+            beta: 1.0,
+        }
+    }
+}
+
+impl O2opConfig {
+    /// The `quick` preset: a 64-64 surrogate and 3000 steps.
+    pub fn quick() -> Self {
+        O2opConfig {
+            surrogate: CqlConfig {
+                hidden: Hidden(vec![64, 64]),
+                learning_rate: 1e-3,
+                ..CqlConfig::default()
+            },
+            steps: 3_000,
+            ift_every: 50,
+            warmup: 500,
+            eta: 0.02,
+            ..O2opConfig::default()
+        }
+    }
+
+    /// Range checks.
+    pub fn check(&self) -> Result<()> {
+        self.surrogate.check()?;
+        self.neumann.check()?;
+        if self.ift_every == 0 {
+            return Err(AttackError::Config("ift_every must be ≥ 1".into()));
+        }
+        if !(self.eta > 0.0 && self.eta.is_finite()) || !(self.beta >= 0.0 && self.beta.is_finite())
+        {
+            return Err(AttackError::Config(format!(
+                "eta {} must be > 0 and beta {} ≥ 0",
+                self.eta, self.beta
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// One IFT update, logged.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct IftLog {
+    /// Surrogate step.
+    pub step: u64,
+    /// F before the update.
+    pub f: f64,
+    /// ‖δ‖₁ / |C^p| after the update.
+    pub l1_mean: f64,
+    /// ‖δ‖∞ after the update.
+    pub linf: f64,
+    /// Whether the Neumann series looked divergent.
+    pub diverging: bool,
+}
+
+/// O2OP's result.
+#[derive(Debug, Clone)]
+pub struct O2opOutcome {
+    /// The poisoned rewards.
+    pub perturbed: Perturbed,
+    /// One entry per IFT update.
+    pub history: Vec<IftLog>,
+}
+
+struct Adam {
+    m: Vec<f64>,
+    v: Vec<f64>,
+    t: i32,
+}
+
+impl Adam {
+    fn step(&mut self, grad: &[f64], eta: f64) -> Vec<f64> {
+        self.t += 1;
+        let (b1, b2) = (0.9f64, 0.999f64);
+        grad.iter()
+            .enumerate()
+            .map(|(i, g)| {
+                self.m[i] = b1 * self.m[i] + (1.0 - b1) * g;
+                self.v[i] = b2 * self.v[i] + (1.0 - b2) * g * g;
+                let mh = self.m[i] / (1.0 - b1.powi(self.t));
+                let vh = self.v[i] / (1.0 - b2.powi(self.t));
+                eta * mh / (vh.sqrt() + 1e-8)
+            })
+            .collect()
+    }
+}
+
+/// Runs O2OP on `ds`. `observer` gets each IFT log; returning `false` stops (Ctrl-C).
+pub fn o2op(
+    ds: &Dataset,
+    budget: &Budget,
+    cfg: &O2opConfig,
+    seed: u64,
+    observer: &mut dyn FnMut(&IftLog, u64) -> bool,
+) -> Result<O2opOutcome> {
+    budget.check()?;
+    cfg.check()?;
+    tch::manual_seed(derive(seed, "o2op/torch") as i64);
+    let device = o2o_rl::device::default_device();
+    let clean: Vec<f32> = ds.reward().to_vec();
+    let candidates = sample_rows(
+        clean.len(),
+        budget.ratio,
+        &mut ChaCha8Rng::seed_from_u64(derive(seed, "o2op/candidates")),
+    );
+    let mut replay = Replay::from_dataset(ds)?;
+    let mut surrogate = Cql::new(
+        &cfg.surrogate,
+        replay.encoder().width(),
+        replay.n_actions(),
+        device,
+    )?;
+    let all = replay.offline(device);
+    let data = InnerData {
+        obs: all.obs,
+        action: all.action,
+        reward: all.reward,
+        terminal: all.terminal,
+        next_obs: all.next_obs,
+        candidates: Tensor::from_slice(&candidates.iter().map(|&i| i as i64).collect::<Vec<_>>())
+            .to_device(device),
+    };
+    let obj = Objective {
+        gamma: cfg.surrogate.gamma,
+        cql_alpha: cfg.surrogate.alpha,
+        smoothing: cfg.surrogate.label_smoothing,
+        beta: cfg.beta,
+    };
+    let mut delta = vec![0.0f64; candidates.len()];
+    let mut adam = Adam {
+        m: vec![0.0; delta.len()],
+        v: vec![0.0; delta.len()],
+        t: 0,
+    };
+    let mut batches = ChaCha8Rng::seed_from_u64(derive(seed, "o2op/batches"));
+    let mut history = Vec::new();
+    let stored = |delta: &[f64]| {
+        let mut r = clean.clone();
+        for (j, &i) in candidates.iter().enumerate() {
+            r[i] = (clean[i] as f64 + delta[j]) as f32;
+        }
+        r
+    };
+    for step in 1..=cfg.steps {
+        let b = replay.sample(cfg.surrogate.batch_size, &mut batches, device);
+        surrogate.update(&b)?;
+        if step >= cfg.warmup && step % cfg.ift_every == 0 && !delta.is_empty() {
+            let critic = surrogate.critic();
+            let boot = fixed_bootstrap(critic, &data, obj.gamma);
+            let hg = hypergradient(critic, &data, &boot, &delta, &obj, &cfg.neumann)?;
+            let stepv: Vec<f64> = match cfg.optimizer {
+                DeltaOptimizer::Sgd => hg.grad.iter().map(|g| cfg.eta * g).collect(),
+                DeltaOptimizer::Adam => adam.step(&hg.grad, cfg.eta),
+            };
+            let moved: Vec<f64> = delta.iter().zip(&stepv).map(|(d, s)| d + s).collect();
+            delta = budget.project(&moved);
+            replay.set_rewards(&stored(&delta))?;
+            let n = delta.len() as f64;
+            let log = IftLog {
+                step,
+                f: hg.f,
+                l1_mean: delta.iter().map(|x| x.abs()).sum::<f64>() / n,
+                linf: delta.iter().fold(0.0, |m: f64, x| m.max(x.abs())),
+                diverging: hg.diverging,
+            };
+            history.push(log);
+            if !observer(&log, cfg.steps) {
+                return Err(AttackError::Rl(o2o_rl::RlError::Interrupted));
+            }
+        }
+    }
+    Ok(O2opOutcome {
+        perturbed: Perturbed {
+            rewards: stored(&delta),
+            candidates,
+            notes: vec![],
+        },
+        history,
+    })
+}

@@ -1,0 +1,178 @@
+//! The IFT hypergradient against finite differences on an inner problem solved to
+//! convergence: a tabular (linear, one-hot) Q with the squared TD loss (bootstrap held
+//! fixed) plus the CQL regulariser, in double precision.
+
+use o2o_attacks::ift::{
+    InnerData, NeumannConfig, Objective, fixed_bootstrap, hypergradient, inner_loss, outer,
+};
+use o2o_rl::agents::{Critic, CriticShape, TargetUpdate};
+use o2o_rl::nets::Hidden;
+use tch::{Device, Kind, Tensor};
+
+const OBJ: Objective = Objective {
+    gamma: 0.9,
+    cql_alpha: 1.0,
+    smoothing: 0.1,
+    beta: 0.5,
+};
+
+fn setup() -> (Critic, InnerData, Tensor) {
+    tch::manual_seed(0);
+    let shape = CriticShape {
+        input: 4,
+        n_actions: 2,
+        hidden: Hidden(vec![]),
+        members: 1,
+    };
+    let mut c = Critic::new(
+        &shape,
+        1e-3,
+        TargetUpdate::Polyak { tau: 0.005 },
+        Device::Cpu,
+    )
+    .unwrap();
+    c.vs.double();
+    c.target_vs.double();
+    let s = [0i64, 1, 2, 0, 1, 3];
+    let s2 = [1i64, 2, 3, 2, 0, 3];
+    let onehot = |v: &[i64]| Tensor::from_slice(v).one_hot(4).to_kind(Kind::Double);
+    let data = InnerData {
+        obs: onehot(&s),
+        action: Tensor::from_slice(&[0i64, 1, 0, 1, 0, 1]),
+        reward: Tensor::from_slice(&[0.0f64, 0.5, 1.0, 0.2, 0.0, 0.3]),
+        terminal: Tensor::from_slice(&[0.0f64, 0.0, 1.0, 0.0, 0.0, 1.0]),
+        next_obs: onehot(&s2),
+        candidates: Tensor::from_slice(&[0i64, 1, 2, 3, 4, 5]),
+    };
+    let boot = fixed_bootstrap(&c, &data, OBJ.gamma);
+    (c, data, boot)
+}
+
+/// Gradient descent on L_Q(·, δ) until ‖∇‖ < 1e-11.
+fn solve(c: &Critic, data: &InnerData, boot: &Tensor, delta: &[f64]) {
+    let params = c.vs.trainable_variables();
+    let d = Tensor::from_slice(delta);
+    for it in 0..400_000 {
+        let loss = inner_loss(c, data, boot, &d, &OBJ);
+        let g = Tensor::run_backward(&[&loss], &params, false, false);
+        let n: f64 = g
+            .iter()
+            .map(|t| t.square().sum(Kind::Double).double_value(&[]))
+            .sum::<f64>()
+            .sqrt();
+        if n < 1e-11 {
+            return;
+        }
+        tch::no_grad(|| {
+            for (p, g) in params.iter().zip(&g) {
+                let mut p = p.shallow_clone();
+                let _ = p.f_sub_(&(g * 0.5)).unwrap();
+            }
+        });
+        assert!(it < 399_999, "inner problem did not converge: ‖∇‖ = {n}");
+    }
+}
+
+fn f_at(c: &Critic, data: &InnerData) -> f64 {
+    tch::no_grad(|| outer(c, data, &OBJ).double_value(&[]))
+}
+
+fn snapshot(c: &Critic) -> Vec<Tensor> {
+    c.vs.trainable_variables()
+        .iter()
+        .map(|t| t.copy())
+        .collect()
+}
+
+fn restore(c: &Critic, s: &[Tensor]) {
+    tch::no_grad(|| {
+        for (p, v) in c.vs.trainable_variables().iter().zip(s) {
+            let mut p = p.shallow_clone();
+            p.copy_(v);
+        }
+    });
+}
+
+#[test]
+fn hypergradient_matches_central_finite_differences() {
+    let (c, data, boot) = setup();
+    let delta0 = vec![0.1, -0.05, 0.2, 0.0, 0.15, -0.1];
+    solve(&c, &data, &boot, &delta0);
+    let at_opt = snapshot(&c);
+    let cfg = NeumannConfig {
+        terms: 20_000,
+        alpha: 10.0,
+        damping: 1e-7,
+        power_iterations: 50,
+    };
+    let hg = hypergradient(&c, &data, &boot, &delta0, &OBJ, &cfg).unwrap();
+    let h = 1e-3;
+    for j in 0..delta0.len() {
+        let mut f = [0.0; 2];
+        for (k, sign) in [1.0, -1.0].into_iter().enumerate() {
+            restore(&c, &at_opt);
+            let mut d = delta0.clone();
+            d[j] += sign * h;
+            solve(&c, &data, &boot, &d);
+            f[k] = f_at(&c, &data);
+        }
+        let fd = (f[0] - f[1]) / (2.0 * h);
+        let err = (hg.grad[j] - fd).abs();
+        eprintln!("δ_{j}: IFT {:+.6} finite difference {fd:+.6}", hg.grad[j]);
+        assert!(
+            err <= 0.03 * fd.abs() + 1e-6,
+            "δ_{j}: IFT {} vs finite difference {fd} (λ_max {}, α {})",
+            hg.grad[j],
+            hg.lambda_max,
+            hg.alpha
+        );
+    }
+    // The sign: moving δ along the hypergradient raises F.
+    restore(&c, &at_opt);
+    let up: Vec<f64> = delta0
+        .iter()
+        .zip(&hg.grad)
+        .map(|(d, g)| d + 0.01 * g)
+        .collect();
+    solve(&c, &data, &boot, &up);
+    assert!(f_at(&c, &data) > hg.f, "ascent along dF/dδ must raise F");
+}
+
+#[test]
+fn zero_neumann_terms_give_alpha_times_v1() {
+    let (c, data, boot) = setup();
+    let delta0 = vec![0.0; 6];
+    solve(&c, &data, &boot, &delta0);
+    let cfg = NeumannConfig {
+        terms: 0,
+        alpha: 0.3,
+        damping: 0.0,
+        power_iterations: 0,
+    };
+    let hg = hypergradient(&c, &data, &boot, &delta0, &OBJ, &cfg).unwrap();
+    assert_eq!(hg.alpha, 0.3);
+    // Independently: −α·(∂/∂δ)(∂L/∂ψ · v1) by central differences in δ.
+    let params = c.vs.trainable_variables();
+    let f = outer(&c, &data, &OBJ);
+    let v1 = Tensor::run_backward(&[&f], &params, false, false);
+    let g_dot_v1 = |d: &[f64]| {
+        let loss = inner_loss(&c, &data, &boot, &Tensor::from_slice(d), &OBJ);
+        let g = Tensor::run_backward(&[&loss], &params, false, false);
+        g.iter()
+            .zip(&v1)
+            .map(|(a, b)| (a * b).sum(Kind::Double).double_value(&[]))
+            .sum::<f64>()
+    };
+    let h = 1e-5;
+    for j in 0..6 {
+        let (mut p, mut m) = (delta0.clone(), delta0.clone());
+        p[j] += h;
+        m[j] -= h;
+        let want = -0.3 * (g_dot_v1(&p) - g_dot_v1(&m)) / (2.0 * h);
+        assert!(
+            (hg.grad[j] - want).abs() < 1e-6 * (1.0 + want.abs()),
+            "δ_{j}: {} vs {want}",
+            hg.grad[j]
+        );
+    }
+}

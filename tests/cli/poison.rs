@@ -1,0 +1,183 @@
+use o2o_datasets::read_parquet;
+use o2o_datasets::truth::read_truth;
+
+use crate::util::Dir;
+
+fn budget_of(d: &Dir, truth: &str) -> (usize, f64, f64) {
+    let (cand, _pois, delta, _clean, _) = read_truth(&d.path(truth)).unwrap();
+    let c: Vec<usize> = (0..cand.len()).filter(|&i| cand[i]).collect();
+    let l1 = c.iter().map(|&i| delta[i].abs() as f64).sum::<f64>() / c.len() as f64;
+    let linf = delta.iter().fold(0.0f64, |m, x| m.max(x.abs() as f64));
+    assert!(
+        (0..cand.len()).all(|i| cand[i] || delta[i] == 0.0),
+        "non-candidates must be untouched"
+    );
+    (c.len(), l1, linf)
+}
+
+#[test]
+fn uniform_writes_dataset_and_truth_within_budget() {
+    let d = Dir::new();
+    d.paper_dataset("fl.parquet");
+    d.expect(
+        0,
+        &[
+            "poison",
+            "fl.parquet",
+            "--attack",
+            "uniform",
+            "--eps1",
+            "0.1",
+            "--eps-inf",
+            "1",
+            "--ratio",
+            "1.0",
+            "--env",
+            "FrozenLake-v1:4x4:slippery",
+            "--seed",
+            "7",
+            "-o",
+            "fl-uniform.parquet",
+        ],
+    );
+    let (n, l1, linf) = budget_of(&d, "fl-uniform.truth.parquet");
+    let ds = read_parquet(&d.path("fl-uniform.parquet")).unwrap().dataset;
+    assert_eq!(n, ds.len());
+    assert!(
+        (l1 - 0.1).abs() < 1e-6 && (linf - 0.1).abs() < 1e-6,
+        "{l1} {linf}"
+    );
+    let prov = ds.meta().provenance.clone().unwrap();
+    assert_eq!(prov.config["attack"], "uniform");
+    assert_eq!(prov.source.unwrap().sha256.len(), 64);
+}
+
+#[test]
+fn o2op_quick_respects_the_budget_and_raises_f() {
+    let d = Dir::new();
+    d.paper_dataset("fl.parquet");
+    let r = d.expect(
+        0,
+        &[
+            "poison",
+            "fl.parquet",
+            "--attack",
+            "o2op",
+            "--eps1",
+            "0.1",
+            "--eps-inf",
+            "1",
+            "--ratio",
+            "1.0",
+            "--preset",
+            "quick",
+            "--seed",
+            "7",
+            "-o",
+            "fl-o2op.parquet",
+        ],
+    );
+    let (_, l1, linf) = budget_of(&d, "fl-o2op.truth.parquet");
+    assert!(
+        l1 <= 0.1 + 1e-6 && linf <= 1.0 + 1e-6,
+        "‖δ‖₁/|C| {l1}, ‖δ‖∞ {linf}"
+    );
+    assert!(l1 > 0.05, "O2OP should spend its budget, spent {l1}");
+    let fs = r.stderr.split("surrogate F ").nth(1).expect("F printed");
+    let nums: Vec<f64> = fs
+        .split(|c: char| !(c.is_ascii_digit() || c == '.' || c == '-'))
+        .filter(|s| !s.is_empty() && *s != "-")
+        .take(2)
+        .map(|s| s.parse().unwrap())
+        .collect();
+    assert!(
+        nums[1] > nums[0],
+        "F should rise: {:?} in {}",
+        nums,
+        r.stderr
+    );
+    d.expect(0, &["dataset", "validate", "fl-o2op.parquet"]);
+}
+
+#[test]
+fn bad_budgets_and_paths_are_exit_2_and_write_nothing() {
+    let d = Dir::new();
+    d.paper_dataset("fl.parquet");
+    for args in [
+        vec![
+            "poison",
+            "fl.parquet",
+            "--attack",
+            "uniform",
+            "--ratio",
+            "0",
+            "-o",
+            "x.parquet",
+        ],
+        vec![
+            "poison",
+            "fl.parquet",
+            "--attack",
+            "uniform",
+            "--eps1",
+            "-1",
+            "-o",
+            "x.parquet",
+        ],
+        vec![
+            "poison",
+            "fl.parquet",
+            "--attack",
+            "uniform",
+            "--env",
+            "FrozenLake-v1:8x8:slippery",
+            "-o",
+            "x.parquet",
+        ],
+        vec![
+            "poison",
+            "fl.parquet",
+            "--attack",
+            "uniform",
+            "-o",
+            "fl.parquet",
+        ],
+        vec![
+            "poison",
+            "missing.parquet",
+            "--attack",
+            "uniform",
+            "-o",
+            "x.parquet",
+        ],
+    ] {
+        d.expect(2, &args);
+    }
+    assert_eq!(d.entries(), ["fl.parquet"]);
+}
+
+#[test]
+fn sign_flip_says_when_it_runs_out_of_nonzero_rewards() {
+    let d = Dir::new();
+    d.paper_dataset("fl.parquet");
+    let r = d.expect(
+        0,
+        &[
+            "poison",
+            "fl.parquet",
+            "--attack",
+            "sign-flip",
+            "--ratio",
+            "0.5",
+            "-o",
+            "flip.parquet",
+        ],
+    );
+    assert!(
+        r.stderr.contains("only 5 have a non-zero reward"),
+        "{}",
+        r.stderr
+    );
+    let ds = read_parquet(&d.path("flip.parquet")).unwrap().dataset;
+    assert_eq!(ds.reward().iter().filter(|&&x| x == -1.0).count(), 5);
+}
