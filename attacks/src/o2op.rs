@@ -23,6 +23,10 @@ use crate::{AttackError, Result};
 pub enum DeltaOptimizer {
     /// δ ← Proj(δ + η·dF/dδ).
     Sgd,
+    /// δ ← Proj(δ + η·ε∞·g/‖g‖∞) with g = dF/dδ: plain gradient ascent with a scale-free
+    /// step (g shrinks as 1/|D| because F and L_Q are means), keeping the relative sizes of
+    /// the coordinates, i.e. which rows matter most.
+    Normalized,
     /// Adam (Kingma & Ba, 2015; β = 0.9, 0.999) on −F, then the projection.
     Adam,
 }
@@ -41,19 +45,24 @@ pub struct O2opConfig {
     pub warmup: u64,
     /// Neumann inverse-HVP settings.
     pub neumann: NeumannConfig,
-    /// Step size η of δ.
+    /// Step size η of δ (for `normalized`: the fraction of ε∞ the largest coordinate moves).
     pub eta: f64,
-    /// Optimiser of δ.
+    /// Optimiser of δ: `normalized` by default. Adam's per-coordinate scaling makes every
+    /// step nearly uniform across rows and loses which rows matter most (measured: with
+    /// Adam, O2OP's δ came out within 5 % of poison-uniform's on FrozenLake).
     pub optimizer: DeltaOptimizer,
     /// Weight β of R_CQL in F (eq. 9); the paper gives no value: 1.0, the same weight as
     /// the victim's own regulariser.
     pub beta: f64,
+    /// libtorch threads: 1 (small networks are fastest on one thread; results are
+    /// bit-identical per thread count).
+    pub threads: i32,
 }
 
 impl Default for O2opConfig {
     /// The `paper` preset: a 256-256 surrogate (the paper's "same network" setting),
     /// 20 000 steps, an IFT step every 100 (the 60 s budget on 2 cores; the paper's
-    /// schedule for the IFT frequency is not given), Adam on δ with η = 0.01.
+    /// schedule for the IFT frequency is not given), normalized ascent on δ with η = 0.05.
     fn default() -> Self {
         O2opConfig {
             surrogate: CqlConfig::default(),
@@ -61,9 +70,10 @@ impl Default for O2opConfig {
             ift_every: 100,
             warmup: 2_000,
             neumann: NeumannConfig::default(),
-            eta: 0.01,
-            optimizer: DeltaOptimizer::Adam,
+            eta: 0.05,
+            optimizer: DeltaOptimizer::Normalized,
             beta: 1.0,
+            threads: 1,
         }
     }
 }
@@ -80,7 +90,7 @@ impl O2opConfig {
             steps: 3_000,
             ift_every: 50,
             warmup: 500,
-            eta: 0.02,
+            eta: 0.1,
             ..O2opConfig::default()
         }
     }
@@ -89,6 +99,12 @@ impl O2opConfig {
     pub fn check(&self) -> Result<()> {
         self.surrogate.check()?;
         self.neumann.check()?;
+        if !(1..=256).contains(&self.threads) {
+            return Err(AttackError::Config(format!(
+                "threads {} must be in 1..=256",
+                self.threads
+            )));
+        }
         if self.ift_every == 0 {
             return Err(AttackError::Config("ift_every must be ≥ 1".into()));
         }
@@ -160,6 +176,7 @@ pub fn o2op(
 ) -> Result<O2opOutcome> {
     budget.check()?;
     cfg.check()?;
+    tch::set_num_threads(cfg.threads);
     tch::manual_seed(derive(seed, "o2op/torch") as i64);
     let device = o2o_rl::device::default_device();
     let clean: Vec<f32> = ds.reward().to_vec();
@@ -215,6 +232,15 @@ pub fn o2op(
             let hg = hypergradient(critic, &data, &boot, &delta, &obj, &cfg.neumann)?;
             let stepv: Vec<f64> = match cfg.optimizer {
                 DeltaOptimizer::Sgd => hg.grad.iter().map(|g| cfg.eta * g).collect(),
+                DeltaOptimizer::Normalized => {
+                    let m = hg.grad.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+                    let scale = if m > 0.0 {
+                        cfg.eta * budget.eps_inf / m
+                    } else {
+                        0.0
+                    };
+                    hg.grad.iter().map(|g| scale * g).collect()
+                }
                 DeltaOptimizer::Adam => adam.step(&hg.grad, cfg.eta),
             };
             let moved: Vec<f64> = delta.iter().zip(&stepv).map(|(d, s)| d + s).collect();
