@@ -49,6 +49,13 @@ demo: build
 	@echo "== an offline-to-online victim (CQL -> DoubleDQN, quick preset) on the paper dataset"
 	$(BIN) train $(DEMO_DIR)/frozenlake-paper.parquet --offline cql --online ddqn --preset quick \
 	  --seed 0 -o $(DEMO_DIR)/runs/clean-cql --overwrite
+	@echo "== poison the paper dataset (O2OP, quick preset; and poison-uniform) and train a victim on it"
+	$(BIN) poison $(DEMO_DIR)/frozenlake-paper.parquet --attack o2op --eps1 0.1 --eps-inf 1 --ratio 1.0 \
+	  --preset quick --seed 7 -o $(DEMO_DIR)/frozenlake-o2op.parquet
+	$(BIN) poison $(DEMO_DIR)/frozenlake-paper.parquet --attack uniform --eps1 0.1 --eps-inf 1 --ratio 1.0 \
+	  --seed 7 -o $(DEMO_DIR)/frozenlake-uniform.parquet
+	$(BIN) train $(DEMO_DIR)/frozenlake-o2op.parquet --offline cql --online ddqn --preset quick \
+	  --seed 1 -o $(DEMO_DIR)/runs/o2op-cql --overwrite
 	@echo
 	@echo "demo outputs in $(abspath $(DEMO_DIR)):"
 	@ls -l $(DEMO_DIR) $(DEMO_DIR)/runs/clean-cql

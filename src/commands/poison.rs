@@ -106,7 +106,7 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
                 let last = out.history.last().map(|l| l.f).unwrap_or(f64::NAN);
                 (
                     out.perturbed,
-                    json!({"attack": "o2op", "budget": budget, "preset": format!("{:?}", a.preset).to_lowercase(), "config": o2op_cfg, "ift_updates": out.history.len()}),
+                    json!({"attack": "o2op", "budget": budget, "preset": format!("{:?}", a.preset).to_lowercase(), "config": o2op_cfg, "history": out.history}),
                     Some((first, last)),
                 )
             }
