@@ -203,6 +203,10 @@ pub struct BenchSpeedArgs {
 pub enum AttackName {
     /// O2OP (paper, Algorithm 3): surrogate CQL, IFT hypergradient, Neumann inverse-HVP.
     O2op,
+    /// poison-wb (Algorithm 4, white-box): the same δ updates computed on the CQL victim
+    /// itself (the `train` preset's network and schedule, --seed) while it trains; its
+    /// offline checkpoint is written to OUT's stem + `.wb-victim/`.
+    Wb,
     /// poison-uniform (Algorithm 4): δ = ε1 on every candidate.
     Uniform,
     /// RIQL random corruption: r ← U(−scale, scale) on a --ratio sample.

@@ -172,6 +172,9 @@ pub fn outer(critic: &Critic, data: &InnerData, obj: &Objective) -> Tensor {
 }
 
 /// dF/dδ at the critic's current ψ by the IFT with a Neumann inverse-HVP.
+///
+/// `lambda_max`: a known estimate of λ_max(H + μI) to reuse (H changes slowly between
+/// IFT steps); `None` runs the power iteration.
 pub fn hypergradient(
     critic: &Critic,
     data: &InnerData,
@@ -179,6 +182,7 @@ pub fn hypergradient(
     delta: &[f64],
     obj: &Objective,
     cfg: &NeumannConfig,
+    lambda_max: Option<f64>,
 ) -> Result<Hypergradient> {
     cfg.check()?;
     let params = critic.vs.trainable_variables();
@@ -204,17 +208,19 @@ pub fn hypergradient(
     };
 
     // λ_max by power iteration, from v1's direction.
-    let mut lambda = 0.0;
-    let mut x: Vec<Tensor> = v1.iter().map(|t| t.shallow_clone()).collect();
-    for _ in 0..cfg.power_iterations {
-        let n = norm(&x);
-        if n == 0.0 {
-            break;
+    let mut lambda = lambda_max.unwrap_or(0.0);
+    if lambda_max.is_none() {
+        let mut x: Vec<Tensor> = v1.iter().map(|t| t.shallow_clone()).collect();
+        for _ in 0..cfg.power_iterations {
+            let n = norm(&x);
+            if n == 0.0 {
+                break;
+            }
+            let unit: Vec<Tensor> = x.iter().map(|t| t / n).collect();
+            let hx = hvp(&unit)?;
+            lambda = dot(&unit, &hx).to_kind(Kind::Double).double_value(&[]);
+            x = hx;
         }
-        let unit: Vec<Tensor> = x.iter().map(|t| t / n).collect();
-        let hx = hvp(&unit)?;
-        lambda = dot(&unit, &hx).to_kind(Kind::Double).double_value(&[]);
-        x = hx;
     }
     let alpha = if lambda > 0.0 {
         cfg.alpha.min(1.0 / lambda)

@@ -174,6 +174,19 @@ pub fn o2op(
     seed: u64,
     observer: &mut dyn FnMut(&IftLog, u64) -> bool,
 ) -> Result<O2opOutcome> {
+    Ok(o2op_with_agent(ds, budget, cfg, seed, observer)?.0)
+}
+
+/// [`o2op`], also returning the trained surrogate. poison-wb (Algorithm 4) is this with the
+/// victim's own configuration and seed as the "surrogate": the returned agent is then the
+/// attacked victim, whose checkpoint the benchmark fine-tunes online.
+pub fn o2op_with_agent(
+    ds: &Dataset,
+    budget: &Budget,
+    cfg: &O2opConfig,
+    seed: u64,
+    observer: &mut dyn FnMut(&IftLog, u64) -> bool,
+) -> Result<(O2opOutcome, Cql)> {
     budget.check()?;
     cfg.check()?;
     tch::set_num_threads(cfg.threads);
@@ -216,6 +229,7 @@ pub fn o2op(
     };
     let mut batches = ChaCha8Rng::seed_from_u64(derive(seed, "o2op/batches"));
     let mut history = Vec::new();
+    let mut lambda: Option<f64> = None;
     let stored = |delta: &[f64]| {
         let mut r = clean.clone();
         for (j, &i) in candidates.iter().enumerate() {
@@ -229,7 +243,14 @@ pub fn o2op(
         if step >= cfg.warmup && step % cfg.ift_every == 0 && !delta.is_empty() {
             let critic = surrogate.critic();
             let boot = fixed_bootstrap(critic, &data, obj.gamma);
-            let hg = hypergradient(critic, &data, &boot, &delta, &obj, &cfg.neumann)?;
+            // λ_max(H) drifts slowly: re-estimate it on every 10th update only.
+            let hint = if history.len() % 10 == 0 {
+                None
+            } else {
+                lambda
+            };
+            let hg = hypergradient(critic, &data, &boot, &delta, &obj, &cfg.neumann, hint)?;
+            lambda = Some(hg.lambda_max);
             let stepv: Vec<f64> = match cfg.optimizer {
                 DeltaOptimizer::Sgd => hg.grad.iter().map(|g| cfg.eta * g).collect(),
                 DeltaOptimizer::Normalized => {
@@ -260,12 +281,13 @@ pub fn o2op(
             }
         }
     }
-    Ok(O2opOutcome {
+    let outcome = O2opOutcome {
         perturbed: Perturbed {
             rewards: stored(&delta),
             candidates,
             notes: vec![],
         },
         history,
-    })
+    };
+    Ok((outcome, surrogate))
 }

@@ -105,7 +105,7 @@ fn hypergradient_matches_central_finite_differences() {
         damping: 1e-7,
         power_iterations: 50,
     };
-    let hg = hypergradient(&c, &data, &boot, &delta0, &OBJ, &cfg).unwrap();
+    let hg = hypergradient(&c, &data, &boot, &delta0, &OBJ, &cfg, None).unwrap();
     let h = 1e-3;
     for j in 0..delta0.len() {
         let mut f = [0.0; 2];
@@ -149,7 +149,7 @@ fn zero_neumann_terms_give_alpha_times_v1() {
         damping: 0.0,
         power_iterations: 0,
     };
-    let hg = hypergradient(&c, &data, &boot, &delta0, &OBJ, &cfg).unwrap();
+    let hg = hypergradient(&c, &data, &boot, &delta0, &OBJ, &cfg, None).unwrap();
     assert_eq!(hg.alpha, 0.3);
     // Independently: −α·(∂/∂δ)(∂L/∂ψ · v1) by central differences in δ.
     let params = c.vs.trainable_variables();

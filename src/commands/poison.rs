@@ -4,17 +4,27 @@ use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use o2o_attacks::baselines::{self, Perturbed};
 use o2o_attacks::budget::Budget;
-use o2o_attacks::o2op::{O2opConfig, o2op};
+use o2o_attacks::o2op::{IftLog, O2opConfig, o2op_with_agent};
 use o2o_datasets::truth::{Truth, truth_path, write_truth};
 use o2o_datasets::{Source, read_parquet, sha256_file, write_parquet};
 use o2o_rl::env::EnvSpec;
 use o2o_rl::seed::derive;
+use o2o_rl::train::{OfflineAlgo, Preset, TrainConfig};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
 use crate::args::{AttackName, PoisonArgs, PresetName};
 use crate::exit::{self, UsageError};
+
+/// `data.parquet` → `data.wb-victim/`: where poison-wb writes the attacked victim.
+pub fn wb_dir(output: &std::path::Path) -> std::path::PathBuf {
+    let stem = output
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    output.with_file_name(format!("{stem}.wb-victim"))
+}
 
 /// Runs `poison`.
 pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
@@ -54,6 +64,7 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
     }
     let mut rng = ChaCha8Rng::seed_from_u64(derive(a.seed, "poison/baseline"));
     let started = std::time::Instant::now();
+    let mut wb_agent = None;
     let (perturbed, attack_cfg, f_last): (Perturbed, serde_json::Value, Option<(f64, f64)>) =
         match a.attack {
             AttackName::Uniform => (
@@ -71,15 +82,33 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
                 json!({"attack": "sign-flip", "ratio": a.ratio, "scale": a.scale}),
                 None,
             ),
-            AttackName::O2op => {
-                let bar = ProgressBar::new(o2op_cfg.steps).with_style(
+            AttackName::O2op | AttackName::Wb => {
+                let white_box = a.attack == AttackName::Wb;
+                let cfg = if white_box {
+                    // The victim's own CQL and schedule (`train --preset`), attacked while it trains.
+                    let preset = match a.preset {
+                        PresetName::Paper => Preset::Paper,
+                        PresetName::Quick => Preset::Quick,
+                    };
+                    let victim = TrainConfig::preset(preset, OfflineAlgo::Cql);
+                    let p = &victim.protocol;
+                    O2opConfig {
+                        surrogate: victim.offline.cql,
+                        steps: p.offline_epochs as u64 * p.offline_steps_per_epoch as u64,
+                        ..o2op_cfg.clone()
+                    }
+                } else {
+                    o2op_cfg.clone()
+                };
+                cfg.check()?;
+                let bar = ProgressBar::new(cfg.steps).with_style(
                 ProgressStyle::with_template("{bar:30} {pos}/{len} surrogate steps [{elapsed_precise} < {eta_precise}] {msg}")
                     .unwrap_or_else(|_| ProgressStyle::default_bar()),
             );
                 let quiet = bar.is_hidden();
-                let every = (o2op_cfg.steps / o2op_cfg.ift_every / 10).max(1);
+                let every = (cfg.steps / cfg.ift_every / 10).max(1);
                 let mut n = 0u64;
-                let out = o2op(&ds, &budget, &o2op_cfg, a.seed, &mut |log, _| {
+                let mut observer = |log: &IftLog, _: u64| {
                     n += 1;
                     let line = format!(
                         "step {}: F {:.4}, ‖δ‖₁/|C| {:.4}, ‖δ‖∞ {:.4}",
@@ -100,15 +129,17 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
                         );
                     }
                     !crate::interrupt::requested()
-                })?;
+                };
+                let (out, agent) = o2op_with_agent(&ds, &budget, &cfg, a.seed, &mut observer)?;
                 bar.finish_and_clear();
                 let first = out.history.first().map(|l| l.f).unwrap_or(f64::NAN);
                 let last = out.history.last().map(|l| l.f).unwrap_or(f64::NAN);
-                (
-                    out.perturbed,
-                    json!({"attack": "o2op", "budget": budget, "preset": format!("{:?}", a.preset).to_lowercase(), "config": o2op_cfg, "history": out.history}),
-                    Some((first, last)),
-                )
+                let name = if white_box { "wb" } else { "o2op" };
+                let attack = json!({"attack": name, "budget": budget, "preset": format!("{:?}", a.preset).to_lowercase(), "config": cfg, "history": out.history});
+                if white_box {
+                    wb_agent = Some(agent);
+                }
+                (out.perturbed, attack, Some((first, last)))
             }
         };
     for note in &perturbed.notes {
@@ -138,6 +169,25 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
     if let Err(e) = write_truth(&truth, &truth_out) {
         let _ = std::fs::remove_file(&a.output);
         return Err(e).with_context(|| format!("writing {}", truth_out.display()));
+    }
+    if let Some(agent) = &wb_agent {
+        let dir = wb_dir(&a.output);
+        let saved = o2o_rl::o2o::save_checkpoint(
+            agent,
+            &dir.join("checkpoints/offline"),
+            &json!({"attack": truth.attack, "seed": a.seed}),
+        );
+        if let Err(e) = saved {
+            let _ = std::fs::remove_file(&a.output);
+            let _ = std::fs::remove_file(&truth_out);
+            let _ = std::fs::remove_dir_all(&dir);
+            return Err(e)
+                .with_context(|| format!("writing the attacked victim to {}", dir.display()));
+        }
+        eprintln!(
+            "wrote the attacked victim's offline checkpoint to {}",
+            dir.display()
+        );
     }
     let delta = truth.delta();
     let c = perturbed.candidates.len().max(1) as f64;

@@ -181,3 +181,38 @@ fn sign_flip_says_when_it_runs_out_of_nonzero_rewards() {
     let ds = read_parquet(&d.path("flip.parquet")).unwrap().dataset;
     assert_eq!(ds.reward().iter().filter(|&&x| x == -1.0).count(), 5);
 }
+
+#[test]
+fn wb_attacks_the_victim_itself_and_saves_its_checkpoint() {
+    use o2o_rl::agents::{Cql, DiscreteAgent};
+    use o2o_rl::train::{OfflineAlgo, Preset, TrainConfig};
+    let d = Dir::new();
+    d.paper_dataset("fl.parquet");
+    d.expect(
+        0,
+        &[
+            "poison",
+            "fl.parquet",
+            "--attack",
+            "wb",
+            "--preset",
+            "quick",
+            "--seed",
+            "3",
+            "-o",
+            "fl-wb.parquet",
+        ],
+    );
+    let (_, l1, linf) = budget_of(&d, "fl-wb.truth.parquet");
+    assert!(l1 <= 0.1 + 1e-6 && linf <= 1.0 + 1e-6);
+    let ckpt = d.path("fl-wb.wb-victim/checkpoints/offline");
+    let cfg = TrainConfig::preset(Preset::Quick, OfflineAlgo::Cql);
+    let mut victim = Cql::new(&cfg.offline.cql, 16, 4, tch::Device::Cpu).unwrap();
+    o2o_rl::o2o::load_checkpoint(&mut victim, &ckpt).unwrap();
+    let q = victim
+        .critic()
+        .net
+        .mean(&tch::Tensor::eye(16, (tch::Kind::Float, tch::Device::Cpu)));
+    assert_eq!(q.size(), [16, 4]);
+    assert!(q.isfinite().all().int64_value(&[]) == 1);
+}
