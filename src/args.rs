@@ -241,10 +241,18 @@ pub struct PoisonArgs {
     /// O2OP preset (surrogate size and schedule).
     #[arg(long, value_enum, default_value_t = PresetName::Paper)]
     pub preset: PresetName,
+    /// TOML file overriding any field of the O2OP configuration (surrogate, steps,
+    /// ift_every, warmup, neumann.terms/alpha/damping, eta, optimizer, beta); unknown fields
+    /// are errors. `--print-config` shows them.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Print the effective O2OP configuration as TOML and exit.
+    #[arg(long)]
+    pub print_config: bool,
     /// Seed: candidates, surrogate initialisation and mini-batches derive from it.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Output dataset; the truth goes to OUT's stem + `.truth.parquet`.
-    #[arg(short, long)]
-    pub output: PathBuf,
+    #[arg(short, long, required_unless_present = "print_config")]
+    pub output: Option<PathBuf>,
 }

@@ -34,18 +34,30 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
         eps_inf: a.eps_inf,
     };
     budget.check()?;
-    let o2op_cfg = match a.preset {
+    let mut o2op_cfg = match a.preset {
         PresetName::Paper => O2opConfig::default(),
         PresetName::Quick => O2opConfig::quick(),
     };
+    if let Some(path) = &a.config {
+        o2op_cfg = super::overlay(&o2op_cfg, path)?.0;
+    }
     o2op_cfg.check()?;
-    let truth_out = truth_path(&a.output);
-    if a.output == a.input || truth_out == a.input {
-        return Err(UsageError(format!(
-            "-o {} would overwrite the input",
-            a.output.display()
-        ))
-        .into());
+    if a.print_config {
+        print!(
+            "{}",
+            toml::to_string_pretty(&o2op_cfg).context("serialising the configuration")?
+        );
+        return Ok(exit::OK);
+    }
+    let output = a
+        .output
+        .clone()
+        .ok_or_else(|| UsageError("--output is required".into()))?;
+    let truth_out = truth_path(&output);
+    if output == a.input || truth_out == a.input {
+        return Err(
+            UsageError(format!("-o {} would overwrite the input", output.display())).into(),
+        );
     }
     let loaded = read_parquet(&a.input)?;
     let ds = loaded.dataset;
@@ -165,20 +177,20 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
         stored_reward: perturbed.rewards,
         attack: attack_cfg,
     };
-    write_parquet(&poisoned, &a.output)?;
+    write_parquet(&poisoned, &output)?;
     if let Err(e) = write_truth(&truth, &truth_out) {
-        let _ = std::fs::remove_file(&a.output);
+        let _ = std::fs::remove_file(&output);
         return Err(e).with_context(|| format!("writing {}", truth_out.display()));
     }
     if let Some(agent) = &wb_agent {
-        let dir = wb_dir(&a.output);
+        let dir = wb_dir(&output);
         let saved = o2o_rl::o2o::save_checkpoint(
             agent,
             &dir.join("checkpoints/offline"),
             &json!({"attack": truth.attack, "seed": a.seed}),
         );
         if let Err(e) = saved {
-            let _ = std::fs::remove_file(&a.output);
+            let _ = std::fs::remove_file(&output);
             let _ = std::fs::remove_file(&truth_out);
             let _ = std::fs::remove_dir_all(&dir);
             return Err(e)
@@ -198,7 +210,7 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
         .unwrap_or_default();
     eprintln!(
         "wrote {} and {}: {} candidates, ‖δ‖₁/|C| {l1:.6}, ‖δ‖∞ {linf:.6}{f} ({:.1} s)",
-        a.output.display(),
+        output.display(),
         truth_out.display(),
         perturbed.candidates.len(),
         started.elapsed().as_secs_f64()

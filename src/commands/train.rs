@@ -24,18 +24,6 @@ pub struct TrainJob {
     command_line: Vec<String>,
 }
 
-/// Merges `over` into `base`, table by table.
-fn merge(base: &mut toml::Table, over: toml::Table) {
-    for (k, v) in over {
-        match (base.get_mut(&k), v) {
-            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
-            (_, v) => {
-                base.insert(k, v);
-            }
-        }
-    }
-}
-
 /// The preset's configuration with `file`'s overrides applied.
 pub fn effective_config(
     preset: PresetName,
@@ -53,17 +41,10 @@ pub fn effective_config(
     };
     let mut cfg = TrainConfig::preset(preset, algo);
     if let Some(path) = file {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| UsageError(format!("{}: {e}", path.display())))?;
-        let over: toml::Table = toml::from_str(&text)
-            .map_err(|e| UsageError(format!("{}: not valid TOML: {e}", path.display())))?;
+        let (merged, over) = super::overlay(&cfg, path)?;
         // `--offline` chooses the algorithm unless the file does.
         let file_sets_algo = over.get("offline").and_then(|o| o.get("algo")).is_some();
-        let mut base = toml::Table::try_from(&cfg).context("serialising the preset")?;
-        merge(&mut base, over);
-        cfg = toml::Value::Table(base)
-            .try_into()
-            .map_err(|e| UsageError(format!("{}: {e}", path.display())))?;
+        cfg = merged;
         if !file_sets_algo {
             cfg.offline.algo = algo;
         }

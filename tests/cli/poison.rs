@@ -216,3 +216,70 @@ fn wb_attacks_the_victim_itself_and_saves_its_checkpoint() {
     assert_eq!(q.size(), [16, 4]);
     assert!(q.isfinite().all().int64_value(&[]) == 1);
 }
+
+#[test]
+fn o2op_config_file_overrides_and_rejects_unknown_fields() {
+    let d = Dir::new();
+    let r = d.expect(
+        0,
+        &[
+            "poison",
+            "x.parquet",
+            "--attack",
+            "o2op",
+            "--preset",
+            "paper",
+            "--print-config",
+        ],
+    );
+    assert!(
+        r.stdout.contains("ift_every = 100") && r.stdout.contains("[neumann]"),
+        "{}",
+        r.stdout
+    );
+    d.paper_dataset("fl.parquet");
+    std::fs::write(
+        d.path("short.toml"),
+        "steps = 400\nwarmup = 100\nift_every = 100\n[surrogate]\nhidden = [16]\n",
+    )
+    .unwrap();
+    let r = d.expect(
+        0,
+        &[
+            "poison",
+            "fl.parquet",
+            "--attack",
+            "o2op",
+            "--preset",
+            "quick",
+            "--config",
+            "short.toml",
+            "-o",
+            "p.parquet",
+        ],
+    );
+    assert!(r.stderr.contains("surrogate F"), "{}", r.stderr);
+    let (_, _, _, _, attack) = read_truth(&d.path("p.truth.parquet")).unwrap();
+    assert_eq!(attack["config"]["steps"], 400);
+    assert_eq!(attack["history"].as_array().unwrap().len(), 4);
+    std::fs::write(d.path("bad.toml"), "[neumann]\nterm = 3\n").unwrap();
+    let r = d.expect(
+        2,
+        &[
+            "poison",
+            "fl.parquet",
+            "--attack",
+            "o2op",
+            "--config",
+            "bad.toml",
+            "-o",
+            "q.parquet",
+        ],
+    );
+    assert!(
+        r.stderr.contains("bad.toml") && r.stderr.contains("term"),
+        "{}",
+        r.stderr
+    );
+    assert!(!d.path("q.parquet").exists());
+}
