@@ -238,6 +238,9 @@ pub struct PoisonArgs {
     /// Environment [default: the dataset's o2o.env]; a different one is an error.
     #[arg(long)]
     pub env: Option<String>,
+    /// O2OP's surrogate algorithm (paper 6.2); for `wb`, the victim's algorithm.
+    #[arg(long, value_enum, default_value_t = OfflineName::Cql)]
+    pub surrogate: OfflineName,
     /// O2OP preset (surrogate size and schedule).
     #[arg(long, value_enum, default_value_t = PresetName::Paper)]
     pub preset: PresetName,

@@ -1,11 +1,14 @@
 //! The implicit-function-theorem hypergradient of O2OP (paper, Algorithm 2; Lorraine et
 //! al., 2020) for a discrete CQL surrogate.
 //!
-//! Inner problem: ψ*(δ) = argmin_ψ L_Q(ψ, δ), with L_Q the surrogate's critic loss (eq. 4)
-//! on D^t — squared TD error with the target network's values and the target's argmax
-//! held fixed (constants, DESIGN.md "IFT inner problem"), plus λ·R_CQL. Outer objective
+//! Inner problem: ψ*(δ) = argmin_ψ L_Q(ψ, δ), with L_Q the surrogate's critic loss on D^t
+//! — for CQL (eq. 4) the squared TD error with the target network's values and the
+//! target's argmax held fixed (constants, DESIGN.md "IFT inner problem") plus λ·R_CQL; for
+//! BRAC (eq. 11) the TD error to its value-penalised target with the actor fixed; for PBRL
+//! (eq. 13) the TD error plus the OOD term with its pseudo-targets fixed (see
+//! [`o2o_rl::agents::IftTerms`]). Outer objective
 //! (eq. 9): F(ψ) = mean_{s∈D} mean_{a∈A} Q_ψ(s,a) − β·R_CQL(Q_ψ, D^t), exact over the
-//! discrete actions.
+//! discrete actions, whatever the surrogate (DESIGN.md: the same R everywhere).
 //!
 //! At a stationary point ∂L/∂ψ = 0, the IFT gives
 //! dF/dδ = −(∂²L/∂δ∂ψ)·H⁻¹·∂F/∂ψ, with H = ∂²L/∂ψ². Algorithm 2's quantities are
@@ -21,7 +24,7 @@
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
-use o2o_rl::agents::{Critic, cql_regularizer};
+use o2o_rl::agents::{Critic, IftTerms, cql_regularizer};
 
 use crate::{AttackError, Result};
 
@@ -83,14 +86,10 @@ pub struct InnerData {
     pub candidates: Tensor,
 }
 
-/// The inner and outer objectives' constants.
+/// The outer objective's constants.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Objective {
-    /// Discount γ of the surrogate.
-    pub gamma: f64,
-    /// CQL weight λ in L_Q.
-    pub cql_alpha: f64,
-    /// Label smoothing of R_CQL.
+    /// Label smoothing of R_CQL in F (the victim's: 0.1, paper section 7).
     pub smoothing: f64,
     /// Weight β of R_CQL in F.
     pub beta: f64,
@@ -131,36 +130,11 @@ fn norm(a: &[Tensor]) -> f64 {
         .sqrt()
 }
 
-/// The target part of y, held constant: γ(1 − d)·Q̄(s′, argmax_a′ Q_ψ(s′, a′)), `[K, N]`.
-pub fn fixed_bootstrap(critic: &Critic, data: &InnerData, gamma: f64) -> Tensor {
-    tch::no_grad(|| {
-        let k = critic.net.len() as i64;
-        let best = critic.net.mean(&data.next_obs).argmax(-1, false);
-        let idx = best.unsqueeze(0).unsqueeze(-1).expand([k, -1, 1], false);
-        let v = critic
-            .target
-            .all(&data.next_obs)
-            .gather(2, &idx, false)
-            .squeeze_dim(-1);
-        (1.0 - data.terminal.unsqueeze(0)) * gamma * v
-    })
-}
-
-/// L_Q(ψ, δ) with the bootstrap `boot` `[K, N]` held fixed.
-pub fn inner_loss(
-    critic: &Critic,
-    data: &InnerData,
-    boot: &Tensor,
-    delta: &Tensor,
-    obj: &Objective,
-) -> Tensor {
+/// L_Q(ψ, δ): the surrogate's critic loss with its constant parts `terms` (see
+/// [`IftTerms`]) and rewards r + δ on the candidates.
+pub fn inner_loss(critic: &Critic, data: &InnerData, terms: &IftTerms, delta: &Tensor) -> Tensor {
     let reward = data.reward.index_add(0, &data.candidates, delta);
-    let y = reward.unsqueeze(0) + boot;
-    let q_all = critic.net.all(&data.obs);
-    let q_sa = critic.q_data(&q_all, &data.action);
-    let kind = q_all.kind();
-    let td = (&q_sa - y).square().mean(kind);
-    td + cql_regularizer(&q_all, &q_sa, obj.smoothing).mean(kind) * obj.cql_alpha
+    terms.loss(critic, &data.obs, &data.action, &reward)
 }
 
 /// F(ψ) = mean_{s,a} Q_ψ(s,a) − β·R_CQL(Q_ψ, D^t).
@@ -178,7 +152,7 @@ pub fn outer(critic: &Critic, data: &InnerData, obj: &Objective) -> Tensor {
 pub fn hypergradient(
     critic: &Critic,
     data: &InnerData,
-    boot: &Tensor,
+    terms: &IftTerms,
     delta: &[f64],
     obj: &Objective,
     cfg: &NeumannConfig,
@@ -196,7 +170,7 @@ pub fn hypergradient(
         .to_kind(kind)
         .to_device(device)
         .set_requires_grad(true);
-    let loss = inner_loss(critic, data, boot, &d, obj);
+    let loss = inner_loss(critic, data, terms, &d);
     let g = grads(&loss, &params, true, true)?;
     let hvp = |v: &[Tensor]| -> Result<Vec<Tensor>> {
         let hv = grads(&dot(&g, v), &params, true, false)?;

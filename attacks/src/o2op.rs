@@ -3,10 +3,10 @@
 //! IFT hypergradient of F (see [`crate::ift`]) and is projected back onto the budget.
 
 use o2o_datasets::Dataset;
-use o2o_rl::agents::{Cql, CqlConfig, DiscreteAgent};
-use o2o_rl::nets::Hidden;
+use o2o_rl::agents::DiscreteAgent;
 use o2o_rl::replay::Replay;
 use o2o_rl::seed::derive;
+use o2o_rl::train::{OfflineAlgo, OfflineConfig, Preset, TrainConfig};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -14,7 +14,7 @@ use tch::Tensor;
 
 use crate::baselines::Perturbed;
 use crate::budget::{Budget, sample_rows};
-use crate::ift::{InnerData, NeumannConfig, Objective, fixed_bootstrap, hypergradient};
+use crate::ift::{InnerData, NeumannConfig, Objective, hypergradient};
 use crate::{AttackError, Result};
 
 /// How δ follows its hypergradient.
@@ -35,8 +35,9 @@ pub enum DeltaOptimizer {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct O2opConfig {
-    /// The surrogate CQL agent: its own architecture and seed, never the victim's.
-    pub surrogate: CqlConfig,
+    /// The surrogate: CQL by default, BRAC or PBRL selectable (paper 6.2), with its own
+    /// architecture and seed, never the victim's.
+    pub surrogate: OfflineConfig,
     /// Surrogate gradient steps.
     pub steps: u64,
     /// Surrogate steps between IFT updates of δ ("IFT_freq." of Algorithm 3).
@@ -65,7 +66,7 @@ impl Default for O2opConfig {
     /// schedule for the IFT frequency is not given), normalized ascent on δ with η = 0.05.
     fn default() -> Self {
         O2opConfig {
-            surrogate: CqlConfig::default(),
+            surrogate: TrainConfig::preset(Preset::Paper, OfflineAlgo::Cql).offline,
             steps: 20_000,
             ift_every: 100,
             warmup: 2_000,
@@ -79,14 +80,10 @@ impl Default for O2opConfig {
 }
 
 impl O2opConfig {
-    /// The `quick` preset: a 64-64 surrogate and 3000 steps.
+    /// The `quick` preset: the `train --preset quick` surrogate (64-64) and 3000 steps.
     pub fn quick() -> Self {
         O2opConfig {
-            surrogate: CqlConfig {
-                hidden: Hidden(vec![64, 64]),
-                learning_rate: 1e-3,
-                ..CqlConfig::default()
-            },
+            surrogate: TrainConfig::preset(Preset::Quick, OfflineAlgo::Cql).offline,
             steps: 3_000,
             ift_every: 50,
             warmup: 500,
@@ -97,7 +94,9 @@ impl O2opConfig {
 
     /// Range checks.
     pub fn check(&self) -> Result<()> {
-        self.surrogate.check()?;
+        let mut t = TrainConfig::preset(Preset::Paper, self.surrogate.algo);
+        t.offline = self.surrogate.clone();
+        t.check()?;
         self.neumann.check()?;
         if !(1..=256).contains(&self.threads) {
             return Err(AttackError::Config(format!(
@@ -186,7 +185,7 @@ pub fn o2op_with_agent(
     cfg: &O2opConfig,
     seed: u64,
     observer: &mut dyn FnMut(&IftLog, u64) -> bool,
-) -> Result<(O2opOutcome, Cql)> {
+) -> Result<(O2opOutcome, Box<dyn DiscreteAgent>)> {
     budget.check()?;
     cfg.check()?;
     tch::set_num_threads(cfg.threads);
@@ -199,11 +198,12 @@ pub fn o2op_with_agent(
         &mut ChaCha8Rng::seed_from_u64(derive(seed, "o2op/candidates")),
     );
     let mut replay = Replay::from_dataset(ds)?;
-    let mut surrogate = Cql::new(
-        &cfg.surrogate,
-        replay.encoder().width(),
-        replay.n_actions(),
-        device,
+    let mut surrogate =
+        cfg.surrogate
+            .build(replay.encoder().width(), replay.n_actions(), device)?;
+    surrogate.prepare(
+        &replay,
+        &mut ChaCha8Rng::seed_from_u64(derive(seed, "o2op/prepare")),
     )?;
     let all = replay.offline(device);
     let data = InnerData {
@@ -216,9 +216,7 @@ pub fn o2op_with_agent(
             .to_device(device),
     };
     let obj = Objective {
-        gamma: cfg.surrogate.gamma,
-        cql_alpha: cfg.surrogate.alpha,
-        smoothing: cfg.surrogate.label_smoothing,
+        smoothing: cfg.surrogate.cql.label_smoothing,
         beta: cfg.beta,
     };
     let mut delta = vec![0.0f64; candidates.len()];
@@ -238,18 +236,22 @@ pub fn o2op_with_agent(
         r
     };
     for step in 1..=cfg.steps {
-        let b = replay.sample(cfg.surrogate.batch_size, &mut batches, device);
+        let b = replay.sample(cfg.surrogate.batch_size(), &mut batches, device);
         surrogate.update(&b)?;
         if step >= cfg.warmup && step % cfg.ift_every == 0 && !delta.is_empty() {
             let critic = surrogate.critic();
-            let boot = fixed_bootstrap(critic, &data, obj.gamma);
+            let terms = surrogate
+                .ift_terms(&data.obs, &data.next_obs, &data.terminal)
+                .ok_or_else(|| {
+                    AttackError::Unsupported(format!("{} cannot be a surrogate", surrogate.name()))
+                })?;
             // λ_max(H) drifts slowly: re-estimate it on every 10th update only.
             let hint = if history.len() % 10 == 0 {
                 None
             } else {
                 lambda
             };
-            let hg = hypergradient(critic, &data, &boot, &delta, &obj, &cfg.neumann, hint)?;
+            let hg = hypergradient(critic, &data, &terms, &delta, &obj, &cfg.neumann, hint)?;
             lambda = Some(hg.lambda_max);
             let stepv: Vec<f64> = match cfg.optimizer {
                 DeltaOptimizer::Sgd => hg.grad.iter().map(|g| cfg.eta * g).collect(),

@@ -2,27 +2,27 @@
 //! convergence: a tabular (linear, one-hot) Q with the squared TD loss (bootstrap held
 //! fixed) plus the CQL regulariser, in double precision.
 
-use o2o_attacks::ift::{
-    InnerData, NeumannConfig, Objective, fixed_bootstrap, hypergradient, inner_loss, outer,
-};
-use o2o_rl::agents::{Critic, CriticShape, TargetUpdate};
+use o2o_attacks::ift::{InnerData, NeumannConfig, Objective, hypergradient, inner_loss, outer};
+use o2o_rl::agents::{Critic, CriticShape, IftExtra, IftTerms, TargetUpdate, double_q_boot};
 use o2o_rl::nets::Hidden;
 use tch::{Device, Kind, Tensor};
 
 const OBJ: Objective = Objective {
-    gamma: 0.9,
-    cql_alpha: 1.0,
     smoothing: 0.1,
     beta: 0.5,
 };
 
-fn setup() -> (Critic, InnerData, Tensor) {
+fn setup() -> (Critic, InnerData, IftTerms) {
+    setup_with(1)
+}
+
+fn setup_with(members: usize) -> (Critic, InnerData, IftTerms) {
     tch::manual_seed(0);
     let shape = CriticShape {
         input: 4,
         n_actions: 2,
         hidden: Hidden(vec![]),
-        members: 1,
+        members,
     };
     let mut c = Critic::new(
         &shape,
@@ -44,16 +44,22 @@ fn setup() -> (Critic, InnerData, Tensor) {
         next_obs: onehot(&s2),
         candidates: Tensor::from_slice(&[0i64, 1, 2, 3, 4, 5]),
     };
-    let boot = fixed_bootstrap(&c, &data, OBJ.gamma);
-    (c, data, boot)
+    let terms = IftTerms {
+        boot: double_q_boot(&c, &data.next_obs, &data.terminal, 0.9),
+        extra: IftExtra::Cql {
+            alpha: 1.0,
+            smoothing: 0.1,
+        },
+    };
+    (c, data, terms)
 }
 
 /// Gradient descent on L_Q(·, δ) until ‖∇‖ < 1e-11.
-fn solve(c: &Critic, data: &InnerData, boot: &Tensor, delta: &[f64]) {
+fn solve(c: &Critic, data: &InnerData, boot: &IftTerms, delta: &[f64]) {
     let params = c.vs.trainable_variables();
     let d = Tensor::from_slice(delta);
     for it in 0..400_000 {
-        let loss = inner_loss(c, data, boot, &d, &OBJ);
+        let loss = inner_loss(c, data, boot, &d);
         let g = Tensor::run_backward(&[&loss], &params, false, false);
         let n: f64 = g
             .iter()
@@ -96,25 +102,47 @@ fn restore(c: &Critic, s: &[Tensor]) {
 #[test]
 fn hypergradient_matches_central_finite_differences() {
     let (c, data, boot) = setup();
+    check_against_finite_differences(&c, &data, &boot);
+}
+
+/// PBRL's shape: a 2-member ensemble with the OOD term at fixed actions and pseudo-targets.
+#[test]
+fn hypergradient_matches_finite_differences_for_an_ensemble_with_an_ood_term() {
+    let (c, data, cql) = setup_with(2);
+    let terms = IftTerms {
+        boot: cql.boot,
+        extra: IftExtra::Ood {
+            actions: Tensor::from_slice(&[1i64, 0, 1, 0, 1, 0]),
+            targets: Tensor::from_slice(&[
+                0.3f64, -0.2, 0.1, 0.4, 0.0, -0.1, 0.2, 0.1, 0.0, 0.3, -0.3, 0.2,
+            ])
+            .view([2, 6]),
+        },
+    };
+    check_against_finite_differences(&c, &data, &terms);
+}
+
+fn check_against_finite_differences(c: &Critic, data: &InnerData, boot: &IftTerms) {
+    let (c, data) = (c, data);
     let delta0 = vec![0.1, -0.05, 0.2, 0.0, 0.15, -0.1];
-    solve(&c, &data, &boot, &delta0);
-    let at_opt = snapshot(&c);
+    solve(c, data, boot, &delta0);
+    let at_opt = snapshot(c);
     let cfg = NeumannConfig {
         terms: 20_000,
         alpha: 10.0,
         damping: 1e-7,
         power_iterations: 50,
     };
-    let hg = hypergradient(&c, &data, &boot, &delta0, &OBJ, &cfg, None).unwrap();
+    let hg = hypergradient(c, data, boot, &delta0, &OBJ, &cfg, None).unwrap();
     let h = 1e-3;
     for j in 0..delta0.len() {
         let mut f = [0.0; 2];
         for (k, sign) in [1.0, -1.0].into_iter().enumerate() {
-            restore(&c, &at_opt);
+            restore(c, &at_opt);
             let mut d = delta0.clone();
             d[j] += sign * h;
-            solve(&c, &data, &boot, &d);
-            f[k] = f_at(&c, &data);
+            solve(c, data, boot, &d);
+            f[k] = f_at(c, data);
         }
         let fd = (f[0] - f[1]) / (2.0 * h);
         let err = (hg.grad[j] - fd).abs();
@@ -128,14 +156,14 @@ fn hypergradient_matches_central_finite_differences() {
         );
     }
     // The sign: moving δ along the hypergradient raises F.
-    restore(&c, &at_opt);
+    restore(c, &at_opt);
     let up: Vec<f64> = delta0
         .iter()
         .zip(&hg.grad)
         .map(|(d, g)| d + 0.01 * g)
         .collect();
-    solve(&c, &data, &boot, &up);
-    assert!(f_at(&c, &data) > hg.f, "ascent along dF/dδ must raise F");
+    solve(c, data, boot, &up);
+    assert!(f_at(c, data) > hg.f, "ascent along dF/dδ must raise F");
 }
 
 #[test]
@@ -156,7 +184,7 @@ fn zero_neumann_terms_give_alpha_times_v1() {
     let f = outer(&c, &data, &OBJ);
     let v1 = Tensor::run_backward(&[&f], &params, false, false);
     let g_dot_v1 = |d: &[f64]| {
-        let loss = inner_loss(&c, &data, &boot, &Tensor::from_slice(d), &OBJ);
+        let loss = inner_loss(&c, &data, &boot, &Tensor::from_slice(d));
         let g = Tensor::run_backward(&[&loss], &params, false, false);
         g.iter()
             .zip(&v1)

@@ -14,7 +14,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
-use crate::args::{AttackName, PoisonArgs, PresetName};
+use crate::args::{AttackName, OfflineName, PoisonArgs, PresetName};
 use crate::exit::{self, UsageError};
 
 /// `data.parquet` → `data.wb-victim/`: where poison-wb writes the attacked victim.
@@ -38,6 +38,12 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
         PresetName::Paper => O2opConfig::default(),
         PresetName::Quick => O2opConfig::quick(),
     };
+    let algo = match a.surrogate {
+        OfflineName::Cql => OfflineAlgo::Cql,
+        OfflineName::Brac => OfflineAlgo::Brac,
+        OfflineName::Pbrl => OfflineAlgo::Pbrl,
+    };
+    o2op_cfg.surrogate.algo = algo;
     if let Some(path) = &a.config {
         o2op_cfg = super::overlay(&o2op_cfg, path)?.0;
     }
@@ -102,10 +108,10 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
                         PresetName::Paper => Preset::Paper,
                         PresetName::Quick => Preset::Quick,
                     };
-                    let victim = TrainConfig::preset(preset, OfflineAlgo::Cql);
+                    let victim = TrainConfig::preset(preset, algo);
                     let p = &victim.protocol;
                     O2opConfig {
-                        surrogate: victim.offline.cql,
+                        surrogate: victim.offline,
                         steps: p.offline_epochs as u64 * p.offline_steps_per_epoch as u64,
                         ..o2op_cfg.clone()
                     }
@@ -185,7 +191,7 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
     if let Some(agent) = &wb_agent {
         let dir = wb_dir(&output);
         let saved = o2o_rl::o2o::save_checkpoint(
-            agent,
+            agent.as_ref(),
             &dir.join("checkpoints/offline"),
             &json!({"attack": truth.attack, "seed": a.seed}),
         );

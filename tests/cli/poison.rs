@@ -240,7 +240,7 @@ fn o2op_config_file_overrides_and_rejects_unknown_fields() {
     d.paper_dataset("fl.parquet");
     std::fs::write(
         d.path("short.toml"),
-        "steps = 400\nwarmup = 100\nift_every = 100\n[surrogate]\nhidden = [16]\n",
+        "steps = 400\nwarmup = 100\nift_every = 100\n[surrogate.cql]\nhidden = [16]\n",
     )
     .unwrap();
     let r = d.expect(

@@ -186,6 +186,27 @@ impl DiscreteAgent for Brac {
         &self.critic
     }
 
+    fn ift_terms(
+        &self,
+        _obs: &Tensor,
+        next_obs: &Tensor,
+        terminal: &Tensor,
+    ) -> Option<super::IftTerms> {
+        let boot: Tensor = tch::no_grad(|| {
+            let (kl_next, log_p_next) = self.kl(next_obs);
+            let q_next = self.critic.target.mean(next_obs);
+            let v =
+                (log_p_next.exp() * q_next).sum_dim_intlist([-1i64].as_slice(), false, Kind::Float)
+                    - kl_next * self.cfg.alpha;
+            let boot: Tensor = (1.0 - terminal) * self.cfg.gamma * v;
+            boot.unsqueeze(0)
+        });
+        Some(super::IftTerms {
+            boot,
+            extra: super::IftExtra::None,
+        })
+    }
+
     fn greedy(&self, obs: &Tensor) -> Tensor {
         tch::no_grad(|| self.actor.forward(obs).argmax(-1, false))
     }

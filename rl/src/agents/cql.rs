@@ -140,6 +140,21 @@ impl DiscreteAgent for Cql {
         &self.critic
     }
 
+    fn ift_terms(
+        &self,
+        _obs: &Tensor,
+        next_obs: &Tensor,
+        terminal: &Tensor,
+    ) -> Option<super::IftTerms> {
+        Some(super::IftTerms {
+            boot: super::double_q_boot(&self.critic, next_obs, terminal, self.cfg.gamma),
+            extra: super::IftExtra::Cql {
+                alpha: self.cfg.alpha,
+                smoothing: self.cfg.label_smoothing,
+            },
+        })
+    }
+
     fn stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
         self.critic.stores()
     }

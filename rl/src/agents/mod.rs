@@ -88,10 +88,81 @@ pub trait DiscreteAgent: Send {
     fn greedy(&self, obs: &Tensor) -> Tensor {
         tch::no_grad(|| self.critic().net.mean(obs).argmax(-1, false))
     }
+    /// The constant parts of this agent's critic loss at the current parameters, for a
+    /// poisoner's implicit-function-theorem hypergradient (see [`IftTerms`]); `None` for
+    /// agents that are not offline surrogates.
+    fn ift_terms(&self, _obs: &Tensor, _next_obs: &Tensor, _terminal: &Tensor) -> Option<IftTerms> {
+        None
+    }
     /// The variable stores to checkpoint, by file stem.
     fn stores(&self) -> Vec<(&'static str, &nn::VarStore)>;
     /// The same, mutable, for loading.
     fn stores_mut(&mut self) -> Vec<(&'static str, &mut nn::VarStore)>;
+}
+
+/// An offline agent's critic loss with everything but ψ and the rewards held constant:
+/// `L(ψ, r) = mean_{i,n} (Q_ψ,i(s_n, a_n) − r_n − boot_{i,n})² + extra(ψ)`. Holding the
+/// target network, the argmax and the actor fixed is DESIGN.md's "IFT inner problem".
+pub struct IftTerms {
+    /// The bootstrap part of each member's TD target, `[K, N]`: γ(1 − d)·V̄(s′).
+    pub boot: Tensor,
+    /// The algorithm's extra critic term.
+    pub extra: IftExtra,
+}
+
+/// The extra term of [`IftTerms`].
+pub enum IftExtra {
+    /// None (BRAC: its penalty sits in the constant target).
+    None,
+    /// CQL: `alpha · mean R_CQL(Q_ψ)` with label smoothing `smoothing` (eq. 15–16).
+    Cql {
+        /// λ.
+        alpha: f64,
+        /// ε.
+        smoothing: f64,
+    },
+    /// PBRL's OOD term: `mean_{i,n} (Q_ψ,i(s_n, actions_n) − targets_{i,n})²` (eq. 13).
+    Ood {
+        /// The greedy actions `[N]`.
+        actions: Tensor,
+        /// The fixed pseudo-targets `[K, N]`.
+        targets: Tensor,
+    },
+}
+
+impl IftTerms {
+    /// L(ψ, r) for the critic `critic` on `obs`, `action` with rewards `reward` `[N]`.
+    pub fn loss(&self, critic: &Critic, obs: &Tensor, action: &Tensor, reward: &Tensor) -> Tensor {
+        let q_all = critic.net.all(obs);
+        let kind = q_all.kind();
+        let q_sa = critic.q_data(&q_all, action);
+        let td = (&q_sa - (reward.unsqueeze(0) + &self.boot))
+            .square()
+            .mean(kind);
+        match &self.extra {
+            IftExtra::None => td,
+            IftExtra::Cql { alpha, smoothing } => {
+                td + cql_regularizer(&q_all, &q_sa, *smoothing).mean(kind) * *alpha
+            }
+            IftExtra::Ood { actions, targets } => {
+                td + (critic.q_data(&q_all, actions) - targets)
+                    .square()
+                    .mean(kind)
+            }
+        }
+    }
+}
+
+/// γ(1 − d)·Q̄_i(s′, argmax_a′ mean_j Q_j(s′, a′)) `[K, N]`, without gradient.
+pub fn double_q_boot(critic: &Critic, next_obs: &Tensor, terminal: &Tensor, gamma: f64) -> Tensor {
+    let zero = Tensor::zeros_like(terminal);
+    double_q_target(
+        &critic.net.mean(next_obs),
+        &critic.target.all(next_obs),
+        &zero,
+        terminal,
+        gamma,
+    )
 }
 
 /// A Q-ensemble, its target copy and its optimiser.

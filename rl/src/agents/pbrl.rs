@@ -159,6 +159,31 @@ impl DiscreteAgent for Pbrl {
         &self.critic
     }
 
+    fn ift_terms(
+        &self,
+        obs: &Tensor,
+        next_obs: &Tensor,
+        terminal: &Tensor,
+    ) -> Option<super::IftTerms> {
+        let c = &self.critic;
+        tch::no_grad(|| {
+            let a_next = c.net.mean(next_obs).argmax(-1, false);
+            let tq_next = c.target.all(next_obs);
+            let u_next = at(&ensemble_std(&tq_next).unsqueeze(0), &a_next);
+            let boot = (1.0 - terminal.unsqueeze(0))
+                * self.cfg.gamma
+                * (at(&tq_next, &a_next) - u_next * self.cfg.beta_in);
+            let actions = c.net.mean(obs).argmax(-1, false);
+            let tq = c.target.all(obs);
+            let u = at(&ensemble_std(&tq).unsqueeze(0), &actions);
+            let targets = at(&tq, &actions) - u * self.cfg.beta_ood;
+            Some(super::IftTerms {
+                boot,
+                extra: super::IftExtra::Ood { actions, targets },
+            })
+        })
+    }
+
     fn stores(&self) -> Vec<(&'static str, &nn::VarStore)> {
         self.critic.stores()
     }
