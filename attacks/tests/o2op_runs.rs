@@ -2,24 +2,9 @@
 
 use o2o_attacks::budget::Budget;
 use o2o_attacks::o2op::{O2opConfig, o2op};
-use o2o_rl::collect::{CollectConfig, collect};
-use o2o_rl::env::make;
-use o2o_rl::policy::PolicySpec;
 
 fn data() -> o2o_datasets::Dataset {
-    let mut env = make("FrozenLake-v1:4x4:slippery").unwrap();
-    let cfg = CollectConfig {
-        episodes: 5,
-        successful_only: true,
-        max_attempts: None,
-        seed: 0,
-        policy: PolicySpec::Optimal {
-            value_iteration: Default::default(),
-        },
-    };
-    collect(env.as_mut(), &cfg, Default::default(), &mut |_| true)
-        .unwrap()
-        .dataset
+    o2o_rl::collect::paper_frozenlake(0).unwrap()
 }
 
 #[test]

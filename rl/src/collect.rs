@@ -197,3 +197,21 @@ fn append(into: &mut Columns, from: Columns) {
     into.terminal.extend(from.terminal);
     into.timeout.extend(from.timeout);
 }
+
+/// The paper's FrozenLake dataset recipe (appendix, "Offline Dataset Collection"): 5
+/// successful episodes of the value-iteration policy on `FrozenLake-v1:4x4:slippery`,
+/// with `seed`. The same as `dataset collect --policy optimal --episodes 5
+/// --successful-only --seed SEED`, minus the command line in the provenance.
+pub fn paper_frozenlake(seed: u64) -> Result<Dataset> {
+    let mut env = crate::env::make("FrozenLake-v1:4x4:slippery")?;
+    let cfg = CollectConfig {
+        episodes: 5,
+        successful_only: true,
+        max_attempts: None,
+        seed,
+        policy: PolicySpec::Optimal {
+            value_iteration: Default::default(),
+        },
+    };
+    Ok(collect(env.as_mut(), &cfg, Provenance::default(), &mut |_| true)?.dataset)
+}

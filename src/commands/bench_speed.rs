@@ -5,9 +5,6 @@ use std::time::Instant;
 
 use anyhow::Result;
 use o2o_rl::agents::{Brac, Cql, DiscreteAgent, DoubleDqn, Pbrl};
-use o2o_rl::collect::{CollectConfig, collect};
-use o2o_rl::env::make;
-use o2o_rl::policy::PolicySpec;
 use o2o_rl::replay::Replay;
 use o2o_rl::train::{OfflineAlgo, Preset, TrainConfig};
 use rand::SeedableRng;
@@ -35,17 +32,7 @@ pub fn run(steps: u32, threads: i32) -> Result<u8> {
     }
     tch::set_num_threads(threads);
     tch::manual_seed(0);
-    let mut env = make("FrozenLake-v1:4x4:slippery")?;
-    let cfg = CollectConfig {
-        episodes: 5,
-        successful_only: true,
-        max_attempts: None,
-        seed: 0,
-        policy: PolicySpec::Optimal {
-            value_iteration: Default::default(),
-        },
-    };
-    let ds = collect(env.as_mut(), &cfg, Default::default(), &mut |_| true)?.dataset;
+    let ds = o2o_rl::collect::paper_frozenlake(0)?;
     let replay = Replay::from_dataset(&ds)?;
     let (input, actions) = (replay.encoder().width(), replay.n_actions());
     let device = o2o_rl::device::default_device();

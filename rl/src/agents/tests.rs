@@ -14,19 +14,7 @@ use crate::replay::Replay;
 use crate::train::{OfflineAlgo, Preset, TrainConfig};
 
 fn paper_data() -> Dataset {
-    let mut env = make("FrozenLake-v1:4x4:slippery").unwrap();
-    let cfg = CollectConfig {
-        episodes: 5,
-        successful_only: true,
-        max_attempts: None,
-        seed: 0,
-        policy: PolicySpec::Optimal {
-            value_iteration: Default::default(),
-        },
-    };
-    collect(env.as_mut(), &cfg, Default::default(), &mut |_| true)
-        .unwrap()
-        .dataset
+    crate::collect::paper_frozenlake(0).unwrap()
 }
 
 fn small_cfg(algo: OfflineAlgo) -> TrainConfig {
