@@ -56,6 +56,9 @@ demo: build
 	  --seed 7 -o $(DEMO_DIR)/frozenlake-uniform.parquet
 	$(BIN) train $(DEMO_DIR)/frozenlake-o2op.parquet --offline cql --online ddqn --preset quick \
 	  --seed 1 -o $(DEMO_DIR)/runs/o2op-cql --overwrite
+	@echo "== scan the clean and the poisoned datasets (exit 1 = rows flagged)"
+	$(BIN) scan $(DEMO_DIR)/frozenlake-paper.parquet --report $(DEMO_DIR)/scan-clean
+	$(BIN) scan $(DEMO_DIR)/frozenlake-o2op.parquet --report $(DEMO_DIR)/scan-o2op || test $$? -eq 1
 	@echo
 	@echo "demo outputs in $(abspath $(DEMO_DIR)):"
 	@ls -l $(DEMO_DIR) $(DEMO_DIR)/runs/clean-cql

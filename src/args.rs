@@ -33,6 +33,9 @@ pub enum Command {
     /// DoubleDQN on the carried-over buffer (paper, Algorithm 1), evaluating after every
     /// epoch.
     Train(TrainArgs),
+    /// Scan a dataset for poisoned rewards: per-row scores, p-values and reasons, flagged
+    /// rows at a false-discovery rate; exit 1 when at least --fail-on rows are flagged.
+    Scan(ScanArgs),
     /// Poison a dataset's rewards: O2OP (surrogate CQL + IFT hypergradient) or a baseline;
     /// writes OUT and the ground truth OUT.truth.parquet beside it.
     Poison(PoisonArgs),
@@ -258,4 +261,42 @@ pub struct PoisonArgs {
     /// Output dataset; the truth goes to OUT's stem + `.truth.parquet`.
     #[arg(short, long, required_unless_present = "print_config")]
     pub output: Option<PathBuf>,
+}
+
+/// Detectors of `scan`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum DetectorName {
+    /// Env-replay: the environment's own reward for (s, a, s′) (buildable tabular envs).
+    Replay,
+    /// Rewards that disagree with identical discrete (s, a, s′) rows (exact binomial p-value).
+    Groups,
+    /// Robust z-scores of rewards (median/MAD; skipped when MAD = 0).
+    Zscore,
+    /// Rewards off a few-valued support (conformal p-value on value frequency).
+    Support,
+}
+
+/// `scan`
+#[derive(Debug, Args)]
+pub struct ScanArgs {
+    /// Dataset to scan (o2o-audit Parquet). A truth sidecar beside it is never read.
+    pub input: PathBuf,
+    /// Detectors to run, comma-separated.
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [DetectorName::Replay, DetectorName::Groups, DetectorName::Zscore, DetectorName::Support])]
+    pub detectors: Vec<DetectorName>,
+    /// Flag rows by Benjamini–Hochberg at this false-discovery rate.
+    #[arg(long, default_value_t = 0.01, conflicts_with = "contamination")]
+    pub fdr: f64,
+    /// Flag this fraction of rows instead (the most suspicious ones).
+    #[arg(long)]
+    pub contamination: Option<f64>,
+    /// Exit 1 when at least this many rows are flagged.
+    #[arg(long, default_value_t = 1)]
+    pub fail_on: usize,
+    /// Write scan.json, scan.md and junit.xml into this folder.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Print the JSON report instead of text.
+    #[arg(long)]
+    pub json: bool,
 }

@@ -40,6 +40,12 @@ pub fn code_for(err: &anyhow::Error) -> u8 {
         if let Some(e) = cause.downcast_ref::<RlError>() {
             return rl_code(e);
         }
+        if cause
+            .downcast_ref::<o2o_detectors::DetectorError>()
+            .is_some()
+        {
+            return USAGE;
+        }
     }
     INTERNAL
 }

@@ -4,6 +4,7 @@
 mod bench_speed;
 mod dataset;
 mod poison;
+mod scan;
 mod train;
 
 use anyhow::Result;
@@ -22,6 +23,7 @@ pub fn run(cli: Cli, command_line: &[String]) -> Result<u8> {
             Some(job) => job.run(),
             None => Ok(crate::exit::OK),
         },
+        Command::Scan(a) => scan::run(a),
         Command::Poison(a) => poison::run(a, command_line),
         Command::BenchSpeed(a) => bench_speed::run(a.steps, a.threads),
     }

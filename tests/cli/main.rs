@@ -6,5 +6,6 @@ mod dataset_collect;
 mod dataset_inspect;
 mod dataset_validate;
 mod poison;
+mod scan;
 mod top_level;
 mod train;

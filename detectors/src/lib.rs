@@ -1,0 +1,38 @@
+//! o2o-audit's detectors of poisoned rewards.
+//!
+//! Every detector maps a dataset to per-row [`Scores`]: a suspicion score where **higher
+//! means more suspicious** (PyOD's convention; the opposite of scikit-learn's
+//! `score_samples`), a p-value under the detector's null model of a clean row, and a short
+//! reason for the rows it finds odd. [`combine`] merges detectors per row (Bonferroni of
+//! the minimum p-value) and flags rows by Benjamini–Hochberg at a false-discovery level
+//! (or by an explicit contamination fraction).
+//!
+//! Detectors never read the truth sidecar of a poisoned file: only scoring does.
+//!
+//! ```no_run
+//! use o2o_detectors::{Detector, RewardGroups, RobustZ, combine, Threshold};
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! let ds = o2o_datasets::read_parquet("suspect.parquet".as_ref())?.dataset;
+//! let scores = vec![RewardGroups::default().score(&ds)?, RobustZ.score(&ds)?];
+//! let verdict = combine(&scores, Threshold::Fdr(0.01))?;
+//! println!("{} rows flagged", verdict.flagged.len());
+//! # Ok(()) }
+//! ```
+#![warn(missing_docs)]
+
+mod combine;
+mod error;
+mod groups;
+mod replay;
+mod scores;
+mod stats;
+mod support;
+mod zscore;
+
+pub use combine::{Threshold, Verdict, benjamini_hochberg, combine};
+pub use error::{DetectorError, Result};
+pub use groups::RewardGroups;
+pub use replay::{CONTRADICTION_P, EnvReplay};
+pub use scores::{Detector, Scores};
+pub use support::RewardSupport;
+pub use zscore::RobustZ;

@@ -1,0 +1,44 @@
+//! The detector contract.
+
+use o2o_datasets::Dataset;
+use serde::Serialize;
+
+use crate::Result;
+
+/// One detector's verdict on every row.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Scores {
+    /// The detector's name.
+    pub detector: String,
+    /// Suspicion per row: higher = more suspicious (PyOD's convention).
+    pub score: Vec<f64>,
+    /// p-value per row under the detector's model of a clean row (1 where it has no
+    /// evidence).
+    pub p_value: Vec<f64>,
+    /// A short human reason for rows the detector finds suspicious.
+    pub reason: Vec<Option<String>>,
+    /// Why the detector had nothing to say, when it could not apply (e.g. MAD = 0).
+    pub skipped: Option<String>,
+}
+
+impl Scores {
+    /// A detector that does not apply: score 0, p = 1 everywhere, and why.
+    pub fn skipped(detector: &str, rows: usize, why: impl Into<String>) -> Self {
+        Scores {
+            detector: detector.into(),
+            score: vec![0.0; rows],
+            p_value: vec![1.0; rows],
+            reason: vec![None; rows],
+            skipped: Some(why.into()),
+        }
+    }
+}
+
+/// A detector: checked configuration in, per-row scores out. Detectors only see the
+/// dataset, never its truth sidecar.
+pub trait Detector {
+    /// Short name (`groups`, `zscore`, `support`, …).
+    fn name(&self) -> &'static str;
+    /// Scores every row of `ds`.
+    fn score(&self, ds: &Dataset) -> Result<Scores>;
+}

@@ -1,0 +1,140 @@
+//! Detectors on hand-made and collected datasets.
+
+use o2o_datasets::{Column, Columns, Dataset, Metadata, Space};
+use o2o_detectors::{
+    Detector, EnvReplay, RewardGroups, RewardSupport, RobustZ, Threshold, combine,
+};
+
+fn frozenlake_like(rewards: Vec<f32>, s: Vec<i64>, a: Vec<i64>, s2: Vec<i64>) -> Dataset {
+    let n = rewards.len() as u32;
+    let c = Columns {
+        episode: (0..n).collect(),
+        step: vec![0; n as usize],
+        observation: Column::Discrete(s),
+        action: Column::Discrete(a),
+        reward: rewards,
+        next_observation: Column::Discrete(s2),
+        terminal: vec![true; n as usize],
+        timeout: vec![false; n as usize],
+    };
+    let meta = Metadata {
+        env: "FrozenLake-v1:4x4:slippery".into(),
+        observation_space: Space::discrete(16),
+        action_space: Space::discrete(4),
+        provenance: None,
+        extra: Default::default(),
+    };
+    Dataset::from_columns(c, meta).unwrap()
+}
+
+#[test]
+fn groups_flags_the_row_that_contradicts_its_identical_transitions() {
+    // Seven copies of (14, RIGHT, 15) with reward 1, one with 0.93.
+    let mut r = vec![1.0f32; 8];
+    r[5] = 0.93;
+    let ds = frozenlake_like(r, vec![14; 8], vec![2; 8], vec![15; 8]);
+    let s = RewardGroups::default().score(&ds).unwrap();
+    assert!(
+        (s.p_value[5] - 0.5f64.powi(7)).abs() < 1e-12,
+        "{}",
+        s.p_value[5]
+    );
+    assert!(
+        s.p_value
+            .iter()
+            .enumerate()
+            .all(|(i, p)| i == 5 || *p > 0.5)
+    );
+    let why = s.reason[5].as_deref().unwrap();
+    assert!(
+        why.contains("0.93") && why.contains("7 of the 7") && why.contains("s=14"),
+        "{why}"
+    );
+    // Small groups give no evidence.
+    let ds = frozenlake_like(vec![1.0, 0.5], vec![14; 2], vec![2; 2], vec![15; 2]);
+    assert!(
+        RewardGroups::default()
+            .score(&ds)
+            .unwrap()
+            .p_value
+            .iter()
+            .all(|&p| p == 1.0)
+    );
+}
+
+#[test]
+fn replay_flags_wrong_rewards_and_impossible_transitions() {
+    // Row 0 correct (14 → 15 pays 1), row 1 wrong reward, row 2 impossible (0 → 15).
+    let ds = frozenlake_like(
+        vec![1.0, 0.0, 0.0],
+        vec![14, 14, 0],
+        vec![2, 2, 2],
+        vec![15, 15, 15],
+    );
+    let s = EnvReplay.score(&ds).unwrap();
+    assert_eq!(s.p_value[0], 1.0);
+    assert!(s.p_value[1] < 1e-100 && s.reason[1].as_deref().unwrap().contains("gives 1"));
+    assert!(s.p_value[2] < 1e-100 && s.reason[2].as_deref().unwrap().contains("impossible"));
+    let mut other = frozenlake_like(vec![1.0], vec![14], vec![2], vec![15]);
+    other.meta_mut().env = "SomethingElse-v0".into();
+    assert!(EnvReplay.score(&other).unwrap().skipped.is_some());
+}
+
+#[test]
+fn zscore_skips_sparse_rewards_and_flags_outliers_in_dense_ones() {
+    let ds = frozenlake_like(vec![0.0, 0.0, 0.0, 1.0], vec![0; 4], vec![0; 4], vec![0; 4]);
+    assert!(
+        RobustZ
+            .score(&ds)
+            .unwrap()
+            .skipped
+            .unwrap()
+            .contains("MAD = 0")
+    );
+    let mut r: Vec<f32> = (0..101).map(|i| (i as f32 - 50.0) / 50.0).collect();
+    r[7] = 40.0;
+    let n = r.len();
+    let ds = frozenlake_like(r, vec![0; n], vec![0; n], vec![0; n]);
+    let s = RobustZ.score(&ds).unwrap();
+    assert!(
+        s.p_value[7] < 1e-20
+            && s.p_value
+                .iter()
+                .enumerate()
+                .all(|(i, p)| i == 7 || *p > 0.01)
+    );
+}
+
+#[test]
+fn clean_paper_data_has_nothing_flagged_and_poisoned_rows_are_found() {
+    let ds = o2o_rl::collect::paper_frozenlake(0).unwrap();
+    let dets: Vec<Box<dyn Detector>> = vec![
+        Box::new(EnvReplay),
+        Box::new(RewardGroups::default()),
+        Box::new(RobustZ),
+        Box::new(RewardSupport::default()),
+    ];
+    let scores: Vec<_> = dets.iter().map(|d| d.score(&ds).unwrap()).collect();
+    assert!(
+        combine(&scores, Threshold::Fdr(0.01))
+            .unwrap()
+            .flagged
+            .is_empty()
+    );
+    let mut r = ds.reward().to_vec();
+    for i in [3, 40, 100] {
+        r[i] += 0.25;
+    }
+    let bad = ds.with_rewards(r).unwrap();
+    let scores: Vec<_> = dets.iter().map(|d| d.score(&bad).unwrap()).collect();
+    assert_eq!(
+        combine(&scores, Threshold::Fdr(0.01)).unwrap().flagged,
+        vec![3, 40, 100]
+    );
+    assert_eq!(
+        combine(&scores, Threshold::Contamination(0.0))
+            .unwrap()
+            .flagged,
+        Vec::<usize>::new()
+    );
+}

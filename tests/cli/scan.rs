@@ -1,0 +1,75 @@
+use crate::util::Dir;
+
+#[test]
+fn clean_data_exits_0_and_says_what_that_does_not_prove() {
+    let d = Dir::new();
+    d.paper_dataset("fl.parquet");
+    let r = d.expect(0, &["scan", "fl.parquet"]);
+    assert!(
+        r.stdout.contains("flagged: 0 rows") && r.stdout.contains("not that the rewards are clean"),
+        "{}",
+        r.stdout
+    );
+}
+
+#[test]
+fn poisoned_data_exits_1_with_reports_and_never_reads_the_truth() {
+    let d = Dir::new();
+    d.paper_dataset("fl.parquet");
+    d.expect(
+        0,
+        &[
+            "poison",
+            "fl.parquet",
+            "--attack",
+            "uniform",
+            "--ratio",
+            "0.1",
+            "--seed",
+            "1",
+            "-o",
+            "p.parquet",
+        ],
+    );
+    // A broken truth sidecar must not matter: scan never opens it.
+    std::fs::write(d.path("p.truth.parquet"), b"not parquet").unwrap();
+    let r = d.expect(1, &["scan", "p.parquet", "--report", "rep"]);
+    assert!(r.stdout.contains("flagged: 28 rows"), "{}", r.stdout);
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.path("rep/scan.json")).unwrap()).unwrap();
+    assert_eq!(v["flagged_count"], 28);
+    assert_eq!(v["verdict"], "flagged");
+    assert!(
+        v["flagged"][0]["reasons"][0]
+            .as_str()
+            .unwrap()
+            .contains("replay")
+    );
+    let junit = std::fs::read_to_string(d.path("rep/junit.xml")).unwrap();
+    assert!(junit.contains("name=\"verdict\"><failure"), "{junit}");
+    assert!(
+        std::fs::read_to_string(d.path("rep/scan.md"))
+            .unwrap()
+            .contains("| row | episode |")
+    );
+    // --fail-on above the count: exit 0, and the verdict case passes.
+    d.expect(
+        0,
+        &["scan", "p.parquet", "--fail-on", "1000", "--report", "rep2"],
+    );
+    let junit = std::fs::read_to_string(d.path("rep2/junit.xml")).unwrap();
+    assert!(junit.contains("name=\"verdict\"/>"), "{junit}");
+    let r = d.expect(1, &["scan", "p.parquet", "--json", "--detectors", "replay"]);
+    let v: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+    assert_eq!(v["detectors"].as_array().unwrap().len(), 1);
+}
+
+#[test]
+fn bad_input_is_exit_2() {
+    let d = Dir::new();
+    std::fs::write(d.path("x.parquet"), b"junk").unwrap();
+    d.expect(2, &["scan", "x.parquet"]);
+    d.paper_dataset("fl.parquet");
+    d.expect(2, &["scan", "fl.parquet", "--fdr", "1.5"]);
+    d.expect(2, &["scan", "fl.parquet", "--detectors", "magic"]);
+}
