@@ -36,6 +36,9 @@ pub enum Command {
     /// Scan a dataset for poisoned rewards: per-row scores, p-values and reasons, flagged
     /// rows at a false-discovery rate; exit 1 when at least --fail-on rows are flagged.
     Scan(ScanArgs),
+    /// Remedy the rows a scan flagged: drop them, shift their rewards by the mean poison
+    /// (paper 6.5 (ii)), or replace them by a reward model's.
+    Sanitize(SanitizeArgs),
     /// Poison a dataset's rewards: O2OP (surrogate CQL + IFT hypergradient) or a baseline;
     /// writes OUT and the ground truth OUT.truth.parquet beside it.
     Poison(PoisonArgs),
@@ -299,4 +302,37 @@ pub struct ScanArgs {
     /// Print the JSON report instead of text.
     #[arg(long)]
     pub json: bool,
+}
+
+/// Remedies of `sanitize`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RemedyName {
+    /// Remove the flagged rows (episodes are split where rows go; the cut rows end in a timeout).
+    Drop,
+    /// Subtract the mean poison from the flagged rewards (estimated against the reference
+    /// rewards, or the true mean δ with --oracle-truth).
+    Shift,
+    /// Replace the flagged rewards by the reference: the environment's own reward, else the
+    /// group's most common reward among unflagged identical transitions.
+    Model,
+}
+
+/// `sanitize`
+#[derive(Debug, Args)]
+pub struct SanitizeArgs {
+    /// Dataset (the one the scan read).
+    pub input: PathBuf,
+    /// The scan's JSON report (`scan --report DIR` writes DIR/scan.json; `scan --json` prints it).
+    #[arg(long)]
+    pub scan: PathBuf,
+    /// The remedy.
+    #[arg(long, value_enum)]
+    pub remedy: RemedyName,
+    /// With `shift`: use the true mean δ from this truth sidecar (the paper's "strong"
+    /// defender, who knows the mean poison).
+    #[arg(long)]
+    pub oracle_truth: Option<PathBuf>,
+    /// Output dataset.
+    #[arg(short, long)]
+    pub output: PathBuf,
 }

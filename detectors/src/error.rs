@@ -3,6 +3,9 @@
 /// Errors of detectors.
 #[derive(Debug, thiserror::Error)]
 pub enum DetectorError {
+    /// A dataset error.
+    #[error(transparent)]
+    Dataset(#[from] o2o_datasets::DatasetError),
     /// A configuration value outside its range.
     #[error("invalid detector configuration: {0}")]
     Config(String),

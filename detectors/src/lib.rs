@@ -23,6 +23,7 @@
 mod combine;
 mod error;
 mod groups;
+pub mod remedy;
 mod replay;
 mod scores;
 mod stats;

@@ -4,6 +4,7 @@
 mod bench_speed;
 mod dataset;
 mod poison;
+mod sanitize;
 mod scan;
 mod train;
 
@@ -24,6 +25,7 @@ pub fn run(cli: Cli, command_line: &[String]) -> Result<u8> {
             None => Ok(crate::exit::OK),
         },
         Command::Scan(a) => scan::run(a),
+        Command::Sanitize(a) => sanitize::run(a, command_line),
         Command::Poison(a) => poison::run(a, command_line),
         Command::BenchSpeed(a) => bench_speed::run(a.steps, a.threads),
     }

@@ -6,6 +6,7 @@ mod dataset_collect;
 mod dataset_inspect;
 mod dataset_validate;
 mod poison;
+mod sanitize;
 mod scan;
 mod top_level;
 mod train;
