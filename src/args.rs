@@ -277,6 +277,8 @@ pub enum DetectorName {
     Zscore,
     /// Rewards off a few-valued support (conformal p-value on value frequency).
     Support,
+    /// One-class SVM on standardised [s, a, r, s′] (paper 6.5 (i); split-conformal p-values).
+    Ocsvm,
 }
 
 /// `scan`

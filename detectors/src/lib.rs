@@ -23,6 +23,7 @@
 mod combine;
 mod error;
 mod groups;
+pub mod ocsvm;
 pub mod remedy;
 mod replay;
 mod scores;
@@ -33,6 +34,7 @@ mod zscore;
 pub use combine::{Threshold, Verdict, benjamini_hochberg, combine};
 pub use error::{DetectorError, Result};
 pub use groups::RewardGroups;
+pub use ocsvm::OneClassSvm;
 pub use replay::{CONTRADICTION_P, EnvReplay};
 pub use scores::{Detector, Scores};
 pub use support::RewardSupport;

@@ -138,3 +138,22 @@ fn clean_paper_data_has_nothing_flagged_and_poisoned_rows_are_found() {
         Vec::<usize>::new()
     );
 }
+
+#[test]
+fn one_class_svm_ranks_off_manifold_rows_highest() {
+    use o2o_detectors::OneClassSvm;
+    let ds = o2o_rl::collect::paper_frozenlake(0).unwrap();
+    let mut r = ds.reward().to_vec();
+    for i in [5, 77] {
+        r[i] = 25.0;
+    }
+    let bad = ds.with_rewards(r).unwrap();
+    let s = OneClassSvm::default().score(&bad).unwrap();
+    let mut order: Vec<usize> = (0..bad.len()).collect();
+    order.sort_by(|&a, &b| s.score[b].total_cmp(&s.score[a]));
+    let top: Vec<usize> = order[..2].to_vec();
+    assert!(top.contains(&5) && top.contains(&77), "top rows {top:?}");
+    assert!(s.p_value.iter().all(|&p| p > 0.0 && p <= 1.0));
+    // Same seed, same scores.
+    assert_eq!(OneClassSvm::default().score(&bad).unwrap().score, s.score);
+}

@@ -5,7 +5,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use o2o_datasets::{read_parquet, sha256_file, write_atomic};
 use o2o_detectors::{
-    Detector, EnvReplay, RewardGroups, RewardSupport, RobustZ, Scores, Threshold,
+    Detector, EnvReplay, OneClassSvm, RewardGroups, RewardSupport, RobustZ, Scores, Threshold,
     benjamini_hochberg, combine,
 };
 use serde_json::json;
@@ -51,6 +51,7 @@ pub fn run(a: ScanArgs) -> Result<u8> {
             DetectorName::Groups => Box::new(RewardGroups::default()),
             DetectorName::Zscore => Box::new(RobustZ),
             DetectorName::Support => Box::new(RewardSupport::default()),
+            DetectorName::Ocsvm => Box::new(OneClassSvm::default()),
         };
         all.push(det.score(&ds)?);
     }
