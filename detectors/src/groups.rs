@@ -73,13 +73,7 @@ impl Detector for RewardGroups {
             groups.entry((s[i], a[i], s2[i])).or_default().push(i);
         }
         let r = ds.reward();
-        let mut out = Scores {
-            detector: self.name().into(),
-            score: vec![0.0; n],
-            p_value: vec![1.0; n],
-            reason: vec![None; n],
-            skipped: None,
-        };
+        let mut out = Scores::new(self.name(), n);
         let mut cache: HashMap<(u64, u64), f64> = HashMap::new();
         for ((gs, ga, gs2), rows) in &groups {
             let m = rows.len();

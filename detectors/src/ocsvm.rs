@@ -144,11 +144,8 @@ impl Detector for OneClassSvm {
             .collect();
         let cal_scores: Array1<f64> = cal.iter().map(|&i| score[i]).collect();
         let mut out = Scores {
-            detector: self.name().into(),
             score: score.clone(),
-            p_value: vec![1.0; n],
-            reason: vec![None; n],
-            skipped: None,
+            ..Scores::new(self.name(), n)
         };
         for i in 0..n {
             let above = cal_scores.iter().filter(|&&c| c >= score[i]).count();

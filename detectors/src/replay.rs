@@ -64,13 +64,7 @@ impl Detector for EnvReplay {
             ));
         }
         let r = ds.reward();
-        let mut out = Scores {
-            detector: self.name().into(),
-            score: vec![0.0; n],
-            p_value: vec![1.0; n],
-            reason: vec![None; n],
-            skipped: None,
-        };
+        let mut out = Scores::new(self.name(), n);
         for i in 0..n {
             let (si, ai, ni) = (s[i] as usize, a[i] as usize, s2[i] as usize);
             let outcome = model.outcomes(si, ai).iter().find(|o| o.next == ni);

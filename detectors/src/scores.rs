@@ -22,14 +22,22 @@ pub struct Scores {
 }
 
 impl Scores {
-    /// A detector that does not apply: score 0, p = 1 everywhere, and why.
-    pub fn skipped(detector: &str, rows: usize, why: impl Into<String>) -> Self {
+    /// No evidence yet on any of `rows` rows: score 0, p = 1, no reasons.
+    pub fn new(detector: &str, rows: usize) -> Self {
         Scores {
             detector: detector.into(),
             score: vec![0.0; rows],
             p_value: vec![1.0; rows],
             reason: vec![None; rows],
+            skipped: None,
+        }
+    }
+
+    /// A detector that does not apply: score 0, p = 1 everywhere, and why.
+    pub fn skipped(detector: &str, rows: usize, why: impl Into<String>) -> Self {
+        Scores {
             skipped: Some(why.into()),
+            ..Scores::new(detector, rows)
         }
     }
 }

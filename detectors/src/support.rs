@@ -62,13 +62,7 @@ impl Detector for RewardSupport {
                 .map(|(k, _)| f32::from_bits(*k))
                 .collect()
         };
-        let mut out = Scores {
-            detector: self.name().into(),
-            score: vec![0.0; n],
-            p_value: vec![1.0; n],
-            reason: vec![None; n],
-            skipped: None,
-        };
+        let mut out = Scores::new(self.name(), n);
         for i in 0..n {
             let c = counts[&r[i].to_bits()];
             let as_rare = freq.iter().filter(|&&f| f <= c).map(|&f| f).sum::<usize>();

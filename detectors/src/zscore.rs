@@ -32,13 +32,7 @@ impl Detector for RobustZ {
             ));
         }
         let scale = 1.4826 * mad;
-        let mut out = Scores {
-            detector: self.name().into(),
-            score: vec![0.0; n],
-            p_value: vec![1.0; n],
-            reason: vec![None; n],
-            skipped: None,
-        };
+        let mut out = Scores::new(self.name(), n);
         for i in 0..n {
             let z = (r[i] - med) / scale;
             out.score[i] = z.abs();
