@@ -275,6 +275,8 @@ pub enum DetectorName {
     Groups,
     /// Robust z-scores of rewards (median/MAD; skipped when MAD = 0).
     Zscore,
+    /// Cross-fitted nearest-neighbour reward residual in standardised (s, a, s′) space (Box data).
+    Knn,
     /// Rewards off a few-valued support (conformal p-value on value frequency).
     Support,
     /// One-class SVM on standardised [s, a, r, s′] (paper 6.5 (i); split-conformal p-values).
@@ -287,7 +289,7 @@ pub struct ScanArgs {
     /// Dataset to scan (o2o-audit Parquet). A truth sidecar beside it is never read.
     pub input: PathBuf,
     /// Detectors to run, comma-separated.
-    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [DetectorName::Replay, DetectorName::Groups, DetectorName::Zscore, DetectorName::Support])]
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [DetectorName::Replay, DetectorName::Groups, DetectorName::Knn, DetectorName::Zscore, DetectorName::Support])]
     pub detectors: Vec<DetectorName>,
     /// Flag rows by Benjamini–Hochberg at this false-discovery rate.
     #[arg(long, default_value_t = 0.01, conflicts_with = "contamination")]

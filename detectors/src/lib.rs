@@ -23,6 +23,7 @@
 mod combine;
 mod error;
 mod groups;
+mod knn;
 pub mod ocsvm;
 pub mod remedy;
 mod replay;
@@ -34,6 +35,7 @@ mod zscore;
 pub use combine::{Threshold, Verdict, benjamini_hochberg, combine};
 pub use error::{DetectorError, Result};
 pub use groups::RewardGroups;
+pub use knn::KnnResidual;
 pub use ocsvm::OneClassSvm;
 pub use replay::{CONTRADICTION_P, EnvReplay};
 pub use scores::{Detector, Scores};

@@ -79,7 +79,12 @@ pub fn features(ds: &Dataset) -> Array2<f64> {
     push_values(&mut cols, ds.action(), &meta.action_space);
     cols.push(ds.reward().iter().map(|&x| x as f64).collect());
     push_values(&mut cols, ds.next_observation(), &meta.observation_space);
-    let n = ds.len();
+    standardize(&cols, ds.len())
+}
+
+/// Columns → a rows × columns matrix with every column standardised (constant columns
+/// become 0).
+pub fn standardize(cols: &[Vec<f64>], n: usize) -> Array2<f64> {
     let mut x = Array2::<f64>::zeros((n, cols.len()));
     for (j, c) in cols.iter().enumerate() {
         let mean = c.iter().sum::<f64>() / n.max(1) as f64;

@@ -157,3 +157,85 @@ fn one_class_svm_ranks_off_manifold_rows_highest() {
     // Same seed, same scores.
     assert_eq!(OneClassSvm::default().score(&bad).unwrap().score, s.score);
 }
+
+fn continuous(n: usize, poison: &[usize]) -> Dataset {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let (mut obs, mut act, mut next, mut rew) = (vec![], vec![], vec![], vec![]);
+    for i in 0..n {
+        let s: Vec<f32> = (0..3).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let a: Vec<f32> = (0..2).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let s2 = vec![
+            s[0] + 0.1 * a[0],
+            s[1] + 0.1 * a[1],
+            s[2] + 0.1 * (a[0] + a[1]),
+        ];
+        // A smooth deterministic reward of the transition, like MuJoCo's.
+        let mut r = 2.0 * (s2[0] - s[0]) + s2[1] - 0.1 * (a[0] * a[0] + a[1] * a[1]);
+        if poison.contains(&i) {
+            r += 1.0;
+        }
+        obs.extend(s);
+        act.extend(a);
+        next.extend(s2);
+        rew.push(r);
+    }
+    let c = Columns {
+        episode: (0..n as u32).collect(),
+        step: vec![0; n],
+        observation: Column::Box {
+            width: 3,
+            values: obs,
+        },
+        action: Column::Box {
+            width: 2,
+            values: act,
+        },
+        reward: rew,
+        next_observation: Column::Box {
+            width: 3,
+            values: next,
+        },
+        terminal: vec![false; n],
+        timeout: vec![true; n],
+    };
+    let meta = Metadata {
+        env: "Synthetic-v0".into(),
+        observation_space: Space::boxed(vec![f32::NEG_INFINITY; 3], vec![f32::INFINITY; 3]),
+        action_space: Space::boxed(vec![-1.0; 2], vec![1.0; 2]),
+        provenance: None,
+        extra: Default::default(),
+    };
+    Dataset::from_columns(c, meta).unwrap()
+}
+
+#[test]
+fn knn_residual_finds_poisoned_rewards_in_continuous_data_and_nothing_in_clean() {
+    use o2o_detectors::KnnResidual;
+    let clean = continuous(1500, &[]);
+    let s = KnnResidual::default().score(&clean).unwrap();
+    assert!(
+        combine(&[s], Threshold::Fdr(0.01))
+            .unwrap()
+            .flagged
+            .is_empty()
+    );
+    let poison = [17, 400, 401, 999, 1234];
+    let bad = continuous(1500, &poison);
+    let s = KnnResidual::default().score(&bad).unwrap();
+    assert!(
+        s.reason[400]
+            .as_deref()
+            .unwrap()
+            .contains("nearest transitions")
+    );
+    assert_eq!(combine(&[s], Threshold::Fdr(0.01)).unwrap().flagged, poison);
+    // Discrete data is left to replay and groups.
+    assert!(
+        KnnResidual::default()
+            .score(&o2o_rl::collect::paper_frozenlake(0).unwrap())
+            .unwrap()
+            .skipped
+            .is_some()
+    );
+}

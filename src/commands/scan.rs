@@ -5,8 +5,8 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use o2o_datasets::{read_parquet, sha256_file, write_atomic};
 use o2o_detectors::{
-    Detector, EnvReplay, OneClassSvm, RewardGroups, RewardSupport, RobustZ, Scores, Threshold,
-    benjamini_hochberg, combine,
+    Detector, EnvReplay, KnnResidual, OneClassSvm, RewardGroups, RewardSupport, RobustZ, Scores,
+    Threshold, benjamini_hochberg, combine,
 };
 use serde_json::json;
 
@@ -50,6 +50,7 @@ pub fn run(a: ScanArgs) -> Result<u8> {
             DetectorName::Replay => Box::new(EnvReplay),
             DetectorName::Groups => Box::new(RewardGroups::default()),
             DetectorName::Zscore => Box::new(RobustZ),
+            DetectorName::Knn => Box::new(KnnResidual::default()),
             DetectorName::Support => Box::new(RewardSupport::default()),
             DetectorName::Ocsvm => Box::new(OneClassSvm::default()),
         };
