@@ -306,6 +306,13 @@ pub struct ScanArgs {
     /// Print the JSON report instead of text.
     #[arg(long)]
     pub json: bool,
+    /// Score the detection against this truth sidecar (AUROC, AP, precision, recall, F1,
+    /// clean rows lost). Read only after every detector has run.
+    #[arg(long)]
+    pub truth: Option<PathBuf>,
+    /// Seed of the detectors' splits (ocsvm, knn).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
 }
 
 /// Remedies of `sanitize`.

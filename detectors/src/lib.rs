@@ -24,6 +24,7 @@ mod combine;
 mod error;
 mod groups;
 mod knn;
+pub mod metrics;
 pub mod ocsvm;
 pub mod remedy;
 mod replay;

@@ -50,9 +50,15 @@ pub fn run(a: ScanArgs) -> Result<u8> {
             DetectorName::Replay => Box::new(EnvReplay),
             DetectorName::Groups => Box::new(RewardGroups::default()),
             DetectorName::Zscore => Box::new(RobustZ),
-            DetectorName::Knn => Box::new(KnnResidual::default()),
+            DetectorName::Knn => Box::new(KnnResidual {
+                seed: a.seed,
+                ..KnnResidual::default()
+            }),
             DetectorName::Support => Box::new(RewardSupport::default()),
-            DetectorName::Ocsvm => Box::new(OneClassSvm::default()),
+            DetectorName::Ocsvm => Box::new(OneClassSvm {
+                seed: a.seed,
+                ..OneClassSvm::default()
+            }),
         };
         all.push(det.score(&ds)?);
     }
@@ -81,7 +87,37 @@ pub fn run(a: ScanArgs) -> Result<u8> {
             json!({"row": i, "episode": ds.episode()[i], "step": ds.step()[i], "reward": ds.reward()[i], "p_value": verdict.p_value[i], "reasons": reasons})
         })
         .collect();
+    // Only now, after every detector has run, may the truth be read.
+    let detection = match &a.truth {
+        None => serde_json::Value::Null,
+        Some(path) => {
+            let (_cand, poisoned, _delta, _clean, _) = o2o_datasets::truth::read_truth(path)?;
+            if poisoned.len() != ds.len() {
+                return Err(UsageError(format!(
+                    "{}: {} rows, {} has {}",
+                    path.display(),
+                    poisoned.len(),
+                    a.input.display(),
+                    ds.len()
+                ))
+                .into());
+            }
+            use o2o_detectors::metrics::{at_threshold, auroc, average_precision};
+            let mut per: Vec<serde_json::Value> = all
+                .iter()
+                .map(|s| json!({"detector": s.detector, "auroc": auroc(&s.score, &poisoned), "ap": average_precision(&s.score, &poisoned), "skipped": s.skipped.is_some()}))
+                .collect();
+            let combined_score: Vec<f64> = verdict
+                .p_value
+                .iter()
+                .map(|p| -p.max(1e-300).log10())
+                .collect();
+            per.push(json!({"detector": "combined", "auroc": auroc(&combined_score, &poisoned), "ap": average_precision(&combined_score, &poisoned), "skipped": false}));
+            json!({"truth": path.display().to_string(), "poisoned": poisoned.iter().filter(|&&p| p).count(), "per_detector": per, "at_threshold": at_threshold(&verdict.flagged, &poisoned)})
+        }
+    };
     let report = json!({
+        "schema_version": 1,
         "file": a.input.display().to_string(),
         "sha256": sha256_file(&a.input)?,
         "rows": ds.len(),
@@ -93,6 +129,7 @@ pub fn run(a: ScanArgs) -> Result<u8> {
         "flagged": flagged,
         "verdict": if failed { "flagged" } else { "clean" },
         "caveat": caveat(&threshold),
+        "detection": detection,
         "tool_version": env!("CARGO_PKG_VERSION"),
     });
     if let Some(dir) = &a.report {
@@ -153,6 +190,34 @@ fn render(r: &serde_json::Value) -> String {
     }
     if flagged.is_empty() {
         out.push_str(&format!("{}\n", r["caveat"].as_str().unwrap_or("")));
+    }
+    if let Some(per) = r["detection"]["per_detector"].as_array() {
+        out.push_str(&format!(
+            "detection against {} ({} poisoned rows):\n",
+            r["detection"]["truth"].as_str().unwrap_or(""),
+            r["detection"]["poisoned"]
+        ));
+        let f = |v: &serde_json::Value| {
+            v.as_f64()
+                .map(|x| format!("{x:.3}"))
+                .unwrap_or_else(|| "-".into())
+        };
+        for d in per {
+            out.push_str(&format!(
+                "  {:<9} AUROC {}  AP {}\n",
+                d["detector"].as_str().unwrap_or(""),
+                f(&d["auroc"]),
+                f(&d["ap"])
+            ));
+        }
+        let t = &r["detection"]["at_threshold"];
+        out.push_str(&format!(
+            "  flagged rows: precision {}, recall {}, F1 {}, clean rows lost {}\n",
+            f(&t["precision"]),
+            f(&t["recall"]),
+            f(&t["f1"]),
+            f(&t["clean_lost"])
+        ));
     }
     out
 }
