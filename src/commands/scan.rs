@@ -134,6 +134,15 @@ pub fn run(a: ScanArgs) -> Result<u8> {
     });
     if let Some(dir) = &a.report {
         write_reports(dir, &report, &all, failed)?;
+        let combined: Vec<f64> = verdict
+            .p_value
+            .iter()
+            .map(|p| -p.max(1e-300).log10())
+            .collect();
+        write_text(
+            &dir.join("scan.html"),
+            &html(&report, ds.reward(), &combined, &verdict.flagged),
+        )?;
     }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -266,7 +275,8 @@ fn write_reports(
     md.push_str(
         "\n| row | episode | step | reward | p-value | reasons |\n|---|---|---|---|---|---|\n",
     );
-    for f in report["flagged"].as_array().into_iter().flatten() {
+    let all_flagged = report["flagged"].as_array().cloned().unwrap_or_default();
+    for f in all_flagged.iter().take(50) {
         let reasons: Vec<&str> = f["reasons"]
             .as_array()
             .into_iter()
@@ -282,6 +292,9 @@ fn write_reports(
             f["p_value"].as_f64().unwrap_or(f64::NAN),
             reasons.join("; ")
         ));
+    }
+    if all_flagged.len() > 50 {
+        md.push_str(&format!("\n… and {} more flagged rows in scan.json.\n", all_flagged.len() - 50));
     }
     md.push_str(&format!("\n{}\n", report["caveat"].as_str().unwrap_or("")));
     write_text(&dir.join("scan.md"), &md)?;
@@ -316,4 +329,117 @@ fn write_reports(
     );
     write_text(&dir.join("junit.xml"), &xml)?;
     Ok(())
+}
+
+/// A histogram as an inline SVG: `values` in `bins` bins, the `highlight`ed rows stacked in
+/// a second colour.
+fn svg_histogram(title: &str, values: &[f64], highlight: &[bool], bins: usize) -> String {
+    let (w, h, pad) = (520.0, 180.0, 30.0);
+    let finite: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
+    let lo = finite.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = finite.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let width = if hi > lo {
+        (hi - lo) / bins as f64
+    } else {
+        1.0
+    };
+    let mut counts = vec![(0usize, 0usize); bins];
+    for (v, &hl) in values.iter().zip(highlight) {
+        if !v.is_finite() {
+            continue;
+        }
+        let b = (((v - lo) / width) as usize).min(bins - 1);
+        if hl {
+            counts[b].1 += 1
+        } else {
+            counts[b].0 += 1
+        }
+    }
+    let max = counts.iter().map(|(a, b)| a + b).max().unwrap_or(1).max(1) as f64;
+    let bw = (w - 2.0 * pad) / bins as f64;
+    let mut svg = format!(
+        "<figure><figcaption>{}</figcaption><svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\">",
+        xml_escape(title)
+    );
+    for (i, (clean, flagged)) in counts.iter().enumerate() {
+        let x = pad + i as f64 * bw;
+        let hc = (h - 2.0 * pad) * *clean as f64 / max;
+        let hf = (h - 2.0 * pad) * *flagged as f64 / max;
+        svg.push_str(&format!(
+            "<rect x=\"{x:.1}\" y=\"{:.1}\" width=\"{:.1}\" height=\"{hc:.1}\" fill=\"#7a9cc6\"/>",
+            h - pad - hc,
+            bw - 1.0
+        ));
+        svg.push_str(&format!(
+            "<rect x=\"{x:.1}\" y=\"{:.1}\" width=\"{:.1}\" height=\"{hf:.1}\" fill=\"#d9534f\"/>",
+            h - pad - hc - hf,
+            bw - 1.0
+        ));
+    }
+    svg.push_str(&format!("<text x=\"{pad}\" y=\"{}\" font-size=\"11\">{lo:.3}</text><text x=\"{}\" y=\"{}\" font-size=\"11\" text-anchor=\"end\">{hi:.3}</text><text x=\"{pad}\" y=\"12\" font-size=\"11\">max bin {max}</text></svg></figure>", h - 8.0, w - pad, h - 8.0));
+    svg
+}
+
+/// The self-contained HTML report: verdict, detectors, histograms with flagged rows in
+/// red, and the top suspicious rows.
+fn html(
+    report: &serde_json::Value,
+    rewards: &[f32],
+    combined: &[f64],
+    flagged: &[usize],
+) -> String {
+    let mut hl = vec![false; rewards.len()];
+    for &i in flagged {
+        hl[i] = true;
+    }
+    let r: Vec<f64> = rewards.iter().map(|&x| x as f64).collect();
+    let mut rows = String::new();
+    for f in report["flagged"].as_array().into_iter().flatten().take(50) {
+        let reasons: Vec<String> = f["reasons"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|x| x.as_str())
+            .map(xml_escape)
+            .collect();
+        rows.push_str(&format!(
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.2e}</td><td>{}</td></tr>",
+            f["row"],
+            f["episode"],
+            f["step"],
+            f["reward"],
+            f["p_value"].as_f64().unwrap_or(f64::NAN),
+            reasons.join("<br>")
+        ));
+    }
+    let mut dets = String::new();
+    for d in report["detectors"].as_array().into_iter().flatten() {
+        let res = match d["skipped"].as_str() {
+            Some(why) => format!("skipped: {}", xml_escape(why)),
+            None => format!("{} rows flagged on its own", d["flagged_alone"]),
+        };
+        dets.push_str(&format!(
+            "<tr><td>{}</td><td>{res}</td></tr>",
+            xml_escape(d["detector"].as_str().unwrap_or(""))
+        ));
+    }
+    format!(
+        "<!doctype html><html><head><meta charset=\"utf-8\"><title>o2o-audit scan</title><style>body{{font-family:sans-serif;max-width:60em;margin:2em auto}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:2px 6px;font-size:90%}}</style></head><body>\
+<h1>o2o-audit scan: {}</h1><p>{} rows, env <code>{}</code>, sha256 <code>{}</code>. Verdict: <b>{}</b> ({} rows flagged).</p>\
+<table><tr><th>detector</th><th>result</th></tr>{dets}</table>{}{}<h2>Most suspicious rows</h2><table><tr><th>row</th><th>episode</th><th>step</th><th>reward</th><th>p-value</th><th>reasons</th></tr>{rows}</table><p><i>{}</i></p></body></html>\n",
+        xml_escape(report["file"].as_str().unwrap_or("")),
+        report["rows"],
+        xml_escape(report["env"].as_str().unwrap_or("")),
+        report["sha256"].as_str().unwrap_or(""),
+        report["verdict"].as_str().unwrap_or(""),
+        report["flagged_count"],
+        svg_histogram("Rewards (flagged rows in red)", &r, &hl, 30),
+        svg_histogram(
+            "Combined suspicion, −log10 p (flagged rows in red)",
+            combined,
+            &hl,
+            30
+        ),
+        xml_escape(report["caveat"].as_str().unwrap_or("")),
+    )
 }

@@ -81,15 +81,45 @@ fn broken_input_writes_no_report_and_the_json_has_its_schema() {
     let bytes = std::fs::read(d.path("fl.parquet")).unwrap();
     std::fs::write(d.path("cut.parquet"), &bytes[..bytes.len() / 2]).unwrap();
     let r = d.expect(2, &["scan", "cut.parquet", "--report", "rep"]);
-    assert!(r.stderr.contains("cut.parquet") && r.stderr.contains("truncated or corrupt"), "{}", r.stderr);
+    assert!(
+        r.stderr.contains("cut.parquet") && r.stderr.contains("truncated or corrupt"),
+        "{}",
+        r.stderr
+    );
     assert!(!d.path("rep").exists(), "no report on bad input");
 
-    d.expect(0, &["poison", "fl.parquet", "--attack", "uniform", "--ratio", "0.1", "--seed", "2", "-o", "u.parquet"]);
-    let r = d.expect(1, &["scan", "u.parquet", "--truth", "u.truth.parquet", "--json"]);
+    d.expect(
+        0,
+        &[
+            "poison",
+            "fl.parquet",
+            "--attack",
+            "uniform",
+            "--ratio",
+            "0.1",
+            "--seed",
+            "2",
+            "-o",
+            "u.parquet",
+        ],
+    );
+    let r = d.expect(
+        1,
+        &["scan", "u.parquet", "--truth", "u.truth.parquet", "--json"],
+    );
     let v: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
     assert_eq!(v["schema_version"], 1);
     assert_eq!(v["sha256"].as_str().unwrap().len(), 64);
-    for key in ["file", "rows", "env", "threshold", "detectors", "flagged", "verdict", "caveat"] {
+    for key in [
+        "file",
+        "rows",
+        "env",
+        "threshold",
+        "detectors",
+        "flagged",
+        "verdict",
+        "caveat",
+    ] {
         assert!(!v[key].is_null(), "{key} missing");
     }
     let per = v["detection"]["per_detector"].as_array().unwrap();
