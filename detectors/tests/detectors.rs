@@ -239,3 +239,15 @@ fn knn_residual_finds_poisoned_rewards_in_continuous_data_and_nothing_in_clean()
             .is_some()
     );
 }
+
+/// With k = 1, a row that could see itself would predict its own reward exactly; only a
+/// scored fold that is really excluded exposes the poison.
+#[test]
+fn knn_cross_fitting_excludes_the_scored_rows() {
+    use o2o_detectors::KnnResidual;
+    let bad = continuous(600, &[123]);
+    let s = KnnResidual { k: 1, ..KnnResidual::default() }.score(&bad).unwrap();
+    let best = (0..bad.len()).max_by(|&a, &b| s.score[a].total_cmp(&s.score[b])).unwrap();
+    assert_eq!(best, 123);
+    assert!(s.score[123] > 5.0, "residual z {}", s.score[123]);
+}
