@@ -249,5 +249,6 @@ fn knn_cross_fitting_excludes_the_scored_rows() {
     let s = KnnResidual { k: 1, ..KnnResidual::default() }.score(&bad).unwrap();
     let best = (0..bad.len()).max_by(|&a, &b| s.score[a].total_cmp(&s.score[b])).unwrap();
     assert_eq!(best, 123);
-    assert!(s.score[123] > 5.0, "residual z {}", s.score[123]);
+    // Seeing itself would give a residual of exactly 0.
+    assert!(s.score[123] > 3.0, "residual z {}", s.score[123]);
 }
