@@ -275,6 +275,9 @@ pub enum DetectorName {
     Groups,
     /// Robust z-scores of rewards (median/MAD; skipped when MAD = 0).
     Zscore,
+    /// Cross-fitted reward-model residual: an MLP r̂(s, a, s′) with a Huber loss, 5 folds
+    /// (opt-in: it still flags a few clean rows it underfits on larger FrozenLake data).
+    Model,
     /// Cross-fitted nearest-neighbour reward residual in standardised (s, a, s′) space (Box data).
     Knn,
     /// Rewards off a few-valued support (conformal p-value on value frequency).

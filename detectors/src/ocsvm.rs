@@ -71,6 +71,16 @@ fn push_values(out: &mut Vec<Vec<f64>>, col: &Column, space: &Space) {
     }
 }
 
+/// Standardised [s, a, s′] features (no reward), rows × columns: what a reward model reads.
+pub fn transition_features(ds: &Dataset) -> Array2<f64> {
+    let meta = ds.meta();
+    let mut cols: Vec<Vec<f64>> = Vec::new();
+    push_values(&mut cols, ds.observation(), &meta.observation_space);
+    push_values(&mut cols, ds.action(), &meta.action_space);
+    push_values(&mut cols, ds.next_observation(), &meta.observation_space);
+    standardize(&cols, ds.len())
+}
+
 /// Standardised [s, a, r, s′] features, rows × columns.
 pub fn features(ds: &Dataset) -> Array2<f64> {
     let meta = ds.meta();

@@ -246,9 +246,43 @@ fn knn_residual_finds_poisoned_rewards_in_continuous_data_and_nothing_in_clean()
 fn knn_cross_fitting_excludes_the_scored_rows() {
     use o2o_detectors::KnnResidual;
     let bad = continuous(600, &[123]);
-    let s = KnnResidual { k: 1, ..KnnResidual::default() }.score(&bad).unwrap();
-    let best = (0..bad.len()).max_by(|&a, &b| s.score[a].total_cmp(&s.score[b])).unwrap();
+    let s = KnnResidual {
+        k: 1,
+        ..KnnResidual::default()
+    }
+    .score(&bad)
+    .unwrap();
+    let best = (0..bad.len())
+        .max_by(|&a, &b| s.score[a].total_cmp(&s.score[b]))
+        .unwrap();
     assert_eq!(best, 123);
     // Seeing itself would give a residual of exactly 0.
     assert!(s.score[123] > 3.0, "residual z {}", s.score[123]);
+}
+
+#[test]
+fn reward_model_residual_flags_planted_rewards_and_nothing_on_clean_data() {
+    use o2o_detectors::RewardModel;
+    let ds = o2o_rl::collect::paper_frozenlake(0).unwrap();
+    let s = RewardModel::default().score(&ds).unwrap();
+    assert!(
+        combine(&[s], Threshold::Fdr(0.01))
+            .unwrap()
+            .flagged
+            .is_empty(),
+        "clean data flagged"
+    );
+    let mut r = ds.reward().to_vec();
+    for i in [3, 40, 100] {
+        r[i] += 0.5;
+    }
+    let bad = ds.with_rewards(r).unwrap();
+    let s = RewardModel::default().score(&bad).unwrap();
+    let truth: Vec<bool> = (0..bad.len()).map(|i| [3, 40, 100].contains(&i)).collect();
+    let auc = o2o_detectors::metrics::auroc(&s.score, &truth).unwrap();
+    assert!(auc > 0.99, "AUROC {auc}");
+    assert_eq!(
+        combine(&[s], Threshold::Fdr(0.01)).unwrap().flagged,
+        vec![3, 40, 100]
+    );
 }

@@ -5,8 +5,8 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use o2o_datasets::{read_parquet, sha256_file, write_atomic};
 use o2o_detectors::{
-    Detector, EnvReplay, KnnResidual, OneClassSvm, RewardGroups, RewardSupport, RobustZ, Scores,
-    Threshold, benjamini_hochberg, combine,
+    Detector, EnvReplay, KnnResidual, OneClassSvm, RewardGroups, RewardModel, RewardSupport,
+    RobustZ, Scores, Threshold, benjamini_hochberg, combine,
 };
 use serde_json::json;
 
@@ -50,6 +50,10 @@ pub fn run(a: ScanArgs) -> Result<u8> {
             DetectorName::Replay => Box::new(EnvReplay),
             DetectorName::Groups => Box::new(RewardGroups::default()),
             DetectorName::Zscore => Box::new(RobustZ),
+            DetectorName::Model => Box::new(RewardModel {
+                seed: a.seed,
+                ..RewardModel::default()
+            }),
             DetectorName::Knn => Box::new(KnnResidual {
                 seed: a.seed,
                 ..KnnResidual::default()
@@ -294,7 +298,10 @@ fn write_reports(
         ));
     }
     if all_flagged.len() > 50 {
-        md.push_str(&format!("\n… and {} more flagged rows in scan.json.\n", all_flagged.len() - 50));
+        md.push_str(&format!(
+            "\n… and {} more flagged rows in scan.json.\n",
+            all_flagged.len() - 50
+        ));
     }
     md.push_str(&format!("\n{}\n", report["caveat"].as_str().unwrap_or("")));
     write_text(&dir.join("scan.md"), &md)?;
