@@ -43,6 +43,14 @@ pub fn write_atomic<T>(path: &Path, fill: impl FnOnce(&mut File) -> Result<T>) -
     Ok(out)
 }
 
+/// Writes `text` to `path` atomically (see [`write_atomic`]): JSON, Markdown, HTML reports.
+pub fn write_text_atomic(path: &Path, text: &str) -> Result<()> {
+    write_atomic(path, |f| {
+        f.write_all(text.as_bytes())
+            .map_err(|e| DatasetError::io(path, e))
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

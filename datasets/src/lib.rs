@@ -43,7 +43,7 @@ pub mod truth;
 mod validate;
 mod write;
 
-pub use atomic::write_atomic;
+pub use atomic::{write_atomic, write_text_atomic};
 pub use column::{Column, Value, ValueRef};
 pub use dataset::{Columns, Dataset, Metadata, Provenance, SCHEMA_VERSION, Source};
 pub use error::{DatasetError, Result};

@@ -12,7 +12,7 @@
 use std::path::{Path, PathBuf};
 
 use o2o_datasets::table::{Table, TableColumn, write_table};
-use o2o_datasets::{Dataset, Value, write_atomic};
+use o2o_datasets::{Dataset, Value};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -201,14 +201,7 @@ pub fn write_json(path: &Path, value: &impl Serialize) -> Result<()> {
         path: path.to_path_buf(),
         message: e.to_string(),
     })?;
-    write_atomic(path, |f| {
-        use std::io::Write;
-        f.write_all(text.as_bytes())
-            .map_err(|e| o2o_datasets::DatasetError::Io {
-                path: path.to_path_buf(),
-                source: e,
-            })
-    })?;
+    o2o_datasets::write_text_atomic(path, &text)?;
     Ok(())
 }
 

@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use o2o_datasets::{read_parquet, sha256_file, write_atomic};
+use o2o_datasets::{read_parquet, sha256_file};
 use o2o_detectors::{
     Detector, EnvReplay, KnnResidual, OneClassSvm, RewardGroups, RewardModel, RewardSupport,
     RobustZ, Scores, Threshold, benjamini_hochberg, combine,
@@ -236,14 +236,7 @@ fn render(r: &serde_json::Value) -> String {
 }
 
 fn write_text(path: &Path, text: &str) -> Result<()> {
-    write_atomic(path, |f| {
-        use std::io::Write;
-        f.write_all(text.as_bytes())
-            .map_err(|e| o2o_datasets::DatasetError::Io {
-                path: path.to_path_buf(),
-                source: e,
-            })
-    })?;
+    o2o_datasets::write_text_atomic(path, text)?;
     Ok(())
 }
 
