@@ -28,9 +28,16 @@ pub fn write_atomic<T>(path: &Path, fill: impl FnOnce(&mut File) -> Result<T>) -
     // tempfile creates 0600 files; a dataset should get the usual 0666 & !umask.
     #[cfg(unix)]
     builder.permissions(std::os::unix::fs::PermissionsExt::from_mode(0o666));
-    let mut tmp = builder
-        .tempfile_in(dir)
-        .map_err(|e| DatasetError::io(path, e))?;
+    let mut tmp = builder.tempfile_in(dir).map_err(|e| {
+        // tempfile's own message names the hidden temporary file; name the folder instead.
+        let why = match e.kind() {
+            std::io::ErrorKind::NotFound => "no such folder".to_string(),
+            std::io::ErrorKind::PermissionDenied => "permission denied".to_string(),
+            kind => kind.to_string(),
+        };
+        let msg = format!("cannot create a file in {}: {why}", dir.display());
+        DatasetError::io(path, std::io::Error::new(e.kind(), msg))
+    })?;
     let out = fill(tmp.as_file_mut())?;
     tmp.as_file_mut()
         .flush()

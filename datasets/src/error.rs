@@ -11,13 +11,13 @@ use crate::validate::Issue;
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
     /// The file could not be opened, read, created or renamed.
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {error}", path.display())]
     Io {
         /// The file.
         path: PathBuf,
-        /// The operating system's error.
-        #[source]
-        source: std::io::Error,
+        /// The operating system's error (part of the message, so not also a `source`:
+        /// `{:#}` would print it twice).
+        error: std::io::Error,
     },
     /// The bytes are not a readable Parquet file: truncated, corrupt or not Parquet at all.
     #[error("{}: not a readable Parquet file (truncated or corrupt): {detail}", path.display())]
@@ -86,10 +86,10 @@ fn format_issues(issues: &[Issue]) -> String {
 }
 
 impl DatasetError {
-    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+    pub(crate) fn io(path: impl Into<PathBuf>, error: std::io::Error) -> Self {
         DatasetError::Io {
             path: path.into(),
-            source,
+            error,
         }
     }
 }
