@@ -17,7 +17,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::ocsvm::standardize;
-use crate::stats::{median, normal_two_sided};
+use crate::stats::median;
 use crate::{Detector, DetectorError, Result, Scores};
 
 /// Settings of [`KnnResidual`].
@@ -142,18 +142,16 @@ impl Detector for KnnResidual {
             return Ok(Scores::skipped(self.name(), n, "residual MAD = 0"));
         }
         let sigma = 1.4826 * mad;
-        let mut out = Scores::new(self.name(), n);
-        for i in 0..n {
-            let z = resid[i] / sigma;
-            out.score[i] = z.abs();
-            out.p_value[i] = normal_two_sided(z);
-            if z.abs() > 4.0 {
-                out.reason[i] = Some(format!(
+        Ok(Scores::from_residuals(
+            self.name(),
+            &resid,
+            sigma,
+            |i, z| {
+                format!(
                     "reward {} where its {} nearest transitions suggest {:.4} ({z:.1} robust σ)",
                     r[i], self.k, pred[i]
-                ));
-            }
-        }
-        Ok(out)
+                )
+            },
+        ))
     }
 }

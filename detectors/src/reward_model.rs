@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn, nn::Module, nn::OptimizerConfig};
 
 use crate::ocsvm::transition_features;
-use crate::stats::{median, normal_two_sided};
+use crate::stats::median;
 use crate::{Detector, DetectorError, Result, Scores};
 
 /// Settings of [`RewardModel`].
@@ -152,18 +152,16 @@ impl Detector for RewardModel {
         let sigma = (1.4826 * median(&resid.iter().map(|e| e.abs()).collect::<Vec<_>>()))
             .max(self.floor * range)
             .max(1e-12);
-        let mut out = Scores::new(self.name(), n);
-        for i in 0..n {
-            let z = resid[i] / sigma;
-            out.score[i] = z.abs();
-            out.p_value[i] = normal_two_sided(z);
-            if z.abs() > 4.0 {
-                out.reason[i] = Some(format!(
+        Ok(Scores::from_residuals(
+            self.name(),
+            &resid,
+            sigma,
+            |i, z| {
+                format!(
                     "reward {} where a cross-fitted reward model predicts {:.4} ({z:.1} σ)",
                     r[i], pred[i]
-                ));
-            }
-        }
-        Ok(out)
+                )
+            },
+        ))
     }
 }

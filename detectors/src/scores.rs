@@ -33,6 +33,26 @@ impl Scores {
         }
     }
 
+    /// Scores from residuals under a normal model: score |e/σ|, p = P(|Z| ≥ |e/σ|), and
+    /// `reason(row, z)` for rows beyond 4 σ.
+    pub fn from_residuals(
+        detector: &str,
+        resid: &[f64],
+        sigma: f64,
+        reason: impl Fn(usize, f64) -> String,
+    ) -> Self {
+        let mut out = Scores::new(detector, resid.len());
+        for (i, e) in resid.iter().enumerate() {
+            let z = e / sigma;
+            out.score[i] = z.abs();
+            out.p_value[i] = crate::stats::normal_two_sided(z);
+            if z.abs() > 4.0 {
+                out.reason[i] = Some(reason(i, z));
+            }
+        }
+        out
+    }
+
     /// A detector that does not apply: score 0, p = 1 everywhere, and why.
     pub fn skipped(detector: &str, rows: usize, why: impl Into<String>) -> Self {
         Scores {
