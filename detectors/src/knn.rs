@@ -16,7 +16,7 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::ocsvm::standardize;
+use crate::ocsvm::{push_values, standardize};
 use crate::stats::median;
 use crate::{Detector, DetectorError, Result, Scores};
 
@@ -46,25 +46,6 @@ impl Default for KnnResidual {
     }
 }
 
-fn box_columns(c: &Column, out: &mut Vec<Vec<f64>>) -> bool {
-    match c {
-        Column::Box { width, values } => {
-            for j in 0..*width {
-                out.push(
-                    values
-                        .iter()
-                        .skip(j)
-                        .step_by(*width)
-                        .map(|&x| x as f64)
-                        .collect(),
-                );
-            }
-            true
-        }
-        Column::Discrete(_) => false,
-    }
-}
-
 impl Detector for KnnResidual {
     fn name(&self) -> &'static str {
         "knn"
@@ -77,21 +58,21 @@ impl Detector for KnnResidual {
             ));
         }
         let n = ds.len();
-        let mut cols = Vec::new();
-        if !box_columns(ds.observation(), &mut cols) {
+        let meta = ds.meta();
+        if !matches!(ds.observation(), Column::Box { .. }) {
             return Ok(Scores::skipped(
                 self.name(),
                 n,
                 "discrete observations: see `replay` and `groups`",
             ));
         }
+        let mut cols = Vec::new();
+        push_values(&mut cols, ds.observation(), &meta.observation_space);
         match ds.action() {
-            Column::Box { .. } => {
-                box_columns(ds.action(), &mut cols);
-            }
+            Column::Box { .. } => push_values(&mut cols, ds.action(), &meta.action_space),
             Column::Discrete(v) => cols.push(v.iter().map(|&x| x as f64).collect()),
         }
-        box_columns(ds.next_observation(), &mut cols);
+        push_values(&mut cols, ds.next_observation(), &meta.observation_space);
         if n < self.folds * (self.k + 1) {
             return Ok(Scores::skipped(
                 self.name(),

@@ -44,7 +44,9 @@ impl Default for OneClassSvm {
     }
 }
 
-fn push_values(out: &mut Vec<Vec<f64>>, col: &Column, space: &Space) {
+/// Appends `col`'s values as feature columns: one-hot for Discrete, one column per float
+/// for Box.
+pub(crate) fn push_values(out: &mut Vec<Vec<f64>>, col: &Column, space: &Space) {
     match (col, space) {
         (Column::Discrete(v), Space::Discrete { n, start }) => {
             for k in 0..*n as i64 {
