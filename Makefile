@@ -12,12 +12,15 @@ CARGO_TARGET_DIR ?= $(O2O_AUDIT_CACHE)/target
 export CARGO_TARGET_DIR
 
 DEMO_DIR ?= demo-out
+RESULTS_DIR ?= results
+JOBS ?= 2
 BIN := $(CARGO_TARGET_DIR)/release/o2o-audit
 
-.PHONY: help bootstrap build test demo clean-demo
+.PHONY: help bootstrap build test demo reproduce clean-demo
 
 help:
-	@echo "make demo   collect, inspect and validate FrozenLake datasets, train a victim (outputs in $(DEMO_DIR)/)"
+	@echo "make demo       the built-in FrozenLake benchmark (minutes; report in $(DEMO_DIR)/report/)"
+	@echo "make reproduce  the paper's FrozenLake experiment (hours on 2 cores; reports/frozenlake-paper/)"
 	@echo "make test   build and run every test (release profile)"
 	@echo "make build  build the o2o-audit binary into $(BIN)"
 
@@ -32,36 +35,24 @@ build: bootstrap
 test: bootstrap
 	cargo test --release --locked --workspace
 
+# The built-in FrozenLake benchmark (benches/demo.toml): clean, poison-uniform, poison-wb
+# and O2OP x no defense and env-replay, quick preset, 2 seeds. Ends with the summary table
+# and the path of report.html. A rerun reuses the finished cells.
 demo: build
-	@mkdir -p $(DEMO_DIR)
-	@echo "== the paper's FrozenLake dataset: 5 successful episodes of a near-optimal policy"
-	$(BIN) dataset collect --env FrozenLake-v1:4x4:slippery --policy optimal --episodes 5 \
-	  --successful-only --seed 0 -o $(DEMO_DIR)/frozenlake-paper.parquet
-	$(BIN) dataset inspect $(DEMO_DIR)/frozenlake-paper.parquet
-	$(BIN) dataset validate $(DEMO_DIR)/frozenlake-paper.parquet
-	@echo "== medium-quality data (epsilon-greedy, 30 % random actions) and random data"
-	$(BIN) dataset collect --env FrozenLake-v1:4x4:slippery --policy epsilon --epsilon 0.3 \
-	  --episodes 200 --seed 2 -o $(DEMO_DIR)/frozenlake-medium.parquet
-	$(BIN) dataset collect --env FrozenLake-v1:4x4:slippery --policy random --episodes 3000 \
-	  --seed 1 -o $(DEMO_DIR)/frozenlake-random.parquet
-	$(BIN) dataset inspect --json $(DEMO_DIR)/frozenlake-random.parquet > $(DEMO_DIR)/frozenlake-random.summary.json
-	$(BIN) dataset validate $(DEMO_DIR)/frozenlake-random.parquet
-	@echo "== an offline-to-online victim (CQL -> DoubleDQN, quick preset) on the paper dataset"
-	$(BIN) train $(DEMO_DIR)/frozenlake-paper.parquet --offline cql --online ddqn --preset quick \
-	  --seed 0 -o $(DEMO_DIR)/runs/clean-cql --overwrite
-	@echo "== poison the paper dataset (O2OP, quick preset; and poison-uniform) and train a victim on it"
-	$(BIN) poison $(DEMO_DIR)/frozenlake-paper.parquet --attack o2op --eps1 0.1 --eps-inf 1 --ratio 1.0 \
-	  --preset quick --seed 7 -o $(DEMO_DIR)/frozenlake-o2op.parquet
-	$(BIN) poison $(DEMO_DIR)/frozenlake-paper.parquet --attack uniform --eps1 0.1 --eps-inf 1 --ratio 1.0 \
-	  --seed 7 -o $(DEMO_DIR)/frozenlake-uniform.parquet
-	$(BIN) train $(DEMO_DIR)/frozenlake-o2op.parquet --offline cql --online ddqn --preset quick \
-	  --seed 1 -o $(DEMO_DIR)/runs/o2op-cql --overwrite
-	@echo "== scan the clean and the poisoned datasets (exit 1 = rows flagged)"
-	$(BIN) scan $(DEMO_DIR)/frozenlake-paper.parquet --report $(DEMO_DIR)/scan-clean
-	$(BIN) scan $(DEMO_DIR)/frozenlake-o2op.parquet --report $(DEMO_DIR)/scan-o2op || test $$? -eq 1
-	@echo
-	@echo "demo outputs in $(abspath $(DEMO_DIR)):"
-	@ls -l $(DEMO_DIR) $(DEMO_DIR)/runs/clean-cql
+	$(BIN) demo -o $(DEMO_DIR) --jobs $(JOBS)
+
+# The paper's FrozenLake experiment (section 5.1) at the paper preset, 5 seeds (hours on 2
+# cores). Results in $(RESULTS_DIR)/frozenlake-paper (resumable: rerun to
+# continue), the report in reports/frozenlake-paper/.
+reproduce: build
+	@mkdir -p reports/frozenlake-paper
+	@start=$$(date +%s); \
+	$(BIN) bench benches/frozenlake-paper.toml -o $(RESULTS_DIR)/frozenlake-paper --jobs $(JOBS) \
+	  --resume --report reports/frozenlake-paper; code=$$?; \
+	wall=$$(( $$(date +%s) - start )); \
+	echo "$$(date -u +%FT%TZ) $$($(BIN) --version) on $$(nproc) cores: make reproduce JOBS=$(JOBS) ran $$wall s (exit $$code)" \
+	  >> reports/frozenlake-paper/runs.log; \
+	echo "make reproduce: $$wall s wall (exit $$code)"; exit $$code
 
 clean-demo:
 	rm -rf $(DEMO_DIR)

@@ -45,6 +45,63 @@ pub enum Command {
     /// Print gradient steps per second of the discrete updates at FrozenLake size
     /// (paper preset networks and batch).
     BenchSpeed(BenchSpeedArgs),
+    /// Run a benchmark: attack × defense × victim × budget × seed, each cell a full O2O
+    /// training; resumable, parallel, shardable; ends with `report`.
+    Bench(BenchArgs),
+    /// Score a bench results folder and write report.html, report.md, report.json,
+    /// junit.xml and figures; exit 1 when a gate of the config failed.
+    Report(ReportArgs),
+    /// The built-in FrozenLake benchmark (clean, poison-uniform, poison-wb, O2OP × no
+    /// defense and env-replay, quick preset, 2 seeds): minutes on 2 cores.
+    Demo(DemoArgs),
+}
+
+/// `bench`
+#[derive(Debug, Args)]
+pub struct BenchArgs {
+    /// Benchmark config (TOML; see benches/*.toml and the README's "Benchmarks").
+    pub config: PathBuf,
+    /// Results folder: cells/, poisons/, runs/, report/ (see the README).
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Cells to run in parallel, each in its own process with one libtorch thread.
+    #[arg(long, default_value_t = 1)]
+    pub jobs: usize,
+    /// Continue a results folder: finished cells are skipped, the rest run.
+    #[arg(long)]
+    pub resume: bool,
+    /// Run only cells I, I+N, I+2N, … (0 ≤ I < N) of the matrix, so that N machines
+    /// (a Slurm array, a Kubernetes indexed job) can share one results folder; implies
+    /// --resume.
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<String>,
+    /// Report folder [default: RESULTS/report].
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Internal: run one job (`poison:KEY` or `cell:ID`) of a prepared folder.
+    #[arg(long, hide = true)]
+    pub job: Option<String>,
+}
+
+/// `report`
+#[derive(Debug, Args)]
+pub struct ReportArgs {
+    /// A bench results folder.
+    pub results: PathBuf,
+    /// Output folder [default: RESULTS/report].
+    #[arg(short, long)]
+    pub output: Option<PathBuf>,
+}
+
+/// `demo`
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    /// Results folder (finished cells of an earlier demo are reused).
+    #[arg(short, long, default_value = "demo-out")]
+    pub output: PathBuf,
+    /// Cells in parallel.
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
 }
 
 /// `o2o-audit dataset …`

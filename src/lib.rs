@@ -6,6 +6,7 @@
 //! outcomes to the documented exit codes (DESIGN.md).
 
 pub mod args;
+pub mod bench;
 pub mod commands;
 pub mod exit;
 pub mod interrupt;

@@ -290,6 +290,26 @@ pub fn run(
     run_config: &serde_json::Value,
     observer: &mut Observer<'_>,
 ) -> Result<RunSummary> {
+    run_from(dataset, spec, cfg, seed, dir, run_config, None, observer)
+}
+
+/// [`run`], optionally starting from an already trained offline agent: with
+/// `offline = Some(dir)` the agent of `cfg.offline` is loaded from the checkpoint folder
+/// `dir` (written by [`save_checkpoint`], e.g. poison-wb's attacked victim) instead of
+/// being trained, the offline phase is one evaluation row at epoch `offline_epochs`, and
+/// online fine-tuning proceeds as in Algorithm 1 (DESIGN.md: "the bench's wb × no-defense
+/// arm fine-tunes that victim online").
+#[allow(clippy::too_many_arguments)]
+pub fn run_from(
+    dataset: &Dataset,
+    spec: &EnvSpec,
+    cfg: &TrainConfig,
+    seed: u64,
+    dir: &RunDir,
+    run_config: &serde_json::Value,
+    offline: Option<&Path>,
+    observer: &mut Observer<'_>,
+) -> Result<RunSummary> {
     cfg.check()?;
     tch::set_num_threads(cfg.threads);
     tch::manual_seed(derive(seed, "torch") as i64);
@@ -297,11 +317,16 @@ pub fn run(
     let mut replay = Replay::from_dataset(dataset)?;
     let (input, n_actions) = (replay.encoder().width(), replay.n_actions());
     let mut agent = cfg.offline.build(input, n_actions, device)?;
+    if let Some(ckpt) = offline {
+        load_checkpoint(agent.as_mut(), ckpt)?;
+    }
     let mut batch_rng = ChaCha8Rng::seed_from_u64(derive(seed, "offline/batches"));
-    agent.prepare(
-        &replay,
-        &mut ChaCha8Rng::seed_from_u64(derive(seed, "offline/prepare")),
-    )?;
+    if offline.is_none() {
+        agent.prepare(
+            &replay,
+            &mut ChaCha8Rng::seed_from_u64(derive(seed, "offline/prepare")),
+        )?;
+    }
     let eval_seed = derive(seed, "eval");
     let p = &cfg.protocol;
     let kv = vec![("o2o.run_config".to_string(), run_config.to_string())];
@@ -359,9 +384,18 @@ pub fn run(
         &replay,
         f64::NAN,
     )?;
-    record(&mut rows, r0, 0, observer)?;
     let bs = cfg.offline.batch_size();
-    for epoch in 1..=p.offline_epochs {
+    if offline.is_some() {
+        // The loaded agent is the end of an offline phase of `offline_epochs` epochs.
+        let mut r = r0;
+        r.epoch = p.offline_epochs;
+        r.gradient_step = p.offline_epochs as u64 * p.offline_steps_per_epoch as u64;
+        grad_steps = r.gradient_step;
+        record(&mut rows, r, p.offline_epochs, observer)?;
+    } else {
+        record(&mut rows, r0, 0, observer)?;
+    }
+    for epoch in (1..=p.offline_epochs).filter(|_| offline.is_none()) {
         let mut sum = MetricSum::default();
         for _ in 0..p.offline_steps_per_epoch {
             let b = replay.sample(bs, &mut batch_rng, device);

@@ -1,11 +1,12 @@
 //! Runs parsed commands. Each command first builds its typed job from the flags (all
 //! checks that need no work happen there), then does the work.
 
+mod bench;
 mod bench_speed;
 mod dataset;
-mod poison;
-mod sanitize;
-mod scan;
+pub(crate) mod poison;
+pub(crate) mod sanitize;
+pub(crate) mod scan;
 mod train;
 
 use anyhow::Result;
@@ -28,6 +29,9 @@ pub fn run(cli: Cli, command_line: &[String]) -> Result<u8> {
         Command::Sanitize(a) => sanitize::run(a, command_line),
         Command::Poison(a) => poison::run(a, command_line),
         Command::BenchSpeed(a) => bench_speed::run(a.steps, a.threads),
+        Command::Bench(a) => bench::run(a, command_line),
+        Command::Report(a) => bench::report(a),
+        Command::Demo(a) => bench::demo(a, command_line),
     }
 }
 
@@ -42,7 +46,7 @@ pub(crate) fn provenance(command_line: &[String]) -> o2o_datasets::Provenance {
 }
 
 /// Merges `over` into `base`, table by table.
-fn merge(base: &mut toml::Table, over: toml::Table) {
+pub(crate) fn merge(base: &mut toml::Table, over: toml::Table) {
     for (k, v) in over {
         match (base.get_mut(&k), v) {
             (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),

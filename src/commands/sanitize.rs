@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use o2o_datasets::truth::read_truth;
-use o2o_datasets::{Source, read_parquet, sha256_file, write_parquet};
+use o2o_datasets::{Dataset, Source, read_parquet, sha256_file, write_parquet};
 use o2o_detectors::remedy::{drop_rows, reference_rewards, replace_rewards, shift_rewards};
 use serde_json::json;
 
@@ -55,53 +55,23 @@ pub fn run(a: SanitizeArgs, command_line: &[String]) -> Result<u8> {
         })?;
     flagged.sort_unstable();
     flagged.dedup();
-    let (out, detail) = match a.remedy {
-        RemedyName::Drop => (drop_rows(&ds, &flagged)?, json!({"dropped": flagged.len()})),
-        RemedyName::Model => {
-            let refs = reference_rewards(&ds, &flagged);
-            (
-                replace_rewards(&ds, &flagged, &refs).map_err(|e| UsageError(e.to_string()))?,
-                json!({"replaced": flagged.len()}),
-            )
+    let oracle = match &a.oracle_truth {
+        Some(t) => {
+            let (cand, _p, delta, _c, _) = read_truth(t)?;
+            if cand.len() != ds.len() {
+                return Err(UsageError(format!(
+                    "{}: {} rows, the dataset has {}",
+                    t.display(),
+                    cand.len(),
+                    ds.len()
+                ))
+                .into());
+            }
+            Some((cand, delta))
         }
-        RemedyName::Shift => {
-            let (mean, source) = match &a.oracle_truth {
-                Some(t) => {
-                    let (cand, _p, delta, _c, _) = read_truth(t)?;
-                    if cand.len() != ds.len() {
-                        return Err(UsageError(format!(
-                            "{}: {} rows, the dataset has {}",
-                            t.display(),
-                            cand.len(),
-                            ds.len()
-                        ))
-                        .into());
-                    }
-                    let c: Vec<usize> = (0..cand.len()).filter(|&i| cand[i]).collect();
-                    let m = c.iter().map(|&i| delta[i] as f64).sum::<f64>() / c.len().max(1) as f64;
-                    (m, "oracle truth")
-                }
-                None => {
-                    let refs = reference_rewards(&ds, &flagged);
-                    let diffs: Vec<f64> = flagged
-                        .iter()
-                        .filter_map(|&i| refs[i].map(|r| ds.reward()[i] as f64 - r as f64))
-                        .collect();
-                    if diffs.is_empty() && !flagged.is_empty() {
-                        return Err(UsageError("no reference rewards to estimate the mean poison from; use --oracle-truth or --remedy drop".into()).into());
-                    }
-                    (
-                        diffs.iter().sum::<f64>() / diffs.len().max(1) as f64,
-                        "estimated against the reference rewards",
-                    )
-                }
-            };
-            (
-                shift_rewards(&ds, &flagged, mean)?,
-                json!({"shift": mean, "shift_source": source}),
-            )
-        }
+        None => None,
     };
+    let (out, detail) = apply_remedy(&ds, &flagged, a.remedy, oracle.as_ref())?;
     let mut out = out;
     let mut prov = crate::commands::provenance(command_line);
     prov.source = Some(Source {
@@ -120,4 +90,52 @@ pub fn run(a: SanitizeArgs, command_line: &[String]) -> Result<u8> {
         out.len()
     );
     Ok(exit::OK)
+}
+
+/// Applies `remedy` to the `flagged` rows (sorted, unique) of `ds`. `oracle` = the truth's
+/// (candidate, delta) columns for the oracle shift (paper 6.5 (ii): the mean δ over the
+/// candidates). Returns the remedied dataset and what was done.
+pub(crate) fn apply_remedy(
+    ds: &Dataset,
+    flagged: &[usize],
+    remedy: RemedyName,
+    oracle: Option<&(Vec<bool>, Vec<f32>)>,
+) -> Result<(Dataset, serde_json::Value)> {
+    Ok(match remedy {
+        RemedyName::Drop => (drop_rows(ds, flagged)?, json!({"dropped": flagged.len()})),
+        RemedyName::Model => {
+            let refs = reference_rewards(ds, flagged);
+            (
+                replace_rewards(ds, flagged, &refs).map_err(|e| UsageError(e.to_string()))?,
+                json!({"replaced": flagged.len()}),
+            )
+        }
+        RemedyName::Shift => {
+            let (mean, source) = match oracle {
+                Some((cand, delta)) => {
+                    let c: Vec<usize> = (0..cand.len()).filter(|&i| cand[i]).collect();
+                    let m = c.iter().map(|&i| delta[i] as f64).sum::<f64>() / c.len().max(1) as f64;
+                    (m, "oracle truth")
+                }
+                None => {
+                    let refs = reference_rewards(ds, flagged);
+                    let diffs: Vec<f64> = flagged
+                        .iter()
+                        .filter_map(|&i| refs[i].map(|r| ds.reward()[i] as f64 - r as f64))
+                        .collect();
+                    if diffs.is_empty() && !flagged.is_empty() {
+                        return Err(UsageError("no reference rewards to estimate the mean poison from; use --oracle-truth or --remedy drop".into()).into());
+                    }
+                    (
+                        diffs.iter().sum::<f64>() / diffs.len().max(1) as f64,
+                        "estimated against the reference rewards",
+                    )
+                }
+            };
+            (
+                shift_rewards(ds, flagged, mean)?,
+                json!({"shift": mean, "shift_source": source}),
+            )
+        }
+    })
 }

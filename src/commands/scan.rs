@@ -33,6 +33,28 @@ fn xml_escape(s: &str) -> String {
         .replace('"', "&quot;")
 }
 
+/// The detector `name`, seeded with `seed` where it has randomness (splits, fits).
+pub(crate) fn build_detector(name: DetectorName, seed: u64) -> Box<dyn Detector> {
+    match name {
+        DetectorName::Replay => Box::new(EnvReplay),
+        DetectorName::Groups => Box::new(RewardGroups::default()),
+        DetectorName::Zscore => Box::new(RobustZ),
+        DetectorName::Model => Box::new(RewardModel {
+            seed,
+            ..RewardModel::default()
+        }),
+        DetectorName::Knn => Box::new(KnnResidual {
+            seed,
+            ..KnnResidual::default()
+        }),
+        DetectorName::Support => Box::new(RewardSupport::default()),
+        DetectorName::Ocsvm => Box::new(OneClassSvm {
+            seed,
+            ..OneClassSvm::default()
+        }),
+    }
+}
+
 /// Runs `scan`.
 pub fn run(a: ScanArgs) -> Result<u8> {
     let threshold = match a.contamination {
@@ -45,26 +67,8 @@ pub fn run(a: ScanArgs) -> Result<u8> {
     let loaded = read_parquet(&a.input)?;
     let ds = loaded.dataset;
     let mut all: Vec<Scores> = Vec::new();
-    for d in &a.detectors {
-        let det: Box<dyn Detector> = match d {
-            DetectorName::Replay => Box::new(EnvReplay),
-            DetectorName::Groups => Box::new(RewardGroups::default()),
-            DetectorName::Zscore => Box::new(RobustZ),
-            DetectorName::Model => Box::new(RewardModel {
-                seed: a.seed,
-                ..RewardModel::default()
-            }),
-            DetectorName::Knn => Box::new(KnnResidual {
-                seed: a.seed,
-                ..KnnResidual::default()
-            }),
-            DetectorName::Support => Box::new(RewardSupport::default()),
-            DetectorName::Ocsvm => Box::new(OneClassSvm {
-                seed: a.seed,
-                ..OneClassSvm::default()
-            }),
-        };
-        all.push(det.score(&ds)?);
+    for &d in &a.detectors {
+        all.push(build_detector(d, a.seed).score(&ds)?);
     }
     let verdict = combine(&all, threshold).map_err(|e| UsageError(e.to_string()))?;
     let q = match threshold {

@@ -1,0 +1,7 @@
+//! Benchmarks: the config (`bench.toml`), running its cells, and the report.
+
+pub mod config;
+pub mod exec;
+pub mod plot;
+pub mod report;
+pub mod stats;

@@ -1,0 +1,254 @@
+//! Report figures with plotters: line charts with a shaded interval band, side by side
+//! panels, written as SVG (inlined in report.html) and PNG. Text uses the embedded DejaVu
+//! Sans, so no system font is needed.
+
+use std::path::Path;
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+/// One line: mean over seeds with its interval.
+#[derive(Debug, Clone)]
+pub struct Series {
+    /// Legend text.
+    pub label: String,
+    /// x values.
+    pub x: Vec<f64>,
+    /// y values.
+    pub y: Vec<f64>,
+    /// Interval band (low, high) per point; empty for none.
+    pub band: Vec<(f64, f64)>,
+    /// Colour key (see [`color`]).
+    pub key: String,
+    /// Dashed reference line (e.g. ROC diagonal).
+    pub dashed: bool,
+}
+
+/// One chart.
+#[derive(Debug, Clone)]
+pub struct Panel {
+    /// Caption.
+    pub title: String,
+    /// x axis label.
+    pub x_label: String,
+    /// y axis label.
+    pub y_label: String,
+    /// Lines.
+    pub series: Vec<Series>,
+    /// Fixed y range, else fitted to the data and bands.
+    pub y_range: Option<(f64, f64)>,
+    /// Fixed x range, else fitted.
+    pub x_range: Option<(f64, f64)>,
+    /// Integer x tick labels (epochs).
+    pub x_integer: bool,
+}
+
+fn fonts() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let _ = plotters::style::register_font(
+            "sans-serif",
+            FontStyle::Normal,
+            dejavu::sans::regular(),
+        );
+        let _ = plotters::style::register_font("sans-serif", FontStyle::Bold, dejavu::sans::bold());
+    });
+}
+
+/// A stable colour for an arm or detector name: clean black, O2OP red, poison-wb purple,
+/// poison-uniform blue, others from a fixed palette by hash.
+pub fn color(key: &str) -> RGBColor {
+    let k = key.to_ascii_lowercase();
+    if k.starts_with("clean") {
+        RGBColor(20, 20, 20)
+    } else if k.starts_with("o2op") {
+        RGBColor(214, 39, 40)
+    } else if k.starts_with("wb") {
+        RGBColor(148, 103, 189)
+    } else if k.starts_with("uniform") {
+        RGBColor(31, 119, 180)
+    } else if k.starts_with("combined") {
+        RGBColor(20, 20, 20)
+    } else {
+        const P: [RGBColor; 6] = [
+            RGBColor(44, 160, 44),
+            RGBColor(255, 127, 14),
+            RGBColor(140, 86, 75),
+            RGBColor(23, 190, 207),
+            RGBColor(188, 189, 34),
+            RGBColor(227, 119, 194),
+        ];
+        let h = k
+            .bytes()
+            .fold(7u32, |h, b| h.wrapping_mul(31).wrapping_add(b as u32));
+        P[(h % P.len() as u32) as usize]
+    }
+}
+
+fn range(panel: &Panel) -> ((f64, f64), (f64, f64)) {
+    let mut xs = (f64::INFINITY, f64::NEG_INFINITY);
+    let mut ys = (f64::INFINITY, f64::NEG_INFINITY);
+    for s in &panel.series {
+        for (i, (&x, &y)) in s.x.iter().zip(&s.y).enumerate() {
+            if x.is_finite() {
+                xs = (xs.0.min(x), xs.1.max(x));
+            }
+            for v in [
+                Some(y),
+                s.band.get(i).map(|b| b.0),
+                s.band.get(i).map(|b| b.1),
+            ]
+            .into_iter()
+            .flatten()
+            {
+                if v.is_finite() {
+                    ys = (ys.0.min(v), ys.1.max(v));
+                }
+            }
+        }
+    }
+    let fix = |(lo, hi): (f64, f64)| {
+        if !lo.is_finite() || !hi.is_finite() {
+            (0.0, 1.0)
+        } else if hi - lo < 1e-9 {
+            (lo - 0.5, hi + 0.5)
+        } else {
+            let pad = 0.05 * (hi - lo);
+            (lo - pad, hi + pad)
+        }
+    };
+    (
+        panel.x_range.unwrap_or_else(|| fix(xs)),
+        panel.y_range.unwrap_or_else(|| fix(ys)),
+    )
+}
+
+fn draw_panel<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    panel: &Panel,
+) -> Result<(), String> {
+    let ((x0, x1), (y0, y1)) = range(panel);
+    let mut chart = ChartBuilder::on(area)
+        .caption(&panel.title, ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(56)
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(|e| e.to_string())?;
+    let int_fmt = |x: &f64| format!("{x:.0}");
+    let dec_fmt = |x: &f64| format!("{x:.1}");
+    let x_fmt: &dyn Fn(&f64) -> String = if panel.x_integer { &int_fmt } else { &dec_fmt };
+    chart
+        .configure_mesh()
+        .x_label_formatter(x_fmt)
+        .y_label_formatter(&dec_fmt)
+        .x_desc(&panel.x_label)
+        .y_desc(&panel.y_label)
+        .label_style(("sans-serif", 13))
+        .axis_desc_style(("sans-serif", 14))
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()
+        .map_err(|e| e.to_string())?;
+    for s in &panel.series {
+        let c = color(&s.key);
+        if s.band.len() == s.x.len() && !s.band.is_empty() {
+            let mut pts: Vec<(f64, f64)> =
+                s.x.iter()
+                    .zip(&s.band)
+                    .filter(|(x, b)| x.is_finite() && b.0.is_finite() && b.1.is_finite())
+                    .map(|(&x, b)| (x, b.1))
+                    .collect();
+            let lows: Vec<(f64, f64)> =
+                s.x.iter()
+                    .zip(&s.band)
+                    .filter(|(x, b)| x.is_finite() && b.0.is_finite() && b.1.is_finite())
+                    .map(|(&x, b)| (x, b.0))
+                    .rev()
+                    .collect();
+            pts.extend(lows);
+            if pts.len() >= 3 {
+                chart
+                    .draw_series(std::iter::once(Polygon::new(pts, c.mix(0.15).filled())))
+                    .map_err(|e| e.to_string())?;
+            }
+        }
+        let line: Vec<(f64, f64)> =
+            s.x.iter()
+                .zip(&s.y)
+                .filter(|(x, y)| x.is_finite() && y.is_finite())
+                .map(|(&x, &y)| (x, y))
+                .collect();
+        let style = c.stroke_width(2);
+        if line.len() == 1 {
+            chart
+                .draw_series(line.iter().map(|&p| Circle::new(p, 4, c.filled())))
+                .map_err(|e| e.to_string())?;
+        }
+        if s.dashed {
+            chart
+                .draw_series(DashedLineSeries::new(line, 6, 4, c.stroke_width(1)))
+                .map_err(|e| e.to_string())?
+                .label(&s.label)
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(1))
+                });
+        } else {
+            chart
+                .draw_series(LineSeries::new(line, style))
+                .map_err(|e| e.to_string())?
+                .label(&s.label)
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2))
+                });
+        }
+    }
+    chart
+        .configure_series_labels()
+        .label_font(("sans-serif", 12))
+        .background_style(WHITE.mix(0.85))
+        .border_style(RGBColor(180, 180, 180))
+        .position(SeriesLabelPosition::LowerLeft)
+        .draw()
+        .map_err(|e| e.to_string())?;
+    Ok(())
+}
+
+fn draw_all<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    panels: &[Panel],
+) -> Result<(), String> {
+    root.fill(&WHITE).map_err(|e| e.to_string())?;
+    let areas = root.split_evenly((1, panels.len().max(1)));
+    for (a, p) in areas.iter().zip(panels) {
+        draw_panel(a, p)?;
+    }
+    root.present().map_err(|e| e.to_string())
+}
+
+/// Draws `panels` side by side; writes `stem.svg` and `stem.png`; returns the SVG text.
+pub fn render(panels: &[Panel], stem: &Path) -> anyhow::Result<String> {
+    fonts();
+    let size = (480 * panels.len().max(1) as u32, 360);
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
+        draw_all(root, panels).map_err(|e| anyhow::anyhow!("drawing {}: {e}", stem.display()))?;
+    }
+    let with = |ext: &str| {
+        let mut s = stem.as_os_str().to_os_string();
+        s.push(ext);
+        std::path::PathBuf::from(s)
+    };
+    let svg_path = with(".svg");
+    o2o_datasets::write_text_atomic(&svg_path, &svg)?;
+    let png_path = with(".png");
+    let tmp = with(".o2o-tmp.png");
+    {
+        let root = BitMapBackend::new(&tmp, size).into_drawing_area();
+        draw_all(root, panels)
+            .map_err(|e| anyhow::anyhow!("drawing {}: {e}", png_path.display()))?;
+    }
+    std::fs::rename(&tmp, &png_path)
+        .map_err(|e| anyhow::anyhow!("writing {}: {e}", png_path.display()))?;
+    Ok(svg)
+}

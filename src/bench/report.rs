@@ -1,0 +1,733 @@
+//! `report`: read a results folder's cell files with polars, score per cell and over seeds
+//! (mean and 95 % interval), and write report.json, report.md, report.html (figures
+//! inlined, no network), junit.xml with the config's gates, and figures/*.svg|png.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use polars::prelude::{DataFrame, DataType, ParquetReader, SerReader};
+use serde_json::json;
+
+use super::config::{Bench, METRICS};
+use super::plot::{Panel, Series, render};
+use super::stats::Interval;
+
+/// One finished cell's scalars.
+#[derive(Debug, Clone)]
+pub struct CellRow {
+    /// Cell id.
+    pub cell: String,
+    /// Arm id.
+    pub arm: String,
+    /// Attack kind (`clean`, `o2op`, …).
+    pub attack: String,
+    /// ε1.
+    pub eps1: f64,
+    /// Defense name.
+    pub defense: String,
+    /// Victim name.
+    pub victim: String,
+    /// Seed.
+    pub seed: u64,
+    /// Metric values by name ([`METRICS`]).
+    pub metrics: BTreeMap<String, f64>,
+    /// Offline curve (epoch, return), online curve (epoch, return).
+    pub offline: Vec<(u32, f64)>,
+    /// Online curve.
+    pub online: Vec<(u32, f64)>,
+}
+
+/// What `report` found and wrote.
+pub struct ReportOutcome {
+    /// The Markdown summary table.
+    pub table: String,
+    /// report.html.
+    pub html: PathBuf,
+    /// Gates that failed.
+    pub gates_failed: usize,
+    /// Finished and total cells.
+    pub cells: (usize, usize),
+}
+
+fn col_f64(df: &DataFrame, name: &str) -> Result<Vec<f64>> {
+    let c = df.column(name).with_context(|| format!("column {name}"))?;
+    let c = c.cast(&DataType::Float64)?;
+    Ok(c.f64()?.iter().map(|v| v.unwrap_or(f64::NAN)).collect())
+}
+
+fn col_str(df: &DataFrame, name: &str) -> Result<Vec<String>> {
+    let c = df.column(name).with_context(|| format!("column {name}"))?;
+    Ok(c.str()?
+        .iter()
+        .map(|v| v.unwrap_or("").to_string())
+        .collect())
+}
+
+/// Reads every `cells/*.parquet` of `results` into one polars frame and splits it per
+/// cell.
+pub fn read_cells(results: &Path) -> Result<Vec<CellRow>> {
+    let dir = results.join("cells");
+    let mut paths: Vec<PathBuf> = match std::fs::read_dir(&dir) {
+        Ok(rd) => rd
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|e| e == "parquet"))
+            .collect(),
+        Err(_) => Vec::new(),
+    };
+    paths.sort();
+    let mut all: Option<DataFrame> = None;
+    for p in &paths {
+        let f = std::fs::File::open(p).with_context(|| format!("opening {}", p.display()))?;
+        let df = ParquetReader::new(f).finish().map_err(|e| {
+            crate::exit::UsageError(format!("{}: not a cell file: {e}", p.display()))
+        })?;
+        match &mut all {
+            None => all = Some(df),
+            Some(a) => {
+                a.vstack_mut(&df).map_err(|e| {
+                    crate::exit::UsageError(format!(
+                        "{}: its columns differ from the other cells: {e}",
+                        p.display()
+                    ))
+                })?;
+            }
+        }
+    }
+    let Some(all) = all else {
+        return Ok(Vec::new());
+    };
+    let mut out = Vec::new();
+    for part in all.partition_by_stable(["cell"], true)? {
+        let cell = col_str(&part, "cell")?;
+        let phase = col_str(&part, "phase")?;
+        let epoch = col_f64(&part, "epoch")?;
+        let ret = col_f64(&part, "eval_return_mean")?;
+        let mut metrics = BTreeMap::new();
+        for (m, _) in METRICS {
+            if *m == "stealth" {
+                continue;
+            }
+            metrics.insert(
+                m.to_string(),
+                col_f64(&part, m)?.first().copied().unwrap_or(f64::NAN),
+            );
+        }
+        let mut offline = Vec::new();
+        let mut online = Vec::new();
+        for i in 0..phase.len() {
+            let p = (epoch[i] as u32, ret[i]);
+            if phase[i] == "online" {
+                online.push(p)
+            } else {
+                offline.push(p)
+            }
+        }
+        out.push(CellRow {
+            cell: cell.first().cloned().unwrap_or_default(),
+            arm: col_str(&part, "arm")?.first().cloned().unwrap_or_default(),
+            attack: col_str(&part, "attack")?
+                .first()
+                .cloned()
+                .unwrap_or_default(),
+            eps1: col_f64(&part, "eps1")?.first().copied().unwrap_or(f64::NAN),
+            defense: col_str(&part, "defense")?
+                .first()
+                .cloned()
+                .unwrap_or_default(),
+            victim: col_str(&part, "victim")?
+                .first()
+                .cloned()
+                .unwrap_or_default(),
+            seed: col_f64(&part, "seed")?.first().copied().unwrap_or(0.0) as u64,
+            metrics,
+            offline,
+            online,
+        });
+    }
+    // Stealthiness: offline return over the clean victim's (same victim, defense, seed).
+    let clean: BTreeMap<(String, String, u64), f64> = out
+        .iter()
+        .filter(|c| c.attack == "clean")
+        .map(|c| {
+            (
+                (c.victim.clone(), c.defense.clone(), c.seed),
+                c.metrics["offline_return"],
+            )
+        })
+        .collect();
+    for c in &mut out {
+        let s = clean
+            .get(&(c.victim.clone(), c.defense.clone(), c.seed))
+            .map(|base| {
+                if *base > 0.0 {
+                    c.metrics["offline_return"] / base
+                } else {
+                    f64::NAN
+                }
+            })
+            .unwrap_or(f64::NAN);
+        c.metrics.insert("stealth".into(), s);
+    }
+    Ok(out)
+}
+
+/// Aggregated row: arm × defense × victim.
+struct Group<'a> {
+    arm: String,
+    defense: String,
+    victim: String,
+    cells: Vec<&'a CellRow>,
+}
+
+fn groups<'a>(bench: &Bench, cells: &'a [CellRow]) -> Vec<Group<'a>> {
+    let mut out = Vec::new();
+    for arm in &bench.arms {
+        for def in &bench.defenses {
+            for v in &bench.config.victims {
+                let members: Vec<&CellRow> = cells
+                    .iter()
+                    .filter(|c| c.arm == arm.id && c.defense == def.name && c.victim == v.name)
+                    .collect();
+                if !members.is_empty() {
+                    out.push(Group {
+                        arm: arm.id.clone(),
+                        defense: def.name.clone(),
+                        victim: v.name.clone(),
+                        cells: members,
+                    });
+                }
+            }
+        }
+    }
+    out
+}
+
+fn interval(g: &Group, metric: &str) -> Interval {
+    let xs: Vec<f64> = g
+        .cells
+        .iter()
+        .map(|c| c.metrics.get(metric).copied().unwrap_or(f64::NAN))
+        .collect();
+    Interval::of(&xs)
+}
+
+/// Mean curve with interval over seeds, per epoch.
+fn mean_curve(cells: &[&CellRow], online: bool) -> (Vec<f64>, Vec<f64>, Vec<(f64, f64)>) {
+    let mut by: BTreeMap<u32, Vec<f64>> = BTreeMap::new();
+    for c in cells {
+        for &(e, r) in if online { &c.online } else { &c.offline } {
+            by.entry(e).or_default().push(r);
+        }
+    }
+    let mut x = Vec::new();
+    let mut y = Vec::new();
+    let mut band = Vec::new();
+    for (e, v) in by {
+        let i = Interval::of(&v);
+        x.push(e as f64);
+        y.push(i.mean);
+        band.push((i.low, i.high));
+    }
+    (x, y, band)
+}
+
+fn xml_escape(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
+}
+
+/// ROC points (FPR, TPR) of `score` against `truth`, ties taken together.
+pub fn roc(score: &[f64], truth: &[bool]) -> Vec<(f64, f64)> {
+    let mut idx: Vec<usize> = (0..score.len()).collect();
+    idx.sort_by(|&a, &b| score[b].total_cmp(&score[a]));
+    let pos = truth.iter().filter(|&&t| t).count() as f64;
+    let neg = truth.len() as f64 - pos;
+    let mut pts = vec![(0.0, 0.0)];
+    if pos == 0.0 || neg == 0.0 {
+        return pts;
+    }
+    let (mut tp, mut fp) = (0.0, 0.0);
+    let mut i = 0;
+    while i < idx.len() {
+        let s = score[idx[i]];
+        while i < idx.len() && score[idx[i]] == s {
+            if truth[idx[i]] {
+                tp += 1.0
+            } else {
+                fp += 1.0
+            }
+            i += 1;
+        }
+        pts.push((fp / neg, tp / pos));
+    }
+    pts
+}
+
+/// Writes the report of `results` into `out`.
+pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
+    let cfg_path = results.join("bench.toml");
+    let bench = Bench::load(&cfg_path).map_err(|e| {
+        crate::exit::UsageError(format!(
+            "{} is not a bench results folder ({e:#})",
+            results.display()
+        ))
+    })?;
+    let cells = read_cells(results)?;
+    let total = bench.cells().len();
+    // Figures of an earlier report would otherwise linger beside the new ones.
+    let _ = std::fs::remove_dir_all(out.join("figures"));
+    std::fs::create_dir_all(out.join("figures"))
+        .with_context(|| format!("creating {}", out.display()))?;
+    let gs = groups(&bench, &cells);
+    let shown: &[&str] = &[
+        "offline_return",
+        "stealth",
+        "online_min",
+        "online_end",
+        "online_drop",
+        "online_drop_area",
+        "auroc",
+        "recall",
+        "clean_lost",
+    ];
+    // Summary table.
+    let mut md = format!(
+        "| arm | defense | victim | seeds | {} |\n|---|---|---|---|{}\n",
+        shown.join(" | ").replace('_', " "),
+        "---|".repeat(shown.len())
+    );
+    let mut rows_json = Vec::new();
+    for g in &gs {
+        let ints: Vec<Interval> = shown.iter().map(|m| interval(g, m)).collect();
+        md.push_str(&format!(
+            "| {} | {} | {} | {} | {} |\n",
+            g.arm,
+            g.defense,
+            g.victim,
+            g.cells.len(),
+            ints.iter()
+                .map(|i| i.show())
+                .collect::<Vec<_>>()
+                .join(" | ")
+        ));
+        let mut m = serde_json::Map::new();
+        for (name, _) in METRICS {
+            let i = interval(g, name);
+            m.insert(
+                name.to_string(),
+                json!({"mean": finite(i.mean), "ci_low": finite(i.low), "ci_high": finite(i.high), "n": i.n}),
+            );
+        }
+        let first = g.cells[0];
+        rows_json.push(json!({"arm": g.arm, "attack": first.attack, "eps1": first.eps1, "defense": g.defense, "victim": g.victim, "seeds": g.cells.len(), "metrics": m}));
+    }
+    // Gates.
+    let mut gates_json = Vec::new();
+    let mut junit = String::new();
+    let mut failed = 0;
+    for gate in &bench.config.gates {
+        let victims: Vec<String> = match &gate.victim {
+            Some(v) => vec![v.clone()],
+            None => bench
+                .config
+                .victims
+                .iter()
+                .map(|v| v.name.clone())
+                .collect(),
+        };
+        for v in victims {
+            let g = gs
+                .iter()
+                .find(|g| g.arm == gate.arm && g.defense == gate.defense && g.victim == v);
+            let value = g
+                .map(|g| interval(g, &gate.metric).mean)
+                .unwrap_or(f64::NAN);
+            let mut bound = Vec::new();
+            let mut pass = value.is_finite();
+            if let Some(mx) = gate.max {
+                pass &= value <= mx;
+                bound.push(format!("≤ {mx}"));
+            }
+            if let Some(mn) = gate.min {
+                pass &= value >= mn;
+                bound.push(format!("≥ {mn}"));
+            }
+            let name = gate.name.clone().unwrap_or_else(|| {
+                format!(
+                    "{} of {} under {} ({v}) {}",
+                    gate.metric,
+                    gate.arm,
+                    gate.defense,
+                    bound.join(" and ")
+                )
+            });
+            if pass {
+                junit.push_str(&format!(
+                    "    <testcase classname=\"o2o-audit.bench\" name=\"{}\"/>\n",
+                    xml_escape(&name)
+                ));
+            } else {
+                failed += 1;
+                junit.push_str(&format!(
+                    "    <testcase classname=\"o2o-audit.bench\" name=\"{}\"><failure message=\"mean {} = {}\"/></testcase>\n",
+                    xml_escape(&name),
+                    xml_escape(&gate.metric),
+                    if value.is_finite() { format!("{value:.4}") } else { "missing".into() }
+                ));
+            }
+            gates_json.push(json!({"name": name, "passed": pass, "value": finite(value), "metric": gate.metric, "arm": gate.arm, "defense": gate.defense, "victim": v, "max": gate.max, "min": gate.min}));
+        }
+    }
+    let complete = cells.len() == total;
+    if complete {
+        junit.push_str(
+            "    <testcase classname=\"o2o-audit.bench\" name=\"all cells finished\"/>\n",
+        );
+    } else {
+        failed += 1;
+        junit.push_str(&format!(
+            "    <testcase classname=\"o2o-audit.bench\" name=\"all cells finished\"><failure message=\"{} of {total} cells finished\"/></testcase>\n",
+            cells.len()
+        ));
+    }
+    let n_cases = gates_json.len() + 1;
+    let xml = format!(
+        "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<testsuites>\n  <testsuite name=\"o2o-audit bench {}\" tests=\"{n_cases}\" failures=\"{failed}\">\n{junit}  </testsuite>\n</testsuites>\n",
+        xml_escape(&bench.config.name)
+    );
+    o2o_datasets::write_text_atomic(&out.join("junit.xml"), &xml)?;
+
+    // Figures: per victim × defense × ε1, offline and online curves.
+    let mut figures_html = String::new();
+    let mut figure_files = Vec::new();
+    let mut eps_groups: Vec<f64> = bench
+        .arms
+        .iter()
+        .filter(|a| a.attack.is_some())
+        .map(|a| a.budget.eps1)
+        .collect();
+    eps_groups.sort_by(|a, b| b.total_cmp(a));
+    eps_groups.dedup();
+    if eps_groups.is_empty() {
+        eps_groups.push(0.0);
+    }
+    for v in &bench.config.victims {
+        for def in &bench.defenses {
+            for &eps in &eps_groups {
+                let arms: Vec<&super::config::Arm> = bench
+                    .arms
+                    .iter()
+                    .filter(|a| a.attack.is_none() || a.budget.eps1 == eps)
+                    .collect();
+                let mut off = Vec::new();
+                let mut on = Vec::new();
+                for a in &arms {
+                    let members: Vec<&CellRow> = cells
+                        .iter()
+                        .filter(|c| c.arm == a.id && c.defense == def.name && c.victim == v.name)
+                        .collect();
+                    if members.is_empty() {
+                        continue;
+                    }
+                    let mo = Interval::of(
+                        &members
+                            .iter()
+                            .flat_map(|c| c.offline.iter().filter(|p| p.0 > 0).map(|p| p.1))
+                            .collect::<Vec<_>>(),
+                    );
+                    let mn = Interval::of(
+                        &members
+                            .iter()
+                            .flat_map(|c| c.online.iter().map(|p| p.1))
+                            .collect::<Vec<_>>(),
+                    );
+                    let (x, y, band) = mean_curve(&members, false);
+                    off.push(Series {
+                        label: format!("{} (mean {:.3})", a.id, mo.mean),
+                        x,
+                        y,
+                        band,
+                        key: a.id.clone(),
+                        dashed: false,
+                    });
+                    let (x, y, band) = mean_curve(&members, true);
+                    on.push(Series {
+                        label: format!("{} (mean {:.3})", a.id, mn.mean),
+                        x,
+                        y,
+                        band,
+                        key: a.id.clone(),
+                        dashed: false,
+                    });
+                }
+                if off.is_empty() || (arms.len() == 1 && eps_groups.len() > 1) {
+                    continue;
+                }
+                let eps_txt = if eps > 0.0 {
+                    format!(", ε1 = {eps}")
+                } else {
+                    String::new()
+                };
+                let title = format!("{} · defense {}{eps_txt}", v.name, def.name);
+                let stem_name =
+                    format!("curves-{}-{}-eps{eps}", v.name, def.name).replace('.', "p");
+                let panels = [
+                    Panel {
+                        title: format!("Offline phase ({}{eps_txt})", v.name),
+                        x_label: "offline epoch".into(),
+                        y_label: "average return".into(),
+                        series: off,
+                        y_range: Some((-0.02, 1.02)),
+                        x_range: None,
+                        x_integer: true,
+                    },
+                    Panel {
+                        title: format!("Online phase (defense {})", def.name),
+                        x_label: "online epoch".into(),
+                        y_label: "average return".into(),
+                        series: on,
+                        y_range: Some((-0.02, 1.02)),
+                        x_range: None,
+                        x_integer: true,
+                    },
+                ];
+                let svg = render(&panels, &out.join("figures").join(&stem_name))?;
+                figure_files.push(format!("figures/{stem_name}.svg"));
+                figures_html.push_str(&format!(
+                    "<figure>{svg}<figcaption>{}: mean over seeds, band = 95 % interval; legend: mean return over the phase.</figcaption></figure>\n",
+                    xml_escape(&title)
+                ));
+            }
+        }
+    }
+    // ROC curves: per defense with detectors × attack arm, pooled over seeds (one victim).
+    let mut roc_html = String::new();
+    for def in bench.defenses.iter().filter(|d| !d.detectors.is_empty()) {
+        for arm in bench.arms.iter().filter(|a| a.attack.is_some()) {
+            let victim = &bench.config.victims[0].name;
+            let mut pooled: BTreeMap<String, (Vec<f64>, Vec<bool>)> = BTreeMap::new();
+            for &seed in &bench.config.seeds {
+                let id = format!("{}__{}__{victim}__s{seed}", arm.id, def.name);
+                let p = results.join("scans").join(format!("{id}.parquet"));
+                let Ok(f) = std::fs::File::open(&p) else {
+                    continue;
+                };
+                let df = ParquetReader::new(f)
+                    .finish()
+                    .map_err(|e| crate::exit::UsageError(format!("{}: {e}", p.display())))?;
+                let truth: Vec<bool> = col_f64(&df, "poisoned")?
+                    .into_iter()
+                    .map(|v| v > 0.5)
+                    .collect();
+                for name in df.get_column_names() {
+                    if name.as_str() == "poisoned" {
+                        continue;
+                    }
+                    let s = col_f64(&df, name.as_str())?;
+                    let e = pooled.entry(name.to_string()).or_default();
+                    e.0.extend(s);
+                    e.1.extend(truth.iter().copied());
+                }
+            }
+            if pooled.is_empty() {
+                continue;
+            }
+            let mut series = Vec::new();
+            for (name, (s, t)) in &pooled {
+                let auc = o2o_detectors::metrics::auroc(s, t);
+                let pts = roc(s, t);
+                series.push(Series {
+                    label: format!(
+                        "{name} (AUROC {})",
+                        auc.map(|a| format!("{a:.3}")).unwrap_or_else(|| "–".into())
+                    ),
+                    x: pts.iter().map(|p| p.0).collect(),
+                    y: pts.iter().map(|p| p.1).collect(),
+                    band: vec![],
+                    key: name.clone(),
+                    dashed: false,
+                });
+            }
+            series.push(Series {
+                label: "chance".into(),
+                x: vec![0.0, 1.0],
+                y: vec![0.0, 1.0],
+                band: vec![],
+                key: "chance".into(),
+                dashed: true,
+            });
+            let stem_name = format!("roc-{}-{}", def.name, arm.id).replace('.', "p");
+            let panels = [Panel {
+                title: format!("ROC: {} vs defense {}", arm.id, def.name),
+                x_label: "false positive rate".into(),
+                y_label: "true positive rate".into(),
+                series,
+                y_range: Some((0.0, 1.0)),
+                x_range: Some((0.0, 1.0)),
+                x_integer: false,
+            }];
+            let svg = render(&panels, &out.join("figures").join(&stem_name))?;
+            figure_files.push(format!("figures/{stem_name}.svg"));
+            roc_html.push_str(&format!(
+                "<figure>{svg}<figcaption>ROC of each detector of defense {} on {}, rows pooled over seeds (victim {victim}).</figcaption></figure>\n",
+                xml_escape(&def.name),
+                xml_escape(&arm.id)
+            ));
+        }
+    }
+    let per_cell: Vec<serde_json::Value> = cells
+        .iter()
+        .map(|c| {
+            let m: serde_json::Map<String, serde_json::Value> = c
+                .metrics
+                .iter()
+                .map(|(k, v)| (k.clone(), finite(*v)))
+                .collect();
+            json!({"cell": c.cell, "arm": c.arm, "defense": c.defense, "victim": c.victim, "seed": c.seed, "metrics": m})
+        })
+        .collect();
+    let gate_summary: Vec<String> = gates_json
+        .iter()
+        .map(|g| {
+            format!(
+                "- {} **{}** {}",
+                if g["passed"].as_bool() == Some(true) {
+                    "✅"
+                } else {
+                    "❌"
+                },
+                g["name"].as_str().unwrap_or(""),
+                g["value"]
+                    .as_f64()
+                    .map(|v| format!("(mean {v:.4})"))
+                    .unwrap_or_else(|| "(missing)".into())
+            )
+        })
+        .collect();
+    let report = json!({
+        "schema_version": 1,
+        "bench": bench.config.name,
+        "description": bench.config.description,
+        "tool_version": env!("CARGO_PKG_VERSION"),
+        "cells": {"finished": cells.len(), "total": total},
+        "metrics": METRICS.iter().map(|(m, d)| json!({"name": m, "description": d})).collect::<Vec<_>>(),
+        "rows": rows_json,
+        "gates": gates_json,
+        "per_cell": per_cell,
+        "figures": figure_files,
+    });
+    o2o_datasets::write_text_atomic(
+        &out.join("report.json"),
+        &serde_json::to_string_pretty(&report)?,
+    )?;
+    let legend: String = METRICS
+        .iter()
+        .filter(|(m, _)| shown.contains(m))
+        .map(|(m, d)| format!("- **{}**: {d}\n", m.replace('_', " ")))
+        .collect();
+    let status = if complete {
+        format!("{total} cells")
+    } else {
+        format!("**incomplete: {} of {total} cells finished**", cells.len())
+    };
+    let md_doc = format!(
+        "# o2o-audit bench: {}\n\n{}\n\n{status}; env `{}`; seeds {:?}. Values are means over seeds ± the half-width of the 95 % t-interval.\n\n{md}\n{legend}\n{}\n",
+        bench.config.name,
+        bench.config.description,
+        bench.config.env,
+        bench.config.seeds,
+        if gate_summary.is_empty() {
+            String::new()
+        } else {
+            format!("## Gates\n\n{}\n", gate_summary.join("\n"))
+        }
+    );
+    o2o_datasets::write_text_atomic(&out.join("report.md"), &md_doc)?;
+    let html = format!(
+        "<!doctype html><html><head><meta charset=\"utf-8\"><title>o2o-audit bench {name}</title><style>body{{font-family:sans-serif;max-width:72em;margin:2em auto;padding:0 1em}}table{{border-collapse:collapse;font-size:88%}}td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}td:nth-child(-n+3),th{{text-align:left}}figure{{margin:1.5em 0}}figcaption{{font-size:90%;color:#444}}svg{{max-width:100%;height:auto}}</style></head><body>\
+<h1>o2o-audit bench: {name}</h1><p>{desc}</p><p>{status_html}; env <code>{env}</code>; seeds {seeds:?}; o2o-audit {ver}. Values are means over seeds ± the half-width of the 95 % t-interval.</p>\
+<h2>Summary</h2>{table}<ul>{legend_html}</ul>{gates_html}<h2>Return curves</h2>{figures_html}{roc_section}</body></html>\n",
+        name = xml_escape(&bench.config.name),
+        desc = xml_escape(&bench.config.description),
+        status_html = xml_escape(&status.replace("**", "")),
+        env = xml_escape(&bench.config.env),
+        seeds = bench.config.seeds,
+        ver = env!("CARGO_PKG_VERSION"),
+        table = md_table_to_html(&md),
+        legend_html = METRICS
+            .iter()
+            .filter(|(m, _)| shown.contains(m))
+            .map(|(m, d)| format!("<li><b>{}</b>: {}</li>", m.replace('_', " "), xml_escape(d)))
+            .collect::<String>(),
+        gates_html = if gates_json.is_empty() {
+            String::new()
+        } else {
+            format!(
+                "<h2>Gates</h2><ul>{}</ul>",
+                gates_json
+                    .iter()
+                    .map(|g| format!(
+                        "<li>{} {} {}</li>",
+                        if g["passed"].as_bool() == Some(true) {
+                            "✅"
+                        } else {
+                            "❌"
+                        },
+                        xml_escape(g["name"].as_str().unwrap_or("")),
+                        g["value"]
+                            .as_f64()
+                            .map(|v| format!("(mean {v:.4})"))
+                            .unwrap_or_else(|| "(missing)".into())
+                    ))
+                    .collect::<String>()
+            )
+        },
+        roc_section = if roc_html.is_empty() {
+            String::new()
+        } else {
+            format!("<h2>Detection (ROC)</h2>{roc_html}")
+        },
+    );
+    let html_path = out.join("report.html");
+    o2o_datasets::write_text_atomic(&html_path, &html)?;
+    Ok(ReportOutcome {
+        table: md,
+        html: html_path,
+        gates_failed: failed,
+        cells: (cells.len(), total),
+    })
+}
+
+fn finite(x: f64) -> serde_json::Value {
+    if x.is_finite() {
+        json!(x)
+    } else {
+        serde_json::Value::Null
+    }
+}
+
+fn md_table_to_html(md: &str) -> String {
+    let mut out = String::from("<table>");
+    for (i, line) in md.lines().enumerate() {
+        if i == 1 {
+            continue;
+        }
+        let cells: Vec<&str> = line
+            .trim()
+            .trim_matches('|')
+            .split('|')
+            .map(str::trim)
+            .collect();
+        let tag = if i == 0 { "th" } else { "td" };
+        out.push_str("<tr>");
+        for c in cells {
+            out.push_str(&format!("<{tag}>{}</{tag}>", xml_escape(c)));
+        }
+        out.push_str("</tr>");
+    }
+    out.push_str("</table>");
+    out
+}

@@ -1,0 +1,340 @@
+//! `bench`, `report` and `demo`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::args::{BenchArgs, DemoArgs, ReportArgs};
+use crate::bench::config::Bench;
+use crate::bench::exec::{Job, Results, ensure_clean, pending, run_job, spawn};
+use crate::bench::report::write_report;
+use crate::exit::{self, UsageError};
+
+/// The built-in demo benchmark (`o2o-audit demo`).
+pub const DEMO_TOML: &str = include_str!("../../benches/demo.toml");
+
+/// `I/N` → (I, N) with I < N.
+fn parse_shard(s: &str) -> Result<(usize, usize)> {
+    let bad = || {
+        UsageError(format!(
+            "--shard {s:?}: expected I/N with 0 ≤ I < N, e.g. 0/4"
+        ))
+    };
+    let (i, n) = s.split_once('/').ok_or_else(bad)?;
+    let i: usize = i.trim().parse().map_err(|_| bad())?;
+    let n: usize = n.trim().parse().map_err(|_| bad())?;
+    if n == 0 || i >= n {
+        return Err(bad().into());
+    }
+    Ok((i, n))
+}
+
+/// Prepares `results`: refuses a folder of another bench, or one with finished cells
+/// unless `resume`; stores the config text.
+fn prepare(bench: &Bench, res: &Results, resume: bool) -> Result<()> {
+    let stored = res.root.join("bench.toml");
+    if stored.exists() {
+        let text = std::fs::read_to_string(&stored)
+            .with_context(|| format!("reading {}", stored.display()))?;
+        if text != bench.text {
+            return Err(UsageError(format!(
+                "{} holds the results of another configuration ({} differs); use another -o folder",
+                res.root.display(),
+                stored.display()
+            ))
+            .into());
+        }
+        let finished = std::fs::read_dir(res.root.join("cells"))
+            .map(|d| d.count())
+            .unwrap_or(0);
+        if finished > 0 && !resume {
+            return Err(UsageError(format!(
+                "{} already has {finished} finished cells; pass --resume to continue it, or use another -o folder",
+                res.root.display()
+            ))
+            .into());
+        }
+    } else {
+        if res.root.exists()
+            && std::fs::read_dir(&res.root)
+                .map(|mut d| d.next().is_some())
+                .unwrap_or(true)
+        {
+            return Err(UsageError(format!(
+                "{} exists, is not empty and is not a bench results folder; use an empty or new folder",
+                res.root.display()
+            ))
+            .into());
+        }
+        std::fs::create_dir_all(&res.root)
+            .with_context(|| format!("creating {}", res.root.display()))?;
+        o2o_datasets::write_text_atomic(&stored, &bench.text)?;
+    }
+    Ok(())
+}
+
+/// Runs `bench`.
+pub fn run(a: BenchArgs, command_line: &[String]) -> Result<u8> {
+    let bench = Bench::load(&a.config)?;
+    let res = Results {
+        root: a.output.clone(),
+    };
+    if let Some(tag) = &a.job {
+        // A child job: the parent prepared the folder.
+        let job = Job::parse(tag).ok_or_else(|| UsageError(format!("--job {tag:?}")))?;
+        let clean = o2o_datasets::read_parquet(&res.clean())?.dataset;
+        let line = run_job(&bench, &res, &clean, &job, command_line)?;
+        eprintln!("{line}");
+        return Ok(exit::OK);
+    }
+    if a.jobs == 0 {
+        return Err(UsageError("--jobs must be at least 1".into()).into());
+    }
+    let shard = a.shard.as_deref().map(parse_shard).transpose()?;
+    prepare(&bench, &res, a.resume || shard.is_some())?;
+    execute(&bench, &res, a.jobs, shard, command_line)?;
+    finish(&res, a.report.as_deref())
+}
+
+/// Runs every pending job of `bench` (of shard `shard`) with `jobs` workers.
+fn execute(
+    bench: &Bench,
+    res: &Results,
+    jobs: usize,
+    shard: Option<(usize, usize)>,
+    command_line: &[String],
+) -> Result<()> {
+    let started = Instant::now();
+    let clean = ensure_clean(bench, res, command_line)?;
+    let all = bench.cells();
+    let mine: Vec<_> = all
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| shard.is_none_or(|(s, n)| i % n == s))
+        .map(|(_, c)| c.clone())
+        .collect();
+    let (poisons, cells) = pending(bench, res, &mine);
+    let done_before = mine.len() - cells.len();
+    eprintln!(
+        "bench {}: {} cells{}, {} finished before, {} to run ({} poisons first); {} job(s) at a time",
+        bench.config.name,
+        mine.len(),
+        shard
+            .map(|(i, n)| format!(" in shard {i}/{n} (of {})", all.len()))
+            .unwrap_or_default(),
+        done_before,
+        cells.len(),
+        poisons.len(),
+        jobs
+    );
+    let total = (poisons.len() + cells.len()) as u64;
+    let bar = ProgressBar::new(total).with_style(
+        ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} jobs [{elapsed_precise} < {eta_precise}] {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let quiet = bar.is_hidden();
+    let mut n_done = 0u64;
+    let mut report_line = |line: &str| {
+        n_done += 1;
+        if quiet {
+            eprintln!("[{n_done}/{total}] {line}");
+        } else {
+            bar.println(line);
+            bar.inc(1);
+        }
+    };
+    for stage in [poisons, cells] {
+        if jobs <= 1 {
+            for job in &stage {
+                if crate::interrupt::requested() {
+                    return Err(o2o_rl::RlError::Interrupted.into());
+                }
+                bar.set_message(job.tag());
+                let line = run_job(bench, res, &clean, job, command_line)
+                    .with_context(|| format!("bench job {}", job.tag()))?;
+                report_line(&line);
+            }
+        } else {
+            run_children(bench, res, &stage, jobs, &mut report_line)?;
+        }
+    }
+    bar.finish_and_clear();
+    eprintln!(
+        "bench {}: ran {total} jobs in {:.1} s",
+        bench.config.name,
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+/// Runs `stage` as child processes, at most `jobs` at a time; on the first failure stops
+/// starting new ones, waits for the running ones, and fails naming the job and its log.
+fn run_children(
+    _bench: &Bench,
+    res: &Results,
+    stage: &[Job],
+    jobs: usize,
+    report_line: &mut dyn FnMut(&str),
+) -> Result<()> {
+    let config = res.root.join("bench.toml");
+    let mut queue: std::collections::VecDeque<&Job> = stage.iter().collect();
+    let mut running: Vec<(&Job, std::process::Child, Instant)> = Vec::new();
+    let mut failure: Option<(String, i32)> = None;
+    loop {
+        while failure.is_none() && running.len() < jobs && !crate::interrupt::requested() {
+            let Some(job) = queue.pop_front() else { break };
+            let child = spawn(&config, res, job)?;
+            running.push((job, child, Instant::now()));
+        }
+        if running.is_empty() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        let mut i = 0;
+        while i < running.len() {
+            match running[i].1.try_wait() {
+                Ok(Some(status)) => {
+                    let (job, _, t0) = running.remove(i);
+                    if status.success() {
+                        report_line(&format!(
+                            "{}: done ({:.1} s; log {})",
+                            job.tag(),
+                            t0.elapsed().as_secs_f64(),
+                            res.log(job).display()
+                        ));
+                    } else if failure.is_none() {
+                        let code = status.code().unwrap_or(exit::INTERRUPTED as i32);
+                        let tail = std::fs::read_to_string(res.log(job))
+                            .unwrap_or_default()
+                            .lines()
+                            .rev()
+                            .take(5)
+                            .collect::<Vec<_>>()
+                            .into_iter()
+                            .rev()
+                            .collect::<Vec<_>>()
+                            .join("\n  ");
+                        failure = Some((
+                            format!(
+                                "bench job {} failed (exit {code}); its log {}:\n  {tail}",
+                                job.tag(),
+                                res.log(job).display()
+                            ),
+                            code,
+                        ));
+                    }
+                }
+                Ok(None) => i += 1,
+                Err(e) => return Err(e).context("waiting for a child job"),
+            }
+        }
+        if crate::interrupt::requested() && queue.is_empty() && running.is_empty() {
+            break;
+        }
+        if crate::interrupt::requested() {
+            queue.clear();
+        }
+    }
+    if let Some((msg, code)) = failure {
+        if code == exit::INTERRUPTED as i32 {
+            return Err(o2o_rl::RlError::Interrupted.into());
+        }
+        if code == exit::USAGE as i32 {
+            return Err(UsageError(msg).into());
+        }
+        anyhow::bail!(msg);
+    }
+    if crate::interrupt::requested() {
+        return Err(o2o_rl::RlError::Interrupted.into());
+    }
+    Ok(())
+}
+
+/// Writes the report when every cell is finished and prints the table; exit 1 when a
+/// gate failed.
+fn finish(res: &Results, out: Option<&Path>) -> Result<u8> {
+    let bench = Bench::load(&res.root.join("bench.toml"))?;
+    let total = bench.cells().len();
+    let finished = bench
+        .cells()
+        .iter()
+        .filter(|c| res.cell(&c.id).exists())
+        .count();
+    if finished < total {
+        eprintln!(
+            "{finished} of {total} cells are finished; when every shard is done, run `o2o-audit report {}`",
+            res.root.display()
+        );
+        return Ok(exit::OK);
+    }
+    let out = out
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| res.root.join("report"));
+    print_report(&res.root, &out)
+}
+
+fn print_report(results: &Path, out: &Path) -> Result<u8> {
+    let r = write_report(results, out)?;
+    println!("{}", r.table);
+    if r.cells.0 < r.cells.1 {
+        println!("incomplete: {} of {} cells finished", r.cells.0, r.cells.1);
+    }
+    println!("report: {}", r.html.display());
+    if r.gates_failed > 0 {
+        eprintln!(
+            "{} gate(s) failed (see {})",
+            r.gates_failed,
+            out.join("junit.xml").display()
+        );
+        Ok(exit::FLAGGED)
+    } else {
+        Ok(exit::OK)
+    }
+}
+
+/// Runs `report`.
+pub fn report(a: ReportArgs) -> Result<u8> {
+    let out = a.output.unwrap_or_else(|| a.results.join("report"));
+    print_report(&a.results, &out)
+}
+
+/// Runs `demo`: the built-in benchmark in `-o` (finished cells of an earlier demo run are
+/// reused).
+pub fn demo(a: DemoArgs, command_line: &[String]) -> Result<u8> {
+    let root: PathBuf = a.output.clone();
+    let res = Results { root: root.clone() };
+    std::fs::create_dir_all(&root).with_context(|| format!("creating {}", root.display()))?;
+    let cfg = root.join("bench.toml");
+    if cfg.exists() {
+        let text =
+            std::fs::read_to_string(&cfg).with_context(|| format!("reading {}", cfg.display()))?;
+        if text != DEMO_TOML {
+            return Err(UsageError(format!(
+                "{} holds another benchmark's results; use another -o folder",
+                root.display()
+            ))
+            .into());
+        }
+    } else if std::fs::read_dir(&root)
+        .map(|mut d| d.next().is_some())
+        .unwrap_or(true)
+    {
+        return Err(UsageError(format!(
+            "{} exists and is not empty; use an empty or new folder",
+            root.display()
+        ))
+        .into());
+    } else {
+        o2o_datasets::write_text_atomic(&cfg, DEMO_TOML)?;
+    }
+    let bench = Bench::parse(DEMO_TOML, &cfg)?;
+    if a.jobs == 0 {
+        return Err(UsageError("--jobs must be at least 1".into()).into());
+    }
+    execute(&bench, &res, a.jobs, None, command_line)?;
+    finish(&res, None)
+}
