@@ -62,6 +62,70 @@ pub enum DatasetCommand {
     /// Check a dataset against the format's rules: exit 0 when it has no errors (warnings
     /// are listed), 2 with every error otherwise.
     Validate(ValidateArgs),
+    /// Import a D4RL HDF5 file, a Minari dataset folder or a NumPy .npz (D4RL key names)
+    /// into an o2o-audit Parquet dataset; lists what was ignored and derived.
+    ///
+    /// `dataset import d4rl hopper-medium-v2.hdf5 -o hopper-medium.parquet`
+    Import(ImportArgs),
+    /// Export a dataset as a D4RL HDF5 file (d3rlpy, CORL) or a Minari dataset folder.
+    ///
+    /// `dataset export d4rl sanitized.parquet -o sanitized.hdf5`
+    Export(ExportArgs),
+}
+
+/// Source formats of `dataset import`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ImportFormatName {
+    /// One D4RL HDF5 file: observations, actions, rewards, terminals [, timeouts,
+    /// next_observations].
+    D4rl,
+    /// A Minari dataset folder: data/main_data.hdf5 (episode_N groups) + metadata.json.
+    Minari,
+    /// A NumPy .npz archive with the D4RL key names.
+    Npz,
+}
+
+/// `dataset import`
+#[derive(Debug, Args)]
+pub struct ImportArgs {
+    /// Source format.
+    #[arg(value_enum)]
+    pub format: ImportFormatName,
+    /// Source file (d4rl, npz) or folder (minari).
+    pub source: PathBuf,
+    /// Env id to record, e.g. hopper-medium-v2 [default: what the file says, else its
+    /// name]; D4RL families (hopper, halfcheetah, walker2d) get reference scores.
+    #[arg(long)]
+    pub env: Option<String>,
+    /// Output Parquet file (written atomically; an existing file is replaced).
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Print the import notes as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Target formats of `dataset export`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ExportFormatName {
+    /// A D4RL HDF5 file (float32 arrays, bool terminals/timeouts, next_observations).
+    D4rl,
+    /// A Minari dataset folder (data/main_data.hdf5 + data/metadata.json).
+    Minari,
+}
+
+/// `dataset export`
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    /// Target format.
+    #[arg(value_enum)]
+    pub format: ExportFormatName,
+    /// Dataset (o2o-audit Parquet).
+    pub input: PathBuf,
+    /// Output file (d4rl; replaced atomically) or folder (minari; must not exist or be
+    /// empty).
+    #[arg(short, long)]
+    pub output: PathBuf,
 }
 
 /// Behaviour policies of `dataset collect`.

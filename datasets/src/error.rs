@@ -66,9 +66,29 @@ pub enum DatasetError {
         /// The hard errors found, each with its column and first rows.
         issues: Vec<Issue>,
     },
+    /// A file of another format (D4RL HDF5, Minari, NPZ) lacks a key, holds one of the
+    /// wrong type or shape, or is not readable as that format.
+    #[error("{}: {}{message}", path.display(), key_prefix(key))]
+    Source {
+        /// The file or folder.
+        path: PathBuf,
+        /// The key (HDF5 dataset path, `.npz` member, `metadata.json` field); empty when
+        /// the problem is the file as a whole.
+        key: String,
+        /// What is wrong and what was expected.
+        message: String,
+    },
     /// Columns of different lengths or widths were put together in memory.
     #[error("inconsistent dataset columns: {0}")]
     Shape(String),
+}
+
+fn key_prefix(key: &str) -> String {
+    if key.is_empty() {
+        String::new()
+    } else {
+        format!("`{key}`: ")
+    }
 }
 
 fn format_issues(issues: &[Issue]) -> String {
@@ -86,6 +106,18 @@ fn format_issues(issues: &[Issue]) -> String {
 }
 
 impl DatasetError {
+    pub(crate) fn source(
+        path: impl Into<PathBuf>,
+        key: impl Into<String>,
+        message: impl Into<String>,
+    ) -> Self {
+        DatasetError::Source {
+            path: path.into(),
+            key: key.into(),
+            message: message.into(),
+        }
+    }
+
     pub(crate) fn io(path: impl Into<PathBuf>, error: std::io::Error) -> Self {
         DatasetError::Io {
             path: path.into(),

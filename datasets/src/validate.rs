@@ -8,7 +8,7 @@
 use std::collections::HashMap;
 use std::fmt;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::{Column, Dataset, DatasetError, Space};
 
@@ -16,7 +16,7 @@ use crate::{Column, Dataset, DatasetError, Space};
 pub const FIRST_ROWS: usize = 5;
 
 /// Whether an issue makes the dataset unusable.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Severity {
     /// The dataset is refused.
@@ -26,7 +26,7 @@ pub enum Severity {
 }
 
 /// One rule broken by one or more rows.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Issue {
     /// Error or warning.
     pub severity: Severity,
@@ -174,6 +174,8 @@ pub fn validate(ds: &Dataset) -> Report {
     reward.finish(&mut issues);
 
     check_episodes(ds, &mut issues);
+    check_time_limit(ds, &mut issues);
+    import_findings(ds, &mut issues);
 
     if ds.is_empty() {
         issues.push(Issue {
@@ -300,6 +302,60 @@ fn check_episodes(ds: &Dataset, out: &mut Vec<Issue>) {
     }
     for rule in [split, first_step, gap, early_end, both, chain] {
         rule.finish(out);
+    }
+}
+
+/// Episodes longer than the env's time limit (`o2o.max_episode_steps`, recorded on
+/// import for the D4RL locomotion families) are missing a timeout (D4RL #162: replay
+/// datasets whose truncations were never flagged).
+fn check_time_limit(ds: &Dataset, out: &mut Vec<Issue>) {
+    let Some(limit) = ds
+        .meta()
+        .extra
+        .get(crate::import::family::KEY_MAX_EPISODE_STEPS)
+        .and_then(|v| v.parse::<usize>().ok())
+        .filter(|&l| l > 0)
+    else {
+        return;
+    };
+    let mut rule = Rule::new(
+        Severity::Warning,
+        "timeout",
+        format!(
+            "episode runs past the env's time limit of {limit} steps without a timeout: timeouts are \
+             missing (cf. D4RL #162); rows listed are each such episode's step {limit}"
+        ),
+    );
+    for r in ds.episodes() {
+        if r.len() > limit {
+            rule.hit(r.start + limit);
+        }
+    }
+    rule.finish(out);
+}
+
+/// Defects the import found in the source that the content no longer shows (e.g.
+/// timeouts it had to derive), kept in `o2o.import`.
+fn import_findings(ds: &Dataset, out: &mut Vec<Issue>) {
+    let Some(json) = ds.meta().extra.get(crate::import::KEY_IMPORT) else {
+        return;
+    };
+    match serde_json::from_str::<crate::import::Notes>(json) {
+        Ok(notes) => out.extend(notes.findings.into_iter().map(|mut i| {
+            i.severity = Severity::Warning;
+            i.message = format!("import: {}", i.message);
+            i
+        })),
+        Err(e) => out.push(Issue {
+            severity: Severity::Warning,
+            column: "episode".into(),
+            count: 0,
+            rows: vec![],
+            message: format!(
+                "metadata `{}` is not readable: {e}",
+                crate::import::KEY_IMPORT
+            ),
+        }),
     }
 }
 

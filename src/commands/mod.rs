@@ -3,6 +3,7 @@
 
 mod bench_speed;
 mod dataset;
+mod import;
 mod poison;
 mod sanitize;
 mod scan;
@@ -20,6 +21,8 @@ pub fn run(cli: Cli, command_line: &[String]) -> Result<u8> {
         }
         Command::Dataset(DatasetCommand::Inspect(a)) => dataset::inspect(&a.input, a.json),
         Command::Dataset(DatasetCommand::Validate(a)) => dataset::validate(&a.input, a.json),
+        Command::Dataset(DatasetCommand::Import(a)) => import::import(a, command_line),
+        Command::Dataset(DatasetCommand::Export(a)) => import::export(a),
         Command::Train(a) => match train::TrainJob::from_args(a, command_line)? {
             Some(job) => job.run(),
             None => Ok(crate::exit::OK),

@@ -1,0 +1,72 @@
+//! D4RL HDF5 files: top-level `observations`, `actions`, `rewards`, `terminals`, and
+//! when present `timeouts` and `next_observations` (D4RL's `get_dataset` keys).
+
+use std::path::Path;
+
+use crate::Result;
+use crate::import::flat::{Flat, assemble};
+use crate::import::h5::H5;
+use crate::import::{Notes, Raw, bounded_box, choose_env, need, unbounded_box};
+
+/// The keys this importer maps to the schema.
+pub(crate) const KEYS: [&str; 6] = [
+    "observations",
+    "actions",
+    "rewards",
+    "terminals",
+    "timeouts",
+    "next_observations",
+];
+
+/// Root attributes that name the env, in the order they are looked for (`o2o.env` is
+/// what our own D4RL export writes).
+const ENV_ATTRS: [&str; 4] = ["o2o.env", "env", "env_name", "env_id"];
+
+pub(crate) fn read(path: &Path, env: Option<&str>) -> Result<Raw> {
+    let h5 = H5::open(path)?;
+    let mut notes = Notes::new("d4rl");
+    let attrs = h5.root_attrs();
+    let in_file = ENV_ATTRS
+        .iter()
+        .find_map(|k| attrs.get(*k).map(|v| (*k, v.clone())));
+    let (env, family) = choose_env(env, in_file, path, &mut notes)?;
+
+    let why = "; a D4RL file needs `observations`, `actions`, `rewards` and `terminals`";
+    let observations = need(h5.matrix("observations")?, path, "observations", why)?;
+    let actions = need(h5.matrix("actions")?, path, "actions", why)?;
+    let rewards = need(h5.vector("rewards")?, path, "rewards", why)?;
+    let terminals = need(h5.bools("terminals")?, path, "terminals", why)?;
+    let timeouts = h5.bools("timeouts")?;
+    let next_observations = h5.matrix("next_observations")?;
+    for key in h5.all_datasets("")? {
+        if !KEYS.contains(&key.as_str()) {
+            notes.ignore(key);
+        }
+    }
+    notes.rows_in_source = observations.rows() as u64;
+    let flat = Flat {
+        observations,
+        actions,
+        rewards,
+        terminals,
+        timeouts,
+        next_observations,
+    };
+    let a = assemble(flat, family.map(|f| f.max_episode_steps), path, &mut notes)?;
+    // Gym's Hopper, HalfCheetah and Walker2d all have Box(-1, 1) actions; elsewhere the
+    // file says nothing about bounds.
+    let action_space = match family {
+        Some(_) => bounded_box(&a.act_shape, -1.0, 1.0),
+        None => unbounded_box(&a.act_shape),
+    };
+    Ok(Raw {
+        columns: a.columns,
+        observation_space: unbounded_box(&a.obs_shape),
+        action_space,
+        env,
+        family,
+        ref_scores: None,
+        notes,
+        hashed: path.to_path_buf(),
+    })
+}

@@ -1,0 +1,213 @@
+//! Importing the datasets the field uses: D4RL HDF5 files, Minari dataset folders and
+//! NumPy `.npz` archives with D4RL's key names.
+//!
+//! Every source is untrusted: parsed by memory-safe code (`hdf5-pure`, `zip` and our own
+//! `.npy` reader), declared shapes checked against the file's size before allocating,
+//! dtypes checked per key, and every problem an error naming the file, the key and what
+//! was expected. What each import kept, ignored and derived is returned as [`Notes`] and
+//! stored in the dataset's metadata (`o2o.import`).
+//!
+//! ```no_run
+//! use o2o_datasets::import::{Format, ImportOptions, import};
+//! # fn main() -> Result<(), o2o_datasets::DatasetError> {
+//! let imported = import(Format::D4rl, "hopper-medium-v2.hdf5".as_ref(), ImportOptions::default())?;
+//! println!("{} rows, env {}", imported.dataset.len(), imported.dataset.meta().env);
+//! for key in &imported.notes.ignored {
+//!     println!("ignored {key}");
+//! }
+//! o2o_datasets::write_parquet(&imported.dataset, "hopper-medium-v2.parquet".as_ref())?;
+//! # Ok(()) }
+//! ```
+
+mod d4rl;
+pub mod family;
+pub(crate) mod flat;
+pub(crate) mod h5;
+mod minari;
+mod notes;
+mod npy;
+mod npz;
+
+use std::path::Path;
+
+pub use family::{EnvFamily, recognise};
+pub use notes::{KEY_IMPORT, Notes};
+pub(crate) use npy::{NpyArray, parse_npy};
+
+use crate::validate::validate;
+use crate::{Columns, Dataset, Metadata, Provenance, Report, Result, Source, Space};
+
+/// The source formats of `dataset import`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    /// One D4RL HDF5 file (`hopper-medium-v2.hdf5`).
+    D4rl,
+    /// A Minari dataset folder (`data/main_data.hdf5` + `metadata.json`).
+    Minari,
+    /// A NumPy `.npz` with D4RL's key names.
+    Npz,
+}
+
+impl Format {
+    /// The name recorded in the provenance (`Source::format`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Format::D4rl => "d4rl",
+            Format::Minari => "minari",
+            Format::Npz => "npz",
+        }
+    }
+}
+
+/// What the caller adds to an import.
+#[derive(Debug, Clone, Default)]
+pub struct ImportOptions {
+    /// The env id to record (e.g. `hopper-medium-v2`); overrides what the file says, and
+    /// is needed where the file and its name say nothing.
+    pub env: Option<String>,
+    /// The provenance stub (tool, version, command line); the source is filled in.
+    pub provenance: Provenance,
+}
+
+/// An imported dataset.
+#[derive(Debug, Clone)]
+pub struct Imported {
+    /// The dataset, validated (no hard errors).
+    pub dataset: Dataset,
+    /// What was kept, ignored and derived.
+    pub notes: Notes,
+    /// The validation warnings.
+    pub report: Report,
+}
+
+/// Reads `source` as `format` into a validated dataset.
+pub fn import(format: Format, source: &Path, opts: ImportOptions) -> Result<Imported> {
+    let raw = match format {
+        Format::D4rl => d4rl::read(source, opts.env.as_deref())?,
+        Format::Minari => minari::read(source, opts.env.as_deref())?,
+        Format::Npz => npz::read(source, opts.env.as_deref())?,
+    };
+    finish(raw, format, source, opts.provenance)
+}
+
+/// What a format reader hands back before the shared finishing steps.
+pub(crate) struct Raw {
+    pub columns: Columns,
+    pub observation_space: Space,
+    pub action_space: Space,
+    pub env: String,
+    pub family: Option<&'static EnvFamily>,
+    /// Reference scores stated by the source itself (Minari's metadata).
+    pub ref_scores: Option<(f64, f64)>,
+    pub notes: Notes,
+    /// The file whose sha256 is recorded (the folder's `main_data.hdf5` for Minari).
+    pub hashed: std::path::PathBuf,
+}
+
+fn finish(mut raw: Raw, format: Format, source: &Path, mut prov: Provenance) -> Result<Imported> {
+    let mut extra = std::collections::BTreeMap::new();
+    let refs = raw
+        .ref_scores
+        .or(raw.family.map(|f| (f.ref_min_score, f.ref_max_score)));
+    if let Some((lo, hi)) = refs {
+        extra.insert(family::KEY_REF_MIN_SCORE.to_string(), lo.to_string());
+        extra.insert(family::KEY_REF_MAX_SCORE.to_string(), hi.to_string());
+    }
+    if let Some(f) = raw.family {
+        extra.insert(family::KEY_ENV_FAMILY.to_string(), f.name.to_string());
+        extra.insert(
+            family::KEY_MAX_EPISODE_STEPS.to_string(),
+            f.max_episode_steps.to_string(),
+        );
+        raw.notes.note(format!(
+            "env {:?} recognised as the D4RL family `{}` (reference scores {} / {}, time limit {} steps)",
+            raw.env,
+            f.name,
+            refs.map_or(f.ref_min_score, |r| r.0),
+            refs.map_or(f.ref_max_score, |r| r.1),
+            f.max_episode_steps
+        ));
+    } else {
+        raw.notes.note(format!(
+            "env {:?} is not a D4RL locomotion family: no reference scores or time limit recorded",
+            raw.env
+        ));
+    }
+    extra.insert(KEY_IMPORT.to_string(), raw.notes.to_json());
+    prov.source = Some(Source {
+        path: source.display().to_string(),
+        sha256: crate::sha256_file(&raw.hashed)?,
+        format: format.name().to_string(),
+    });
+    prov.config = serde_json::json!({"format": format.name(), "env": raw.env});
+    let meta = Metadata {
+        env: raw.env,
+        observation_space: raw.observation_space,
+        action_space: raw.action_space,
+        provenance: Some(prov),
+        extra,
+    };
+    let dataset = Dataset::from_columns(raw.columns, meta).map_err(|e| {
+        crate::DatasetError::source(source, "", format!("inconsistent arrays: {e}"))
+    })?;
+    let report = validate(&dataset).into_result(source)?;
+    Ok(Imported {
+        dataset,
+        notes: raw.notes,
+        report,
+    })
+}
+
+/// `v`, or an error saying `key` of `path` is missing (`why` says what needs it).
+pub(crate) fn need<T>(v: Option<T>, path: &Path, key: &str, why: &str) -> Result<T> {
+    v.ok_or_else(|| crate::DatasetError::source(path, key, format!("missing{why}")))
+}
+
+/// An unbounded float32 Box of `shape` (observations of MuJoCo envs are unbounded).
+pub(crate) fn unbounded_box(shape: &[usize]) -> Space {
+    bounded_box(shape, f32::NEG_INFINITY, f32::INFINITY)
+}
+
+/// A float32 Box of `shape` with the same bounds everywhere.
+pub(crate) fn bounded_box(shape: &[usize], low: f32, high: f32) -> Space {
+    let width: usize = shape.iter().product();
+    Space::Box {
+        shape: shape.to_vec(),
+        low: vec![low; width],
+        high: vec![high; width],
+        dtype: "float32".to_string(),
+    }
+}
+
+/// The env to record and its family: `--env` first, else what the file says, else the
+/// file name. A `--env` whose family contradicts the file's own env is an error.
+pub(crate) fn choose_env(
+    given: Option<&str>,
+    in_file: Option<(&str, String)>,
+    path: &Path,
+    notes: &mut Notes,
+) -> Result<(String, Option<&'static EnvFamily>)> {
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let (env, how) = match (given, &in_file) {
+        (Some(g), Some((key, f))) => {
+            if let (Some(a), Some(b)) = (recognise(g), recognise(f))
+                && a.name != b.name
+            {
+                return Err(crate::DatasetError::source(
+                    path,
+                    *key,
+                    format!("says env {f:?} but --env is {g:?}"),
+                ));
+            }
+            (g.to_string(), "--env".to_string())
+        }
+        (Some(g), None) => (g.to_string(), "--env".to_string()),
+        (None, Some((key, f))) => (f.clone(), format!("the file's `{key}`")),
+        (None, None) => (stem.clone(), "the file name".to_string()),
+    };
+    notes.note(format!("env {env:?} taken from {how}"));
+    Ok((env.clone(), recognise(&env)))
+}
