@@ -20,6 +20,9 @@ pub(crate) struct H5 {
     /// (deflate rarely beats 20× on float data; a claim past this is a hostile shape).
     budget: u64,
     claimed: Cell<u64>,
+    /// Handles of the root's child groups, so that `episode_N/key` is looked up in its
+    /// group rather than resolved from the root each time (Minari files have thousands).
+    children: std::cell::RefCell<Option<HashMap<String, hdf5_pure::Group>>>,
 }
 
 /// Runs `f`, turning a panic inside the HDF5 decoder into an error for `path` / `key`.
@@ -66,7 +69,25 @@ impl H5 {
             path: path.to_path_buf(),
             budget: MEMORY_FLOOR.saturating_add(size.saturating_mul(MAX_EXPANSION)),
             claimed: Cell::new(0),
+            children: Default::default(),
         })
+    }
+
+    /// The group `name`: a child of the root from the cache, else resolved by path.
+    fn group(&self, name: &str) -> Result<hdf5_pure::Group> {
+        let mut cache = self.children.borrow_mut();
+        if cache.is_none() {
+            let root = self.file.root();
+            let children = root
+                .iter_groups()
+                .map_err(|e| self.h5_err("", e))?
+                .collect::<HashMap<_, _>>();
+            *cache = Some(children);
+        }
+        if let Some(g) = cache.as_ref().and_then(|c| c.get(name)) {
+            return Ok(g.clone());
+        }
+        self.file.group(name).map_err(|e| self.h5_err(name, e))
     }
 
     fn err(&self, key: &str, message: impl Into<String>) -> DatasetError {
@@ -86,7 +107,7 @@ impl H5 {
             let g = if group.is_empty() {
                 self.file.root()
             } else {
-                self.file.group(group).map_err(|e| self.h5_err(group, e))?
+                self.group(group)?
             };
             let mut datasets = g.datasets().map_err(|e| self.h5_err(group, e))?;
             let mut groups = g.groups().map_err(|e| self.h5_err(group, e))?;
@@ -139,7 +160,17 @@ impl H5 {
 
     /// Opens `key` and checks its size claim; `None` when there is no such dataset.
     fn dataset(&self, key: &str) -> Result<Option<(hdf5_pure::Dataset, Vec<u64>, DType)>> {
-        let ds = match self.file.dataset(key) {
+        // `episode_N/key`: looked up in the cached group, not resolved from the root.
+        let direct = match key.split_once('/') {
+            Some((parent, name)) if !parent.is_empty() && !name.contains('/') => {
+                match self.group(parent) {
+                    Ok(g) => g.dataset(name),
+                    Err(_) => self.file.dataset(key),
+                }
+            }
+            _ => self.file.dataset(key),
+        };
+        let ds = match direct {
             Ok(ds) => ds,
             Err(e) if is_missing(&e) => return Ok(None),
             Err(H5Error::NotADataset(_)) => {
