@@ -16,7 +16,7 @@ float64 writers (Minari) hold exactly float32-representable values.
 Options that break the file the way real ones are broken (for `dataset validate`):
 --both-flags K (K rows with terminal and timeout, d3rlpy #463), --bad-next K (K rows
 whose next_observations disagree with the next row, D4RL #86), --no-timeouts (drop the
-key, D4RL #162), --no-next-observations. Used by the tests with small --rows and by
+key) and --zero-timeouts (keep it, all False: D4RL #162), --no-next-observations. Used by the tests with small --rows and by
 scripts/bench-import.sh with 1,000,000.
 """
 
@@ -68,6 +68,8 @@ def break_it(d, args, rng):
     if args.bad_next:
         picks = np.sort(rng.choice(inside, args.bad_next, replace=False))
         d["next_observations"][picks] += np.float32(0.5)
+    if args.zero_timeouts:
+        d["timeouts"][:] = False
     if args.no_timeouts:
         del d["timeouts"]
     if args.no_next_observations:
@@ -132,6 +134,7 @@ def main():
     p.add_argument("--both-flags", type=int, default=0)
     p.add_argument("--bad-next", type=int, default=0)
     p.add_argument("--no-timeouts", action="store_true")
+    p.add_argument("--zero-timeouts", action="store_true")
     p.add_argument("--no-next-observations", action="store_true")
     args = p.parse_args()
     d = make(args.rows, args.seed, args.p_terminal)
@@ -141,7 +144,7 @@ def main():
     elif args.format == "npz":
         np.savez_compressed(args.out, **d)
     else:
-        if args.no_timeouts or args.no_next_observations or args.bad_next:
+        if args.no_timeouts or args.zero_timeouts or args.no_next_observations or args.bad_next:
             sys.exit("minari fixtures keep timeouts and consistent next observations")
         write_minari(d, args.out)
 

@@ -600,3 +600,43 @@ fn mutated_bytes_never_panic() {
         "no mutation was detected at all: {outcomes:?}"
     );
 }
+
+fn same_content(a: &Dataset, b: &Dataset) {
+    assert_eq!(a.observation(), b.observation());
+    assert_eq!(a.action(), b.action());
+    assert_eq!(a.reward(), b.reward());
+    assert_eq!(a.next_observation(), b.next_observation());
+    assert_eq!(a.terminal(), b.terminal());
+    assert_eq!(a.timeout(), b.timeout());
+    assert_eq!(a.step(), b.step());
+}
+
+#[test]
+fn d4rl_export_imports_back_with_the_same_content_and_env() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("x.hdf5");
+    let ds = box_ds();
+    export_d4rl(&ds, &p).unwrap();
+    let back = import::import(import::Format::D4rl, &p, Default::default()).unwrap();
+    same_content(&ds, &back.dataset);
+    assert_eq!(back.dataset.meta().env, ds.meta().env);
+    assert!(back.notes.ignored.is_empty(), "{:?}", back.notes);
+    // The same dataset gives the same bytes.
+    let q = dir.path().join("y.hdf5");
+    export_d4rl(&ds, &q).unwrap();
+    assert_eq!(std::fs::read(&p).unwrap(), std::fs::read(&q).unwrap());
+}
+
+#[test]
+fn minari_export_of_discrete_data_imports_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("fl-minari");
+    // Its rows chain (next_observation = next row's observation), as Minari needs.
+    let ds = discrete_ds(discrete());
+    export_minari(&ds, &p).unwrap();
+    assert!(p.join("data/main_data.hdf5").is_file() && p.join("data/metadata.json").is_file());
+    let back = import::import(import::Format::Minari, &p, Default::default()).unwrap();
+    same_content(&ds, &back.dataset);
+    assert_eq!(back.dataset.meta().observation_space, Space::discrete(16));
+    assert_eq!(back.dataset.episode(), &[0, 0, 0, 1, 1]);
+}

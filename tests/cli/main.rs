@@ -3,6 +3,7 @@
 mod util;
 
 mod dataset_collect;
+mod dataset_import;
 mod dataset_inspect;
 mod dataset_validate;
 mod poison;
