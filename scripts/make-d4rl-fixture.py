@@ -7,7 +7,8 @@
 
 D4RL layout (h5py, as D4RL's `-v2` files): float32 `observations`, `actions`,
 `next_observations`, `rewards`; bool `terminals`, `timeouts`; plus `infos/qpos`,
-`infos/qvel` and `metadata/algorithm`, which an importer should report as ignored.
+`infos/qvel` and `metadata/algorithm`, which an importer should report as ignored;
+--gzip stores the arrays chunked and gzip-compressed.
 Episodes end by a terminal (the hopper falls, probability --p-terminal per step) or by
 the 1000-step time limit (a timeout). Inside an episode next_observations[i] equals
 observations[i + 1]; at episode ends it is a fresh value. Every float is float32, so
@@ -77,13 +78,14 @@ def break_it(d, args, rng):
     assert rows == len(d["observations"])
 
 
-def write_d4rl(d, out, seed):
+def write_d4rl(d, out, seed, gzip):
     import h5py
     rng = np.random.default_rng(seed + 1)
     rows = len(d["rewards"])
+    opts = dict(compression="gzip", chunks=True) if gzip else {}
     with h5py.File(out, "w") as f:
         for k, v in d.items():
-            f.create_dataset(k, data=v)
+            f.create_dataset(k, data=v, **opts)
         f.create_dataset("infos/qpos", data=rng.standard_normal((rows, 6)).astype(np.float32))
         f.create_dataset("infos/qvel", data=rng.standard_normal((rows, 6)).astype(np.float32))
         f.create_dataset("metadata/algorithm", data="SAC")
@@ -136,11 +138,12 @@ def main():
     p.add_argument("--no-timeouts", action="store_true")
     p.add_argument("--zero-timeouts", action="store_true")
     p.add_argument("--no-next-observations", action="store_true")
+    p.add_argument("--gzip", action="store_true", help="chunked, gzip-compressed D4RL arrays")
     args = p.parse_args()
     d = make(args.rows, args.seed, args.p_terminal)
     break_it(d, args, np.random.default_rng(args.seed + 2))
     if args.format == "d4rl":
-        write_d4rl(d, args.out, args.seed)
+        write_d4rl(d, args.out, args.seed, args.gzip)
     elif args.format == "npz":
         np.savez_compressed(args.out, **d)
     else:

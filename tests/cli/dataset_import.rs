@@ -175,7 +175,7 @@ fn validate_lists_the_d4rl_defects_with_counts_and_first_rows() {
         &d,
         "d4rl",
         "hopper-medium-v2.hdf5",
-        &["--both-flags", "2", "--bad-next", "3"],
+        &["--both-flags", "2", "--bad-next", "3", "--gzip"],
     );
     d.expect(
         0,
@@ -697,6 +697,29 @@ fn hand_broken_npz_and_minari_sources_are_exit_2() {
     let code = "import sys, h5py\nf = h5py.File(sys.argv[1], 'a')\ndel f['episode_1/actions']";
     py(&d, &["-c", code, h5.to_str().unwrap()]);
     refused(&d, "minari", "m", &["`episode_1/actions`", "missing"]);
+}
+
+#[test]
+fn float64_arrays_and_integer_flags_are_accepted() {
+    let d = Dir::new();
+    h5py_file(
+        &d,
+        "f64.hdf5",
+        "f['observations'] = obs.astype(np.float64) + 0.25\nf['actions'] = act.astype(np.float64)\n\
+         f['rewards'] = rew.astype(np.float64)\nf['terminals'] = term.astype(np.uint8)\n\
+         f['timeouts'] = np.zeros(n, np.float32)",
+    );
+    d.expect(
+        0,
+        &["dataset", "import", "d4rl", "f64.hdf5", "-o", "f.parquet"],
+    );
+    let ds = read_parquet(&d.path("f.parquet")).unwrap().dataset;
+    assert_eq!(ds.len(), 50);
+    assert_eq!(
+        ds.observation().get(0),
+        Some(o2o_datasets::ValueRef::Box(&[0.25; 11]))
+    );
+    assert!(ds.terminal()[49] && !ds.terminal()[48]);
 }
 
 #[test]

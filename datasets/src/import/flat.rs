@@ -157,11 +157,11 @@ pub(crate) fn assemble(
             // Every row is kept as it is: the arrays move into the columns.
             let mut episode = 0u32;
             let mut step = 0u32;
-            for i in 0..n {
+            for (&term, &tout) in f.terminals.iter().zip(&timeouts) {
                 columns.episode.push(episode);
                 columns.step.push(step);
                 step += 1;
-                if f.terminals[i] || timeouts[i] {
+                if term || tout {
                     episode += 1;
                     step = 0;
                 }
