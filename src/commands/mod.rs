@@ -4,6 +4,7 @@
 mod bench;
 mod bench_speed;
 mod dataset;
+mod import;
 pub(crate) mod poison;
 pub(crate) mod sanitize;
 pub(crate) mod scan;
@@ -21,6 +22,8 @@ pub fn run(cli: Cli, command_line: &[String]) -> Result<u8> {
         }
         Command::Dataset(DatasetCommand::Inspect(a)) => dataset::inspect(&a.input, a.json),
         Command::Dataset(DatasetCommand::Validate(a)) => dataset::validate(&a.input, a.json),
+        Command::Dataset(DatasetCommand::Import(a)) => import::import(a, command_line),
+        Command::Dataset(DatasetCommand::Export(a)) => import::export(a),
         Command::Train(a) => match train::TrainJob::from_args(a, command_line)? {
             Some(job) => job.run(),
             None => Ok(crate::exit::OK),
