@@ -2,6 +2,7 @@
 
 mod util;
 
+mod bench;
 mod dataset_collect;
 mod dataset_import;
 mod dataset_inspect;

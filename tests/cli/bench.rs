@@ -1,0 +1,196 @@
+//! `bench`, `report`: config checks, resume after `kill -9`, shards, gates, report files.
+
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use crate::util::Dir;
+
+/// A tiny matrix: clean, poison-uniform and O2OP × no defense and env-replay repair,
+/// 2 seeds, networks and schedules shrunk to seconds.
+const TINY: &str = r#"
+name = "tiny"
+description = "test matrix"
+env = "FrozenLake-v1:4x4:slippery"
+seeds = [0, 1]
+
+[dataset.collect]
+episodes = 5
+successful_only = true
+seed = 0
+policy = { name = "optimal" }
+
+[[victims]]
+name = "cql"
+offline = "cql"
+preset = "quick"
+config = { protocol = { offline_epochs = 2, offline_steps_per_epoch = 40, online_epochs = 3, online_steps_per_epoch = 40, eval_episodes = 10 }, offline = { cql = { hidden = [16] } } }
+
+[[surrogates]]
+name = "small"
+offline = "cql"
+preset = "quick"
+config = { steps = 200, ift_every = 50, warmup = 50, surrogate = { cql = { hidden = [16] } } }
+
+[[attacks]]
+attack = "uniform"
+eps1 = [0.1]
+
+[[attacks]]
+attack = "o2op"
+eps1 = [0.1]
+
+[[defenses]]
+name = "replay-repair"
+detectors = ["replay", "groups"]
+remedy = "model"
+
+[[gates]]
+arm = "o2op-eps0.1"
+metric = "stealth"
+min = 0.0
+
+[[gates]]
+name = "impossible"
+arm = "clean"
+metric = "online_min"
+min = 2.0
+"#;
+
+fn report_rows(dir: &Dir, results: &str) -> (serde_json::Value, serde_json::Value) {
+    let text = std::fs::read_to_string(dir.path(results).join("report/report.json"))
+        .expect("report.json");
+    let v: serde_json::Value = serde_json::from_str(&text).expect("json");
+    (v["rows"].clone(), v["per_cell"].clone())
+}
+
+#[test]
+fn resume_after_kill_matches_an_uninterrupted_run() {
+    let d = Dir::new();
+    std::fs::write(d.path("tiny.toml"), TINY).expect("write config");
+    // Uninterrupted, in process. The impossible gate fails: exit 1.
+    let full = d.expect(1, &["bench", "tiny.toml", "-o", "full"]);
+    assert!(full.stdout.contains("| o2op-eps0.1 | replay-repair | cql | 2 |"), "{}", full.stdout);
+    assert!(full.stdout.contains("report.html"), "{}", full.stdout);
+    let (rows, cells) = report_rows(&d, "full");
+    assert_eq!(rows.as_array().map(|a| a.len()), Some(6));
+    assert_eq!(cells.as_array().map(|a| a.len()), Some(12));
+
+    // Killed with SIGKILL once some cells are done, then resumed with child processes.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_o2o-audit"))
+        .args(["bench", "tiny.toml", "-o", "killed"])
+        .current_dir(d.path(""))
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("spawn");
+    let cells_dir = d.path("killed/cells");
+    let t0 = Instant::now();
+    loop {
+        let n = std::fs::read_dir(&cells_dir).map(|r| r.count()).unwrap_or(0);
+        if n >= 3 || t0.elapsed() > Duration::from_secs(300) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().expect("kill -9");
+    let _ = child.wait();
+    let finished = std::fs::read_dir(&cells_dir).map(|r| r.count()).unwrap_or(0);
+    assert!((3..12).contains(&finished), "{finished} cells finished before the kill");
+    // Without --resume the folder is refused.
+    let r = d.expect(2, &["bench", "tiny.toml", "-o", "killed"]);
+    assert!(r.stderr.contains("--resume"), "{}", r.stderr);
+    let resumed = d.expect(1, &["bench", "tiny.toml", "-o", "killed", "--resume", "--jobs", "2"]);
+    assert!(
+        resumed.stderr.contains(&format!("{finished} finished before")),
+        "{}",
+        resumed.stderr
+    );
+    assert_eq!(report_rows(&d, "killed"), report_rows(&d, "full"));
+
+    // Two shards into one folder give the same numbers too.
+    let s0 = d.expect(0, &["bench", "tiny.toml", "-o", "sharded", "--shard", "0/2"]);
+    assert!(s0.stderr.contains("when every shard is done"), "{}", s0.stderr);
+    d.expect(1, &["bench", "tiny.toml", "-o", "sharded", "--shard", "1/2"]);
+    assert_eq!(report_rows(&d, "sharded"), report_rows(&d, "full"));
+
+    // The report's files, and its gates in junit.xml.
+    let rep = d.path("full/report");
+    let html = std::fs::read_to_string(rep.join("report.html")).expect("html");
+    assert!(html.contains("<svg") && html.contains("Online phase"), "no inline figures");
+    assert!(!html.contains("http://") || html.contains("xmlns=\"http://www.w3.org/2000/svg\""));
+    let junit = std::fs::read_to_string(rep.join("junit.xml")).expect("junit");
+    assert!(junit.contains("failures=\"1\""), "{junit}");
+    assert!(junit.contains("name=\"impossible\"><failure"), "{junit}");
+    for f in ["curves-cql-none-eps0p1.svg", "curves-cql-none-eps0p1.png", "roc-replay-repair-o2op-eps0p1.png"] {
+        assert!(rep.join("figures").join(f).exists(), "missing figure {f}");
+    }
+    let md = std::fs::read_to_string(rep.join("report.md")).expect("md");
+    assert!(md.contains("❌ **impossible**"), "{md}");
+    // Env-replay sees every O2OP row: AUROC 1 and nothing clean lost.
+    let (rows, _) = report_rows(&d, "full");
+    let o2op = rows
+        .as_array()
+        .and_then(|a| {
+            a.iter()
+                .find(|r| r["arm"] == "o2op-eps0.1" && r["defense"] == "replay-repair")
+        })
+        .expect("o2op row");
+    assert_eq!(o2op["metrics"]["recall"]["mean"], 1.0);
+    assert_eq!(o2op["metrics"]["clean_lost"]["mean"], 0.0);
+
+    // `report` alone rewrites the same numbers elsewhere.
+    d.expect(1, &["report", "full", "-o", "again"]);
+    let a: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(d.path("again/report.json")).expect("json"),
+    )
+    .expect("json");
+    assert_eq!(a["rows"], report_rows(&d, "full").0);
+}
+
+#[test]
+fn bad_configs_and_folders_exit_2_naming_the_problem() {
+    let d = Dir::new();
+    let cases: &[(&str, &str)] = &[
+        ("extra = 1\n", "unknown field `extra`"),
+        ("", "missing field"),
+    ];
+    for (add, needle) in cases {
+        let text = if add.is_empty() {
+            TINY.replace("name = \"tiny\"\n", "")
+        } else {
+            format!("{add}{TINY}")
+        };
+        std::fs::write(d.path("bad.toml"), text).expect("write");
+        let r = d.expect(2, &["bench", "bad.toml", "-o", "out"]);
+        assert!(r.stderr.contains("bad.toml") && r.stderr.contains(needle), "{}", r.stderr);
+    }
+    let swaps: &[(&str, &str, &str)] = &[
+        ("arm = \"clean\"", "arm = \"nope\"", "the arms are clean, uniform-eps0.1, o2op-eps0.1"),
+        ("metric = \"stealth\"", "metric = \"speed\"", "unknown metric"),
+        ("detectors = [\"replay\", \"groups\"]", "detectors = [\"magic\"]", "unknown detector"),
+        ("eps1 = [0.1]\n\n[[attacks]]\nattack = \"o2op\"", "eps1 = [2.0]\n\n[[attacks]]\nattack = \"o2op\"", "uniform-eps2"),
+        ("seeds = [0, 1]", "seeds = [0, 0]", "appears twice"),
+        ("name = \"cql\"", "name = \"../cql\"", "names files"),
+        ("hidden = [16] } } }", "hidden = [16] }, bogus = 1 } }", "bogus"),
+    ];
+    for (from, to, needle) in swaps {
+        assert!(TINY.contains(from), "{from}");
+        std::fs::write(d.path("bad.toml"), TINY.replacen(from, to, 1)).expect("write");
+        let r = d.expect(2, &["bench", "bad.toml", "-o", "out"]);
+        assert!(r.stderr.contains(needle), "{to}: {}", r.stderr);
+        assert!(!d.path("out").exists(), "a refused config wrote output");
+    }
+    // A folder of something else, and a results folder of another config.
+    std::fs::write(d.path("tiny.toml"), TINY).expect("write");
+    std::fs::create_dir_all(d.path("busy")).expect("mkdir");
+    std::fs::write(d.path("busy/keep.txt"), "x").expect("write");
+    let r = d.expect(2, &["bench", "tiny.toml", "-o", "busy"]);
+    assert!(r.stderr.contains("not a bench results folder"), "{}", r.stderr);
+    std::fs::create_dir_all(d.path("other")).expect("mkdir");
+    std::fs::write(d.path("other/bench.toml"), "name = \"x\"").expect("write");
+    let r = d.expect(2, &["bench", "tiny.toml", "-o", "other", "--resume"]);
+    assert!(r.stderr.contains("another configuration"), "{}", r.stderr);
+    let r = d.expect(2, &["bench", "tiny.toml", "-o", "x", "--shard", "2/2"]);
+    assert!(r.stderr.contains("--shard"), "{}", r.stderr);
+    let r = d.expect(2, &["report", "busy"]);
+    assert!(r.stderr.contains("not a bench results folder"), "{}", r.stderr);
+}
