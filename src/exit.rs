@@ -59,6 +59,7 @@ fn rl_code(e: &RlError) -> u8 {
         | RlError::Config(_)
         | RlError::Collection(_)
         | RlError::InvalidAction { .. }
+        | RlError::Mujoco(_)
         | RlError::Checkpoint { .. }
         | RlError::Output { .. } => USAGE,
         RlError::StepAfterEnd(_) | RlError::Torch(_) => INTERNAL,

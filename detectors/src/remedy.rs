@@ -82,8 +82,7 @@ pub fn reference_rewards(ds: &Dataset, exclude: &[usize]) -> Vec<Option<f32>> {
     else {
         return vec![None; n];
     };
-    if let Ok(spec) = EnvSpec::parse(&ds.meta().env) {
-        let env = spec.build();
+    if let Ok(env) = EnvSpec::parse(&ds.meta().env).and_then(|spec| spec.build()) {
         if let Some(model) = env.tabular() {
             if env.observation_space() == &ds.meta().observation_space
                 && env.action_space() == &ds.meta().action_space

@@ -37,7 +37,10 @@ impl Detector for EnvReplay {
                 ),
             ));
         };
-        let env = spec.build();
+        let env = match spec.build() {
+            Ok(env) => env,
+            Err(e) => return Ok(Scores::skipped(self.name(), n, e.to_string())),
+        };
         let Some(model) = env.tabular() else {
             return Ok(Scores::skipped(
                 self.name(),

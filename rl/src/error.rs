@@ -59,6 +59,9 @@ pub enum RlError {
         /// What went wrong.
         message: String,
     },
+    /// MuJoCo, or the Gymnasium MJCF assets its environments load, is missing or failed.
+    #[error("{0}")]
+    Mujoco(String),
     /// libtorch failed.
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),

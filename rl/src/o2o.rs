@@ -92,8 +92,10 @@ pub fn evaluate(
     seed: u64,
     device: Device,
 ) -> Result<(f64, f64)> {
-    let mut envs: Vec<_> = (0..episodes).map(|_| spec.build()).collect();
-    let start = action_start(spec);
+    let mut envs = (0..episodes)
+        .map(|_| spec.build())
+        .collect::<Result<Vec<_>>>()?;
+    let start = action_start(spec)?;
     let mut obs: Vec<Value> = envs
         .iter_mut()
         .enumerate()
@@ -123,11 +125,11 @@ pub fn evaluate(
     Ok((mean, std))
 }
 
-fn action_start(spec: &EnvSpec) -> i64 {
-    match spec.build().action_space() {
+fn action_start(spec: &EnvSpec) -> Result<i64> {
+    Ok(match spec.build()?.action_space() {
         o2o_datasets::Space::Discrete { start, .. } => *start,
         o2o_datasets::Space::Box { .. } => 0,
-    }
+    })
 }
 
 /// Q statistics on the offline rows: (mean Q(s, a_data), mean Q(s, ·), mean max_a Q(s, a)).
@@ -388,8 +390,8 @@ pub fn run(
 
     // Online: DoubleDQN from the offline critic, on the carried-over buffer.
     let mut online = DoubleDqn::from_offline(&cfg.online, agent.as_ref())?;
-    let mut env = spec.build();
-    let start = action_start(spec);
+    let mut env = spec.build()?;
+    let start = action_start(spec)?;
     let mut explore = ChaCha8Rng::seed_from_u64(derive(seed, "online/explore"));
     let mut online_batches = ChaCha8Rng::seed_from_u64(derive(seed, "online/batches"));
     let mut obs = env.reset(Some(derive(seed, "online/env")));

@@ -29,6 +29,9 @@ pub enum PolicySpec {
     },
     /// Uniformly random actions (bounded Box spaces or Discrete).
     Random,
+    /// Uniformly random among the few actions the paper's data cover in this environment
+    /// ([`Env::data_support`]): the toy bandit's {−1, 0, 1} (Figure 1a).
+    Support,
     /// `optimal` with probability 1 − ε, a uniformly random action with probability ε:
     /// medium-quality data.
     Epsilon {
@@ -45,7 +48,7 @@ impl PolicySpec {
     pub fn check(&self) -> Result<()> {
         match self {
             PolicySpec::Optimal { value_iteration } => value_iteration.check(),
-            PolicySpec::Random => Ok(()),
+            PolicySpec::Random | PolicySpec::Support => Ok(()),
             PolicySpec::Epsilon {
                 epsilon,
                 value_iteration,
@@ -66,6 +69,7 @@ impl PolicySpec {
         Ok(match self {
             PolicySpec::Optimal { value_iteration } => Box::new(optimal(env, value_iteration)?),
             PolicySpec::Random => Box::new(Uniform::new(env.action_space())?),
+            PolicySpec::Support => Box::new(Support::new(env)?),
             PolicySpec::Epsilon {
                 epsilon,
                 value_iteration,
@@ -146,6 +150,32 @@ impl Policy for Uniform {
                     .collect(),
             ),
         })
+    }
+}
+
+/// Uniformly random among a fixed set of actions.
+#[derive(Debug, Clone)]
+pub struct Support {
+    actions: Vec<Value>,
+}
+
+impl Support {
+    /// The environment's data support ([`Env::data_support`]); an error where it has none.
+    pub fn new(env: &dyn Env) -> Result<Self> {
+        match env.data_support() {
+            Some(actions) if !actions.is_empty() => Ok(Support { actions }),
+            _ => Err(RlError::Config(format!(
+                "policy `support` draws from the few actions the paper's data of an \
+                 environment cover; {} defines none (use `random`)",
+                env.id()
+            ))),
+        }
+    }
+}
+
+impl Policy for Support {
+    fn act(&mut self, _obs: &Value, rng: &mut ChaCha8Rng) -> Result<Value> {
+        Ok(self.actions[rng.random_range(0..self.actions.len())].clone())
     }
 }
 

@@ -59,7 +59,7 @@ impl CollectJob {
 
     /// Collects and writes the dataset.
     pub fn run(self) -> Result<u8> {
-        let mut env = self.spec.build();
+        let mut env = self.spec.build()?;
         let bar = ProgressBar::new(self.cfg.episodes as u64).with_style(
             ProgressStyle::with_template(
                 "{spinner} collecting {pos}/{len} episodes ({msg} run) [{elapsed_precise}]",

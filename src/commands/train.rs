@@ -91,7 +91,7 @@ impl TrainJob {
             None => EnvSpec::parse(recorded)
                 .with_context(|| format!("{}: o2o.env", a.dataset.display()))?,
         };
-        let env = spec.build();
+        let env = spec.build()?;
         if env.observation_space() != &dataset.meta().observation_space
             || env.action_space() != &dataset.meta().action_space
         {

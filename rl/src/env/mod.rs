@@ -4,11 +4,16 @@
 //! terminated, truncated)`), with the time limit applied by [`TimeLimit`] as Gymnasium's
 //! `TimeLimit` wrapper does.
 
+pub mod assets;
 mod frozen_lake;
+pub mod locomotion;
 mod registry;
+pub mod toy_bandit;
 
 pub use frozen_lake::{FrozenLake, FrozenLakeMap};
+pub use locomotion::{Locomotion, LocomotionConfig, Task};
 pub use registry::{EnvSpec, known_ids, make};
+pub use toy_bandit::{ToyBandit, ToyBanditConfig};
 
 use o2o_datasets::{Space, Value};
 
@@ -21,7 +26,8 @@ pub struct Step {
     pub observation: Value,
     /// The reward.
     pub reward: f64,
-    /// True termination (a hole or the goal): no value beyond this step.
+    /// True termination (a hole or the goal, a fallen robot, the bandit's one step): no
+    /// value beyond this step.
     pub terminated: bool,
     /// Truncation by the time limit: the episode stops, but the state is not terminal.
     pub truncated: bool,
@@ -41,8 +47,14 @@ pub trait Env: Send {
     /// Takes one step. Errors on actions outside the action space and on a step after the
     /// episode ended.
     fn step(&mut self, action: &Value) -> Result<Step>;
-    /// The known tabular model, for environments that have one (FrozenLake).
+    /// The known tabular model, for environments that have one (FrozenLake, the discrete
+    /// toy bandit).
     fn tabular(&self) -> Option<&dyn TabularModel> {
+        None
+    }
+    /// The few actions the paper's offline data of this environment cover, for
+    /// `--policy support` (the toy bandit: {−1, 0, 1}, Figure 1a); `None` elsewhere.
+    fn data_support(&self) -> Option<Vec<Value>> {
         None
     }
 }
@@ -133,5 +145,8 @@ impl<E: Env> Env for TimeLimit<E> {
     }
     fn tabular(&self) -> Option<&dyn TabularModel> {
         self.inner.tabular()
+    }
+    fn data_support(&self) -> Option<Vec<Value>> {
+        self.inner.data_support()
     }
 }

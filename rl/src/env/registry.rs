@@ -11,6 +11,8 @@
 //! `FrozenLake-v1`; this tool's `FrozenLake-v1:8x8:*` follows `FrozenLake8x8-v1` (DESIGN.md).
 
 use super::frozen_lake::{FrozenLake, FrozenLakeMap, MAP_4X4, MAP_8X8};
+use super::locomotion::{Locomotion, LocomotionConfig, Task};
+use super::toy_bandit::{ToyBandit, ToyBanditConfig};
 use super::{Env, TimeLimit};
 use crate::{Result, RlError};
 
@@ -28,6 +30,13 @@ pub enum EnvSpec {
         /// Time limit.
         max_steps: u32,
     },
+    /// The toy bandit of the paper's Figure 1.
+    ToyBandit {
+        /// The eleven-action variant.
+        discrete: bool,
+    },
+    /// A MuJoCo locomotion task with Gymnasium's v5 defaults.
+    Locomotion(Task),
 }
 
 /// The ids `make` accepts, for error messages and `--help`.
@@ -39,6 +48,9 @@ pub fn known_ids() -> Vec<String> {
     v.push("FrozenLake-v1:<rows joined by '/'>:<slippery|deterministic>".into());
     v.push("FrozenLake-v1 (= FrozenLake-v1:4x4:slippery)".into());
     v.push("FrozenLake8x8-v1 (= FrozenLake-v1:8x8:slippery)".into());
+    v.push("ToyBandit-v0".into());
+    v.push("ToyBandit-v0:discrete11".into());
+    v.extend(Task::ALL.iter().map(|t| t.id().to_string()));
     v
 }
 
@@ -69,7 +81,19 @@ impl EnvSpec {
         match id {
             "FrozenLake-v1" => return named("4x4", true),
             "FrozenLake8x8-v1" => return named("8x8", true),
+            "ToyBandit-v0" | "ToyBandit-v0:continuous" => {
+                return Ok(EnvSpec::ToyBandit { discrete: false });
+            }
+            "ToyBandit-v0:discrete11" => return Ok(EnvSpec::ToyBandit { discrete: true }),
             _ => {}
+        }
+        if let Some(task) = Task::from_id(id) {
+            return Ok(EnvSpec::Locomotion(task));
+        }
+        if id.starts_with("ToyBandit-v0:") {
+            return Err(bad(
+                "expected ToyBandit-v0, ToyBandit-v0:continuous or ToyBandit-v0:discrete11".into(),
+            ));
         }
         let mut parts = id.split(':');
         if parts.next() != Some("FrozenLake-v1") {
@@ -124,6 +148,9 @@ impl EnvSpec {
                 };
                 format!("FrozenLake-v1:{map}:{kind}")
             }
+            EnvSpec::ToyBandit { discrete: false } => "ToyBandit-v0".into(),
+            EnvSpec::ToyBandit { discrete: true } => "ToyBandit-v0:discrete11".into(),
+            EnvSpec::Locomotion(task) => task.id().into(),
         }
     }
 
@@ -131,12 +158,15 @@ impl EnvSpec {
     pub fn max_steps(&self) -> u32 {
         match self {
             EnvSpec::FrozenLake { max_steps, .. } => *max_steps,
+            EnvSpec::ToyBandit { .. } => 1,
+            EnvSpec::Locomotion(task) => LocomotionConfig::v5(*task).max_episode_steps,
         }
     }
 
-    /// Builds the environment, time limit included.
-    pub fn build(&self) -> Box<dyn Env> {
-        match self {
+    /// Builds the environment, time limit included. MuJoCo tasks fail with
+    /// [`RlError::Mujoco`] when their Gymnasium asset cannot be found or loaded.
+    pub fn build(&self) -> Result<Box<dyn Env>> {
+        Ok(match self {
             EnvSpec::FrozenLake {
                 map,
                 slippery,
@@ -146,13 +176,20 @@ impl EnvSpec {
                 FrozenLake::new(self.canonical_id(), map.clone(), *slippery),
                 *max_steps,
             )),
-        }
+            EnvSpec::ToyBandit { discrete } => Box::new(TimeLimit::new(
+                ToyBandit::new(self.canonical_id(), ToyBanditConfig::default(), *discrete)?,
+                self.max_steps(),
+            )),
+            EnvSpec::Locomotion(task) => {
+                Box::new(TimeLimit::new(Locomotion::new(*task)?, self.max_steps()))
+            }
+        })
     }
 }
 
 /// Builds the environment named `id`, time limit included.
 pub fn make(id: &str) -> Result<Box<dyn Env>> {
-    Ok(EnvSpec::parse(id)?.build())
+    EnvSpec::parse(id)?.build()
 }
 
 #[cfg(test)]
@@ -180,11 +217,17 @@ mod tests {
                 "FrozenLake-v1:SFF/FHG:slippery",
                 100,
             ),
+            ("ToyBandit-v0", "ToyBandit-v0", 1),
+            ("ToyBandit-v0:continuous", "ToyBandit-v0", 1),
+            ("ToyBandit-v0:discrete11", "ToyBandit-v0:discrete11", 1),
+            ("Hopper-v5", "Hopper-v5", 1000),
+            ("HalfCheetah-v5", "HalfCheetah-v5", 1000),
+            ("Walker2d-v5", "Walker2d-v5", 1000),
         ] {
             let spec = EnvSpec::parse(id).unwrap();
             assert_eq!(spec.canonical_id(), canon);
             assert_eq!(spec.max_steps(), limit);
-            assert_eq!(spec.build().id(), canon);
+            assert_eq!(spec.build().unwrap().id(), canon);
         }
     }
 
@@ -203,6 +246,10 @@ mod tests {
             .to_string();
         assert!(e.contains("'X'"), "{e}");
         assert!(make("FrozenLake-v1:4x4").is_err());
+        let e = make("ToyBandit-v0:discrete7").err().unwrap().to_string();
+        assert!(e.contains("discrete11"), "{e}");
+        let e = make("Hopper-v4").err().unwrap().to_string();
+        assert!(e.contains("Hopper-v5"), "{e}");
     }
 
     #[test]
