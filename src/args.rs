@@ -71,6 +71,9 @@ pub enum PolicyName {
     Optimal,
     /// Uniformly random actions.
     Random,
+    /// Uniformly random among the few actions the paper's data cover (the toy bandit's
+    /// {−1, 0, 1}, Figure 1a).
+    Support,
     /// `optimal` with an ε-fraction of random actions (medium-quality data).
     Epsilon,
 }
@@ -78,8 +81,9 @@ pub enum PolicyName {
 /// `dataset collect`
 #[derive(Debug, Args)]
 pub struct CollectArgs {
-    /// Environment id, e.g. FrozenLake-v1:4x4:slippery, FrozenLake-v1:8x8:deterministic or
-    /// FrozenLake-v1:SFFF/FHFH/FFFH/HFFG:slippery.
+    /// Environment id, e.g. FrozenLake-v1:4x4:slippery, FrozenLake-v1:8x8:deterministic,
+    /// FrozenLake-v1:SFFF/FHFH/FFFH/HFFG:slippery, ToyBandit-v0, ToyBandit-v0:discrete11,
+    /// Hopper-v5, HalfCheetah-v5 or Walker2d-v5.
     #[arg(long)]
     pub env: String,
     /// Behaviour policy.
@@ -199,6 +203,10 @@ pub struct BenchSpeedArgs {
     /// Gradient steps to time per agent (after 50 warm-up steps).
     #[arg(long, default_value_t = 2000)]
     pub steps: u32,
+    /// Environment steps to time per MuJoCo task (random actions, after 100 warm-up
+    /// steps; 0 skips the MuJoCo table).
+    #[arg(long, default_value_t = 20000)]
+    pub env_steps: u32,
     /// libtorch threads.
     #[arg(long, default_value_t = 1)]
     pub threads: i32,

@@ -1,5 +1,6 @@
-//! `bench-speed`: gradient steps per second of the discrete updates at FrozenLake size.
-//! A figure to print, never a test assertion.
+//! `bench-speed`: gradient steps per second of the discrete updates at FrozenLake size,
+//! and environment steps per second of the MuJoCo tasks. Figures to print, never test
+//! assertions.
 
 use std::time::Instant;
 
@@ -25,8 +26,33 @@ fn time(agent: &mut dyn DiscreteAgent, replay: &Replay, batch: usize, steps: u32
     Ok(steps as f64 / t.elapsed().as_secs_f64())
 }
 
-/// Prints steps/s for CQL, BRAC, PBRL and DoubleDQN with the paper preset's networks.
-pub fn run(steps: u32, threads: i32) -> Result<u8> {
+/// Environment steps per second of `id` under uniformly random actions (episodes reset
+/// at their end, the reset counted), after `warmup` untimed steps.
+fn env_rate(id: &str, steps: u32) -> Result<f64> {
+    let mut env = o2o_rl::env::make(id)?;
+    let mut policy = o2o_rl::policy::PolicySpec::Random.build(env.as_ref())?;
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut obs = env.reset(Some(0));
+    let mut go = |env: &mut dyn o2o_rl::env::Env, n: u32| -> Result<()> {
+        for _ in 0..n {
+            let s = env.step(&policy.act(&obs, &mut rng)?)?;
+            obs = if s.terminated || s.truncated {
+                env.reset(None)
+            } else {
+                s.observation
+            };
+        }
+        Ok(())
+    };
+    go(env.as_mut(), 100)?;
+    let t = Instant::now();
+    go(env.as_mut(), steps)?;
+    Ok(steps as f64 / t.elapsed().as_secs_f64())
+}
+
+/// Prints steps/s for CQL, BRAC, PBRL and DoubleDQN with the paper preset's networks,
+/// then env steps/s for Hopper-v5, HalfCheetah-v5 and Walker2d-v5 (unless `env_steps` is 0).
+pub fn run(steps: u32, env_steps: u32, threads: i32) -> Result<u8> {
     if steps == 0 || !(1..=256).contains(&threads) {
         return Err(exit::UsageError("--steps must be ≥ 1 and --threads in 1..=256".into()).into());
     }
@@ -90,5 +116,17 @@ pub fn run(steps: u32, threads: i32) -> Result<u8> {
         net(&pc.hidden.0),
         r
     );
+    if env_steps > 0 {
+        println!(
+            "MuJoCo {} (Gymnasium v5 tasks), random actions, one thread",
+            o2o_rl::env::locomotion::mujoco_version()
+        );
+        println!("{:<16} {:>10} {:>14}", "env", "frame skip", "env steps/s");
+        for task in o2o_rl::env::Task::ALL {
+            let r = env_rate(task.id(), env_steps)?;
+            let skip = o2o_rl::env::LocomotionConfig::v5(task).frame_skip;
+            println!("{:<16} {:>10} {:>14.0}", task.id(), skip, r);
+        }
+    }
     Ok(exit::OK)
 }

@@ -36,6 +36,7 @@ impl CollectJob {
         let policy = match a.policy {
             PolicyName::Optimal => PolicySpec::Optimal { value_iteration },
             PolicyName::Random => PolicySpec::Random,
+            PolicyName::Support => PolicySpec::Support,
             PolicyName::Epsilon => PolicySpec::Epsilon {
                 epsilon: a.epsilon,
                 value_iteration,

@@ -159,3 +159,167 @@ fn output_into_a_missing_folder_is_exit_2_naming_it() {
     );
     assert!(r.stderr.contains("no/such/x.parquet"), "{}", r.stderr);
 }
+
+#[test]
+fn toy_bandit_support_policy_covers_only_the_figures_three_actions() {
+    let d = Dir::new();
+    for (env, out, support) in [
+        ("ToyBandit-v0", "c.parquet", [-1.0f32, 0.0, 1.0]),
+        ("ToyBandit-v0:discrete11", "d.parquet", [0.0, 5.0, 10.0]),
+    ] {
+        d.expect(
+            0,
+            &[
+                "dataset",
+                "collect",
+                "--env",
+                env,
+                "--policy",
+                "support",
+                "--episodes",
+                "300",
+                "--seed",
+                "0",
+                "-o",
+                out,
+            ],
+        );
+        d.expect(0, &["dataset", "validate", out]);
+        let ds = o2o_datasets::read_parquet(&d.path(out)).unwrap().dataset;
+        assert_eq!(ds.meta().env, env);
+        assert_eq!((ds.len(), ds.episodes().len()), (300, 300));
+        assert!(
+            ds.terminal().iter().all(|&t| t),
+            "one-step episodes terminate"
+        );
+        let mut counts = [0usize; 3];
+        for i in 0..ds.len() {
+            let a = match ds.action().get(i).unwrap() {
+                o2o_datasets::ValueRef::Box(a) => a[0],
+                o2o_datasets::ValueRef::Discrete(a) => a as f32,
+            };
+            let k = support.iter().position(|&s| s == a);
+            counts[k.unwrap_or_else(|| panic!("{env}: action {a} outside the support"))] += 1;
+        }
+        assert!(counts.iter().all(|&c| c > 60), "{env}: {counts:?}");
+    }
+    let r = d.expect(0, &["dataset", "inspect", "c.parquet"]);
+    assert!(
+        r.stdout.contains("Box(-1, 1, [1], float32)"),
+        "{}",
+        r.stdout
+    );
+}
+
+#[test]
+fn mujoco_random_data_validate_and_inspect_as_box_spaces() {
+    let d = Dir::new();
+    for (env, obs, act) in [
+        ("Hopper-v5", 11, 3),
+        ("HalfCheetah-v5", 17, 6),
+        ("Walker2d-v5", 17, 6),
+    ] {
+        let out = format!("{env}.parquet");
+        d.expect(
+            0,
+            &[
+                "dataset",
+                "collect",
+                "--env",
+                env,
+                "--policy",
+                "random",
+                "--episodes",
+                "2",
+                "--seed",
+                "3",
+                "-o",
+                &out,
+            ],
+        );
+        d.expect(0, &["dataset", "validate", &out]);
+        let r = d.expect(0, &["dataset", "inspect", &out]);
+        assert!(
+            r.stdout
+                .contains(&format!("Box(-inf, inf, [{obs}], float32)"))
+                && r.stdout.contains(&format!("Box(-1, 1, [{act}], float32)")),
+            "{}",
+            r.stdout
+        );
+        let ds = o2o_datasets::read_parquet(&d.path(&out)).unwrap().dataset;
+        assert_eq!(ds.meta().env, env);
+        assert_eq!(ds.episodes().len(), 2);
+        if env == "HalfCheetah-v5" {
+            // Never terminates: both episodes run into the 1000-step limit.
+            assert_eq!(ds.len(), 2000);
+            assert_eq!(ds.timeout().iter().filter(|&&t| t).count(), 2);
+        }
+    }
+    // Same seed, same file contents.
+    d.expect(
+        0,
+        &[
+            "dataset",
+            "collect",
+            "--env",
+            "Hopper-v5",
+            "--policy",
+            "random",
+            "--episodes",
+            "2",
+            "--seed",
+            "3",
+            "-o",
+            "again.parquet",
+        ],
+    );
+    let read = |n: &str| o2o_datasets::read_parquet(&d.path(n)).unwrap().dataset;
+    let (a, b) = (read("Hopper-v5.parquet"), read("again.parquet"));
+    assert_eq!(a.observation(), b.observation());
+    assert_eq!(a.reward(), b.reward());
+}
+
+#[test]
+fn missing_mujoco_assets_are_exit_2_naming_the_fix() {
+    let d = Dir::new();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_o2o-audit"))
+        .args([
+            "dataset",
+            "collect",
+            "--env",
+            "Hopper-v5",
+            "--policy",
+            "random",
+        ])
+        .args(["-o", "h.parquet"])
+        .env("O2O_AUDIT_GYM_ASSETS", d.path("no-such-folder"))
+        .current_dir(d.path(""))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(
+        stderr.contains("hopper.xml") && stderr.contains("make bootstrap"),
+        "{stderr}"
+    );
+    assert!(d.entries().is_empty());
+}
+
+#[test]
+fn support_policy_on_an_env_without_one_is_exit_2() {
+    let d = Dir::new();
+    let r = d.expect(
+        2,
+        &[
+            "dataset",
+            "collect",
+            "--env",
+            "FrozenLake-v1:4x4:slippery",
+            "--policy",
+            "support",
+            "-o",
+            "f.parquet",
+        ],
+    );
+    assert!(r.stderr.contains("support"), "{}", r.stderr);
+}
