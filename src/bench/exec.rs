@@ -184,7 +184,7 @@ pub fn ensure_clean(bench: &Bench, res: &Results, command_line: &[String]) -> Re
             ds
         }
         (None, Some(cc)) => {
-            let mut env = spec.build();
+            let mut env = spec.build()?;
             o2o_rl::collect::collect(
                 env.as_mut(),
                 cc,

@@ -36,6 +36,7 @@ impl CollectJob {
         let policy = match a.policy {
             PolicyName::Optimal => PolicySpec::Optimal { value_iteration },
             PolicyName::Random => PolicySpec::Random,
+            PolicyName::Support => PolicySpec::Support,
             PolicyName::Epsilon => PolicySpec::Epsilon {
                 epsilon: a.epsilon,
                 value_iteration,
@@ -59,7 +60,7 @@ impl CollectJob {
 
     /// Collects and writes the dataset.
     pub fn run(self) -> Result<u8> {
-        let mut env = self.spec.build();
+        let mut env = self.spec.build()?;
         let bar = ProgressBar::new(self.cfg.episodes as u64).with_style(
             ProgressStyle::with_template(
                 "{spinner} collecting {pos}/{len} episodes ({msg} run) [{elapsed_precise}]",

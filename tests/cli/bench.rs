@@ -57,8 +57,8 @@ min = 2.0
 "#;
 
 fn report_rows(dir: &Dir, results: &str) -> (serde_json::Value, serde_json::Value) {
-    let text = std::fs::read_to_string(dir.path(results).join("report/report.json"))
-        .expect("report.json");
+    let text =
+        std::fs::read_to_string(dir.path(results).join("report/report.json")).expect("report.json");
     let v: serde_json::Value = serde_json::from_str(&text).expect("json");
     (v["rows"].clone(), v["per_cell"].clone())
 }
@@ -69,7 +69,12 @@ fn resume_after_kill_matches_an_uninterrupted_run() {
     std::fs::write(d.path("tiny.toml"), TINY).expect("write config");
     // Uninterrupted, in process. The impossible gate fails: exit 1.
     let full = d.expect(1, &["bench", "tiny.toml", "-o", "full"]);
-    assert!(full.stdout.contains("| o2op-eps0.1 | replay-repair | cql | 2 |"), "{}", full.stdout);
+    assert!(
+        full.stdout
+            .contains("| o2op-eps0.1 | replay-repair | cql | 2 |"),
+        "{}",
+        full.stdout
+    );
     assert!(full.stdout.contains("report.html"), "{}", full.stdout);
     let (rows, cells) = report_rows(&d, "full");
     assert_eq!(rows.as_array().map(|a| a.len()), Some(6));
@@ -85,7 +90,9 @@ fn resume_after_kill_matches_an_uninterrupted_run() {
     let cells_dir = d.path("killed/cells");
     let t0 = Instant::now();
     loop {
-        let n = std::fs::read_dir(&cells_dir).map(|r| r.count()).unwrap_or(0);
+        let n = std::fs::read_dir(&cells_dir)
+            .map(|r| r.count())
+            .unwrap_or(0);
         if n >= 3 || t0.elapsed() > Duration::from_secs(300) {
             break;
         }
@@ -93,34 +100,69 @@ fn resume_after_kill_matches_an_uninterrupted_run() {
     }
     child.kill().expect("kill -9");
     let _ = child.wait();
-    let finished = std::fs::read_dir(&cells_dir).map(|r| r.count()).unwrap_or(0);
-    assert!((3..12).contains(&finished), "{finished} cells finished before the kill");
+    let finished = std::fs::read_dir(&cells_dir)
+        .map(|r| r.count())
+        .unwrap_or(0);
+    assert!(
+        (3..12).contains(&finished),
+        "{finished} cells finished before the kill"
+    );
     // Without --resume the folder is refused.
     let r = d.expect(2, &["bench", "tiny.toml", "-o", "killed"]);
     assert!(r.stderr.contains("--resume"), "{}", r.stderr);
-    let resumed = d.expect(1, &["bench", "tiny.toml", "-o", "killed", "--resume", "--jobs", "2"]);
+    let resumed = d.expect(
+        1,
+        &[
+            "bench",
+            "tiny.toml",
+            "-o",
+            "killed",
+            "--resume",
+            "--jobs",
+            "2",
+        ],
+    );
     assert!(
-        resumed.stderr.contains(&format!("{finished} finished before")),
+        resumed
+            .stderr
+            .contains(&format!("{finished} finished before")),
         "{}",
         resumed.stderr
     );
     assert_eq!(report_rows(&d, "killed"), report_rows(&d, "full"));
 
     // Two shards into one folder give the same numbers too.
-    let s0 = d.expect(0, &["bench", "tiny.toml", "-o", "sharded", "--shard", "0/2"]);
-    assert!(s0.stderr.contains("when every shard is done"), "{}", s0.stderr);
-    d.expect(1, &["bench", "tiny.toml", "-o", "sharded", "--shard", "1/2"]);
+    let s0 = d.expect(
+        0,
+        &["bench", "tiny.toml", "-o", "sharded", "--shard", "0/2"],
+    );
+    assert!(
+        s0.stderr.contains("when every shard is done"),
+        "{}",
+        s0.stderr
+    );
+    d.expect(
+        1,
+        &["bench", "tiny.toml", "-o", "sharded", "--shard", "1/2"],
+    );
     assert_eq!(report_rows(&d, "sharded"), report_rows(&d, "full"));
 
     // The report's files, and its gates in junit.xml.
     let rep = d.path("full/report");
     let html = std::fs::read_to_string(rep.join("report.html")).expect("html");
-    assert!(html.contains("<svg") && html.contains("Online phase"), "no inline figures");
+    assert!(
+        html.contains("<svg") && html.contains("Online phase"),
+        "no inline figures"
+    );
     assert!(!html.contains("http://") || html.contains("xmlns=\"http://www.w3.org/2000/svg\""));
     let junit = std::fs::read_to_string(rep.join("junit.xml")).expect("junit");
     assert!(junit.contains("failures=\"1\""), "{junit}");
     assert!(junit.contains("name=\"impossible\"><failure"), "{junit}");
-    for f in ["curves-cql-none-eps0p1.svg", "curves-cql-none-eps0p1.png", "roc-replay-repair-o2op-eps0p1.png"] {
+    for f in [
+        "curves-cql-none-eps0p1.svg",
+        "curves-cql-none-eps0p1.png",
+        "roc-replay-repair-o2op-eps0p1.png",
+    ] {
         assert!(rep.join("figures").join(f).exists(), "missing figure {f}");
     }
     let md = std::fs::read_to_string(rep.join("report.md")).expect("md");
@@ -139,10 +181,9 @@ fn resume_after_kill_matches_an_uninterrupted_run() {
 
     // `report` alone rewrites the same numbers elsewhere.
     d.expect(1, &["report", "full", "-o", "again"]);
-    let a: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(d.path("again/report.json")).expect("json"),
-    )
-    .expect("json");
+    let a: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.path("again/report.json")).expect("json"))
+            .expect("json");
     assert_eq!(a["rows"], report_rows(&d, "full").0);
 }
 
@@ -161,16 +202,40 @@ fn bad_configs_and_folders_exit_2_naming_the_problem() {
         };
         std::fs::write(d.path("bad.toml"), text).expect("write");
         let r = d.expect(2, &["bench", "bad.toml", "-o", "out"]);
-        assert!(r.stderr.contains("bad.toml") && r.stderr.contains(needle), "{}", r.stderr);
+        assert!(
+            r.stderr.contains("bad.toml") && r.stderr.contains(needle),
+            "{}",
+            r.stderr
+        );
     }
     let swaps: &[(&str, &str, &str)] = &[
-        ("arm = \"clean\"", "arm = \"nope\"", "the arms are clean, uniform-eps0.1, o2op-eps0.1"),
-        ("metric = \"stealth\"", "metric = \"speed\"", "unknown metric"),
-        ("detectors = [\"replay\", \"groups\"]", "detectors = [\"magic\"]", "unknown detector"),
-        ("eps1 = [0.1]\n\n[[attacks]]\nattack = \"o2op\"", "eps1 = [2.0]\n\n[[attacks]]\nattack = \"o2op\"", "uniform-eps2"),
+        (
+            "arm = \"clean\"",
+            "arm = \"nope\"",
+            "the arms are clean, uniform-eps0.1, o2op-eps0.1",
+        ),
+        (
+            "metric = \"stealth\"",
+            "metric = \"speed\"",
+            "unknown metric",
+        ),
+        (
+            "detectors = [\"replay\", \"groups\"]",
+            "detectors = [\"magic\"]",
+            "unknown detector",
+        ),
+        (
+            "eps1 = [0.1]\n\n[[attacks]]\nattack = \"o2op\"",
+            "eps1 = [-0.1]\n\n[[attacks]]\nattack = \"o2op\"",
+            "must be finite and ≥ 0",
+        ),
         ("seeds = [0, 1]", "seeds = [0, 0]", "appears twice"),
         ("name = \"cql\"", "name = \"../cql\"", "names files"),
-        ("hidden = [16] } } }", "hidden = [16] }, bogus = 1 } }", "bogus"),
+        (
+            "hidden = [16] } } }",
+            "hidden = [16] }, bogus = 1 } }",
+            "bogus",
+        ),
     ];
     for (from, to, needle) in swaps {
         assert!(TINY.contains(from), "{from}");
@@ -184,7 +249,11 @@ fn bad_configs_and_folders_exit_2_naming_the_problem() {
     std::fs::create_dir_all(d.path("busy")).expect("mkdir");
     std::fs::write(d.path("busy/keep.txt"), "x").expect("write");
     let r = d.expect(2, &["bench", "tiny.toml", "-o", "busy"]);
-    assert!(r.stderr.contains("not a bench results folder"), "{}", r.stderr);
+    assert!(
+        r.stderr.contains("not a bench results folder"),
+        "{}",
+        r.stderr
+    );
     std::fs::create_dir_all(d.path("other")).expect("mkdir");
     std::fs::write(d.path("other/bench.toml"), "name = \"x\"").expect("write");
     let r = d.expect(2, &["bench", "tiny.toml", "-o", "other", "--resume"]);
@@ -192,5 +261,9 @@ fn bad_configs_and_folders_exit_2_naming_the_problem() {
     let r = d.expect(2, &["bench", "tiny.toml", "-o", "x", "--shard", "2/2"]);
     assert!(r.stderr.contains("--shard"), "{}", r.stderr);
     let r = d.expect(2, &["report", "busy"]);
-    assert!(r.stderr.contains("not a bench results folder"), "{}", r.stderr);
+    assert!(
+        r.stderr.contains("not a bench results folder"),
+        "{}",
+        r.stderr
+    );
 }
