@@ -168,7 +168,7 @@ fn draw_panel<DB: DrawingBackend>(
             pts.extend(lows);
             if pts.len() >= 3 {
                 chart
-                    .draw_series(std::iter::once(Polygon::new(pts, c.mix(0.15).filled())))
+                    .draw_series(std::iter::once(Polygon::new(pts, c.mix(0.10).filled())))
                     .map_err(|e| e.to_string())?;
             }
         }

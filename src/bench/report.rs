@@ -532,7 +532,12 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
                     e.1.extend(truth.iter().copied());
                 }
             }
-            if pooled.is_empty() {
+            // A ROC curve needs both poisoned and clean rows (not so when every row is poisoned).
+            let mixed = pooled
+                .values()
+                .next()
+                .is_some_and(|(_, t)| t.iter().any(|&x| x) && t.iter().any(|&x| !x));
+            if !mixed {
                 continue;
             }
             let mut series = Vec::new();
