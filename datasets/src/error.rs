@@ -128,3 +128,12 @@ impl DatasetError {
 
 /// Shorthand for this crate's results.
 pub type Result<T, E = DatasetError> = std::result::Result<T, E>;
+
+/// The message of a caught panic (`String` or `&str` payloads), else "decoder failure".
+pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
+    panic
+        .downcast_ref::<String>()
+        .cloned()
+        .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+        .unwrap_or_else(|| "decoder failure".into())
+}

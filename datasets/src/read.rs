@@ -59,11 +59,7 @@ pub fn read_parquet_unvalidated(path: &Path) -> Result<Dataset> {
     match catch_unwind(AssertUnwindSafe(|| read_file(file, size, path))) {
         Ok(result) => result,
         Err(panic) => {
-            let what = panic
-                .downcast_ref::<String>()
-                .cloned()
-                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
-                .unwrap_or_else(|| "decoder failure".into());
+            let what = crate::error::panic_message(panic.as_ref());
             Err(DatasetError::Corrupt {
                 path: path.to_path_buf(),
                 detail: what,

@@ -4,9 +4,9 @@
 use std::path::Path;
 
 use crate::Result;
-use crate::import::flat::{Flat, assemble};
+use crate::import::flat::Flat;
 use crate::import::h5::H5;
-use crate::import::{Notes, Raw, bounded_box, choose_env, need, unbounded_box};
+use crate::import::{Notes, Raw, choose_env, from_flat, need};
 
 /// The keys this importer maps to the schema.
 pub(crate) const KEYS: [&str; 6] = [
@@ -52,21 +52,5 @@ pub(crate) fn read(path: &Path, env: Option<&str>) -> Result<Raw> {
         timeouts,
         next_observations,
     };
-    let a = assemble(flat, family.map(|f| f.max_episode_steps), path, &mut notes)?;
-    // Gym's Hopper, HalfCheetah and Walker2d all have Box(-1, 1) actions; elsewhere the
-    // file says nothing about bounds.
-    let action_space = match family {
-        Some(_) => bounded_box(&a.act_shape, -1.0, 1.0),
-        None => unbounded_box(&a.act_shape),
-    };
-    Ok(Raw {
-        columns: a.columns,
-        observation_space: unbounded_box(&a.obs_shape),
-        action_space,
-        env,
-        family,
-        ref_scores: None,
-        notes,
-        hashed: path.to_path_buf(),
-    })
+    from_flat(flat, env, family, path, notes)
 }

@@ -30,11 +30,7 @@ fn guard<T>(path: &Path, key: &str, f: impl FnOnce() -> Result<T>) -> Result<T> 
     match catch_unwind(AssertUnwindSafe(f)) {
         Ok(r) => r,
         Err(panic) => {
-            let what = panic
-                .downcast_ref::<String>()
-                .cloned()
-                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
-                .unwrap_or_else(|| "decoder failure".into());
+            let what = crate::error::panic_message(panic.as_ref());
             Err(DatasetError::source(
                 path,
                 key,

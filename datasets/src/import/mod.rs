@@ -104,6 +104,33 @@ pub(crate) struct Raw {
     pub hashed: std::path::PathBuf,
 }
 
+/// The [`Raw`] of a flat (D4RL-keyed) source: episodes assembled, observations an
+/// unbounded Box, actions Box(−1, 1) for a recognised Gym family (Hopper, HalfCheetah
+/// and Walker2d all have them), else unbounded (the file says nothing about bounds).
+pub(crate) fn from_flat(
+    flat: flat::Flat,
+    env: String,
+    family: Option<&'static EnvFamily>,
+    path: &Path,
+    mut notes: Notes,
+) -> Result<Raw> {
+    let a = flat::assemble(flat, family.map(|f| f.max_episode_steps), path, &mut notes)?;
+    let action_space = match family {
+        Some(_) => bounded_box(&a.act_shape, -1.0, 1.0),
+        None => unbounded_box(&a.act_shape),
+    };
+    Ok(Raw {
+        columns: a.columns,
+        observation_space: unbounded_box(&a.obs_shape),
+        action_space,
+        env,
+        family,
+        ref_scores: None,
+        notes,
+        hashed: path.to_path_buf(),
+    })
+}
+
 fn finish(mut raw: Raw, format: Format, source: &Path, mut prov: Provenance) -> Result<Imported> {
     let mut extra = std::collections::BTreeMap::new();
     let refs = raw

@@ -6,10 +6,8 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::Path;
 
 use crate::import::d4rl::KEYS;
-use crate::import::flat::{Flat, Matrix, assemble};
-use crate::import::{
-    Notes, NpyArray, Raw, bounded_box, choose_env, need, parse_npy, unbounded_box,
-};
+use crate::import::flat::{Flat, Matrix};
+use crate::import::{Notes, NpyArray, Raw, choose_env, from_flat, need, parse_npy};
 use crate::{DatasetError, MAX_EXPANSION, MEMORY_FLOOR, Result};
 
 pub(crate) fn read(path: &Path, env: Option<&str>) -> Result<Raw> {
@@ -108,21 +106,7 @@ pub(crate) fn read(path: &Path, env: Option<&str>) -> Result<Raw> {
         timeouts,
         next_observations,
     };
-    let a = assemble(flat, family.map(|f| f.max_episode_steps), path, &mut notes)?;
-    let action_space = match family {
-        Some(_) => bounded_box(&a.act_shape, -1.0, 1.0),
-        None => unbounded_box(&a.act_shape),
-    };
-    Ok(Raw {
-        columns: a.columns,
-        observation_space: unbounded_box(&a.obs_shape),
-        action_space,
-        env,
-        family,
-        ref_scores: None,
-        notes,
-        hashed: path.to_path_buf(),
-    })
+    from_flat(flat, env, family, path, notes)
 }
 
 /// Every `NAME.npy` member, parsed; the declared sizes are checked against the archive's
