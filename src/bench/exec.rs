@@ -598,8 +598,3 @@ pub fn spawn(config: &Path, res: &Results, job: &Job) -> Result<std::process::Ch
         .spawn()
         .context("starting a child job")
 }
-
-/// Whether `path` lies in a folder this bench may write (helper for messages).
-pub fn describe(path: &Path) -> String {
-    path.display().to_string()
-}

@@ -675,11 +675,11 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
                 gates_json
                     .iter()
                     .map(|g| format!(
-                        "<li>{} {} {}</li>",
+                        "<li><b>{}</b> {} {}</li>",
                         if g["passed"].as_bool() == Some(true) {
-                            "✅"
+                            "PASS"
                         } else {
-                            "❌"
+                            "FAIL"
                         },
                         xml_escape(g["name"].as_str().unwrap_or("")),
                         g["value"]

@@ -159,7 +159,7 @@ fn execute(
                 report_line(&line);
             }
         } else {
-            run_children(bench, res, &stage, jobs, &mut report_line)?;
+            run_children(res, &stage, jobs, &mut report_line)?;
         }
     }
     bar.finish_and_clear();
@@ -174,7 +174,6 @@ fn execute(
 /// Runs `stage` as child processes, at most `jobs` at a time; on the first failure stops
 /// starting new ones, waits for the running ones, and fails naming the job and its log.
 fn run_children(
-    _bench: &Bench,
     res: &Results,
     stage: &[Job],
     jobs: usize,
