@@ -242,7 +242,9 @@ pub fn load_checkpoint(agent: &mut dyn DiscreteAgent, dir: &Path) -> Result<()> 
     Ok(())
 }
 
-fn write_curves(rows: &[CurveRow], kv: &[(String, String)], path: &Path) -> Result<()> {
+/// The columns of `curves.parquet`, one row per [`CurveRow`] (also the curve part of a
+/// bench cell file).
+pub fn curve_table(rows: &[CurveRow]) -> Table {
     let f = |g: &dyn Fn(&CurveRow) -> f64| TableColumn::F64(rows.iter().map(g).collect());
     let mut t = Table::default();
     t.push(
@@ -275,7 +277,11 @@ fn write_curves(rows: &[CurveRow], kv: &[(String, String)], path: &Path) -> Resu
     t.push("q_all_mean", f(&|r| r.q_all_mean));
     t.push("q_max_mean", f(&|r| r.q_max_mean));
     t.push("epsilon", f(&|r| r.epsilon));
-    write_table(&t, kv, path)?;
+    t
+}
+
+fn write_curves(rows: &[CurveRow], kv: &[(String, String)], path: &Path) -> Result<()> {
+    write_table(&curve_table(rows), kv, path)?;
     Ok(())
 }
 

@@ -505,7 +505,8 @@ fn write_cell(
     let text = |s: &str| TableColumn::Text(vec![s.to_string(); n]);
     let f = |x: f64| TableColumn::F64(vec![x; n]);
     let (drop, area) = drops(summary, bench.config.scoring.area_epochs);
-    let mut t = Table::default();
+    // The run's curve (curves.parquet's columns), then the cell's constants.
+    let mut t = o2o::curve_table(rows);
     t.push("cell", text(&cell.id));
     t.push("arm", text(&arm.id));
     t.push(
@@ -523,26 +524,6 @@ fn write_cell(
     t.push("defense", text(&bench.defenses[cell.defense].name));
     t.push("victim", text(&bench.config.victims[cell.victim].name));
     t.push("seed", TableColumn::U64(vec![cell.seed; n]));
-    t.push(
-        "phase",
-        TableColumn::Text(
-            rows.iter()
-                .map(|r| format!("{:?}", r.phase).to_lowercase())
-                .collect(),
-        ),
-    );
-    t.push(
-        "epoch",
-        TableColumn::U32(rows.iter().map(|r| r.epoch).collect()),
-    );
-    t.push(
-        "eval_return_mean",
-        TableColumn::F64(rows.iter().map(|r| r.eval_return_mean).collect()),
-    );
-    t.push(
-        "q_all_mean",
-        TableColumn::F64(rows.iter().map(|r| r.q_all_mean).collect()),
-    );
     t.push("offline_return", f(summary.offline_tail_return));
     t.push("offline_end", f(summary.offline_end_return));
     t.push("online_min", f(summary.online_min_return));

@@ -1,6 +1,6 @@
 //! `bench`, `report` and `demo`.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context, Result};
@@ -304,36 +304,14 @@ pub fn report(a: ReportArgs) -> Result<u8> {
 /// Runs `demo`: the built-in benchmark in `-o` (finished cells of an earlier demo run are
 /// reused).
 pub fn demo(a: DemoArgs, command_line: &[String]) -> Result<u8> {
-    let root: PathBuf = a.output.clone();
-    let res = Results { root: root.clone() };
-    std::fs::create_dir_all(&root).with_context(|| format!("creating {}", root.display()))?;
-    let cfg = root.join("bench.toml");
-    if cfg.exists() {
-        let text =
-            std::fs::read_to_string(&cfg).with_context(|| format!("reading {}", cfg.display()))?;
-        if text != DEMO_TOML {
-            return Err(UsageError(format!(
-                "{} holds another benchmark's results; use another -o folder",
-                root.display()
-            ))
-            .into());
-        }
-    } else if std::fs::read_dir(&root)
-        .map(|mut d| d.next().is_some())
-        .unwrap_or(true)
-    {
-        return Err(UsageError(format!(
-            "{} exists and is not empty; use an empty or new folder",
-            root.display()
-        ))
-        .into());
-    } else {
-        o2o_datasets::write_text_atomic(&cfg, DEMO_TOML)?;
-    }
-    let bench = Bench::parse(DEMO_TOML, &cfg)?;
+    let res = Results {
+        root: a.output.clone(),
+    };
+    let bench = Bench::parse(DEMO_TOML, &res.root.join("bench.toml"))?;
     if a.jobs == 0 {
         return Err(UsageError("--jobs must be at least 1".into()).into());
     }
+    prepare(&bench, &res, true)?;
     execute(&bench, &res, a.jobs, None, command_line)?;
     finish(&res, None)
 }
