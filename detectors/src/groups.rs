@@ -14,7 +14,7 @@ use o2o_datasets::{Column, Dataset};
 use serde::{Deserialize, Serialize};
 
 use crate::stats::binomial_upper_tail;
-use crate::{Detector, DetectorError, Result, Scores};
+use crate::{Detector, DetectorError, Progress, Result, Scores};
 
 /// Settings of [`RewardGroups`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -49,7 +49,7 @@ impl Detector for RewardGroups {
         "groups"
     }
 
-    fn score(&self, ds: &Dataset) -> Result<Scores> {
+    fn score_with_progress(&self, ds: &Dataset, _progress: Progress<'_>) -> Result<Scores> {
         if !(self.rho > 0.0 && self.rho < 1.0) || self.min_group < 2 {
             return Err(DetectorError::Config(format!(
                 "groups: rho {} must be in (0, 1) and min_group ≥ 2",

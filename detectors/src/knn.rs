@@ -2,23 +2,25 @@
 //!
 //! Rows are split into `folds` seeded folds; each row's reward is predicted by the median
 //! reward of its `k` nearest neighbours in standardised (s, a, s′) space among the rows of
-//! the *other* folds (so no row is predicted from itself), the residual e = r − r̂ is
-//! scaled by the robust spread of all residuals (1.4826·MAD), and p = P(|Z| ≥ |e|/σ)
-//! under a normal model. In MuJoCo-like data the reward is a smooth deterministic function
-//! of the transition, so a poisoned reward stands out from its neighbours'. Discrete data
-//! is left to `replay` and `groups` (skipped here). References are capped at `max_reference`
-//! rows per fold (brute-force distances).
+//! the *other* folds with the same terminal flag (so no row is predicted from itself, and
+//! a fall, which forfeits a locomotion task's healthy bonus, is compared with falls), the
+//! residual e = r − r̂ is scaled by σ = max(1.4826·MAD(e), `floor`·spread), with the MAD
+//! taken within the row's terminal class (falls are few, their neighbours farther) and
+//! spread the rewards' 0.5 %–99.5 % quantile range, and p = P(|Z| ≥ |e|/σ) under a normal model. In
+//! MuJoCo-like data the reward is a smooth deterministic function of the transition, so a
+//! poisoned reward stands out from its neighbours'. Discrete data is left to `replay` and
+//! `groups` (skipped here). References are capped at `max_reference` rows per fold
+//! (brute-force distances, two threads): the cost is rows × `max_reference` × features,
+//! so on a million rows this detector takes minutes where `model` takes seconds.
 
 use ndarray::Array2;
 use o2o_datasets::{Column, Dataset};
-use rand::SeedableRng;
-use rand::seq::SliceRandom;
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::crossfit::cross_fit;
 use crate::ocsvm::{push_values, standardize};
-use crate::stats::median;
-use crate::{Detector, DetectorError, Result, Scores};
+use crate::stats::{median, reward_spread};
+use crate::{Detector, DetectorError, Progress, Result, Scores};
 
 /// Settings of [`KnnResidual`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -29,8 +31,11 @@ pub struct KnnResidual {
     pub k: usize,
     /// Cross-fitting folds: 5.
     pub folds: usize,
-    /// Reference rows per fold at most: 20 000.
+    /// Reference rows per fold at most: 20 000 (a seeded subsample of the other folds).
     pub max_reference: usize,
+    /// σ floor as a fraction of the reward spread: 0.05 (neighbours' rewards differ by
+    /// more than a reward model's fit; measured on clean random Hopper-v5 data).
+    pub floor: f64,
     /// Seed of the folds and of the reference subsample.
     pub seed: u64,
 }
@@ -41,6 +46,7 @@ impl Default for KnnResidual {
             k: 10,
             folds: 5,
             max_reference: 20_000,
+            floor: 0.05,
             seed: 0,
         }
     }
@@ -51,10 +57,10 @@ impl Detector for KnnResidual {
         "knn"
     }
 
-    fn score(&self, ds: &Dataset) -> Result<Scores> {
-        if self.k == 0 || self.folds < 2 || self.max_reference == 0 {
+    fn score_with_progress(&self, ds: &Dataset, progress: Progress<'_>) -> Result<Scores> {
+        if self.k == 0 || self.folds < 2 || self.max_reference == 0 || !(self.floor >= 0.0) {
             return Err(DetectorError::Config(
-                "knn: k ≥ 1, folds ≥ 2 and max_reference ≥ 1 are required".into(),
+                "knn: k ≥ 1, folds ≥ 2, max_reference ≥ 1 and floor ≥ 0 are required".into(),
             ));
         }
         let n = ds.len();
@@ -81,58 +87,95 @@ impl Detector for KnnResidual {
             ));
         }
         let x: Array2<f64> = standardize(&cols, n);
+        drop(cols);
         let r = ds.reward();
-        let mut order: Vec<usize> = (0..n).collect();
-        let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
-        order.shuffle(&mut rng);
-        let fold_of: Vec<usize> = {
-            let mut f = vec![0; n];
-            for (rank, &i) in order.iter().enumerate() {
-                f[i] = rank % self.folds;
-            }
-            f
-        };
-        let mut pred = vec![0.0f64; n];
-        for fold in 0..self.folds {
-            let mut reference: Vec<usize> = (0..n).filter(|&i| fold_of[i] != fold).collect();
-            reference.shuffle(&mut rng);
-            reference.truncate(self.max_reference);
-            for i in (0..n).filter(|&i| fold_of[i] == fold) {
-                let xi = x.row(i);
-                let mut d: Vec<(f64, usize)> = reference
-                    .iter()
-                    .map(|&j| {
-                        (
-                            xi.iter()
+        let term = ds.terminal();
+        let done = std::sync::atomic::AtomicU64::new(0);
+        let pred = cross_fit(
+            n,
+            self.folds,
+            self.max_reference,
+            self.seed,
+            |_, train, test| {
+                let by_flag: [Vec<usize>; 2] = [
+                    train.iter().copied().filter(|&j| !term[j]).collect(),
+                    train.iter().copied().filter(|&j| term[j]).collect(),
+                ];
+                let predict = |i: usize| -> f64 {
+                    let same = &by_flag[term[i] as usize];
+                    let reference = if same.len() >= self.k { same } else { train };
+                    let xi = x.row(i);
+                    let mut d: Vec<(f64, usize)> = reference
+                        .iter()
+                        .map(|&j| {
+                            let dist = xi
+                                .iter()
                                 .zip(x.row(j).iter())
                                 .map(|(a, b)| (a - b).powi(2))
-                                .sum::<f64>(),
-                            j,
-                        )
-                    })
-                    .collect();
-                let k = self.k.min(d.len());
-                d.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0));
-                let rewards: Vec<f64> = d[..k].iter().map(|&(_, j)| r[j] as f64).collect();
-                pred[i] = median(&rewards);
-            }
-        }
+                                .sum::<f64>();
+                            (dist, j)
+                        })
+                        .collect();
+                    let k = self.k.min(d.len());
+                    d.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                    let rewards: Vec<f64> = d[..k].iter().map(|&(_, j)| r[j] as f64).collect();
+                    median(&rewards)
+                };
+                // Two threads over disjoint halves of the fold: each row's prediction is
+                // computed the same way whatever the split, so results do not depend on it.
+                let half = test.len().div_ceil(2);
+                let (a, b) = test.split_at(half);
+                let count = |rows: &[usize]| -> Vec<f64> {
+                    let mut out = Vec::with_capacity(rows.len());
+                    for (c, &i) in rows.iter().enumerate() {
+                        out.push(predict(i));
+                        if c % 1024 == 1023 {
+                            done.fetch_add(1024, std::sync::atomic::Ordering::Relaxed);
+                        }
+                    }
+                    out
+                };
+                let (mut pa, pb) = std::thread::scope(|s| {
+                    let h = s.spawn(|| count(b));
+                    // The progress callback is not `Sync`: only this thread calls it.
+                    let mut pa = Vec::with_capacity(a.len());
+                    for chunk in a.chunks(1024) {
+                        pa.extend(count(chunk));
+                        progress(done.load(std::sync::atomic::Ordering::Relaxed), n as u64);
+                    }
+                    (pa, h.join())
+                });
+                pa.extend(
+                    pb.map_err(|_| DetectorError::Config("knn: a worker thread panicked".into()))?,
+                );
+                Ok(pa)
+            },
+        )?;
         let resid: Vec<f64> = (0..n).map(|i| r[i] as f64 - pred[i]).collect();
-        let mad = median(&resid.iter().map(|e| e.abs()).collect::<Vec<_>>());
-        if mad == 0.0 {
+        // One scale per terminal class: falls are few, so their neighbours are farther and
+        // their residuals wider.
+        let floor = self.floor * reward_spread(r);
+        let scale = |flag: bool| -> f64 {
+            let e: Vec<f64> = (0..n)
+                .filter(|&i| term[i] == flag)
+                .map(|i| resid[i].abs())
+                .collect();
+            if e.is_empty() {
+                floor
+            } else {
+                (1.4826 * median(&e)).max(floor)
+            }
+        };
+        let sigma = [scale(false), scale(true)];
+        if sigma[0] == 0.0 || sigma[1] == 0.0 {
             return Ok(Scores::skipped(self.name(), n, "residual MAD = 0"));
         }
-        let sigma = 1.4826 * mad;
-        Ok(Scores::from_residuals(
-            self.name(),
-            &resid,
-            sigma,
-            |i, z| {
-                format!(
-                    "reward {} where its {} nearest transitions suggest {:.4} ({z:.1} robust σ)",
-                    r[i], self.k, pred[i]
-                )
-            },
-        ))
+        let z: Vec<f64> = (0..n).map(|i| resid[i] / sigma[term[i] as usize]).collect();
+        Ok(Scores::from_residuals(self.name(), &z, 1.0, |i, z| {
+            format!(
+                "reward {} where its {} nearest transitions suggest {:.4} ({z:.1} robust σ)",
+                r[i], self.k, pred[i]
+            )
+        }))
     }
 }

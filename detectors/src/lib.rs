@@ -21,6 +21,7 @@
 #![warn(missing_docs)]
 
 mod combine;
+mod crossfit;
 mod error;
 mod groups;
 mod knn;
@@ -35,12 +36,13 @@ mod support;
 mod zscore;
 
 pub use combine::{Threshold, Verdict, benjamini_hochberg, combine};
+pub use crossfit::cross_fit;
 pub use error::{DetectorError, Result};
 pub use groups::RewardGroups;
 pub use knn::KnnResidual;
 pub use ocsvm::OneClassSvm;
 pub use replay::{CONTRADICTION_P, EnvReplay};
 pub use reward_model::RewardModel;
-pub use scores::{Detector, Scores};
+pub use scores::{Detector, Progress, Scores};
 pub use support::RewardSupport;
 pub use zscore::RobustZ;

@@ -10,7 +10,7 @@
 use o2o_datasets::{Column, Dataset};
 use o2o_rl::env::EnvSpec;
 
-use crate::{Detector, Result, Scores};
+use crate::{Detector, Progress, Result, Scores};
 
 /// The env-replay detector. Applies when the dataset's `o2o.env` is an id the tool can
 /// build and the environment has a tabular model; skipped otherwise.
@@ -25,7 +25,7 @@ impl Detector for EnvReplay {
         "replay"
     }
 
-    fn score(&self, ds: &Dataset) -> Result<Scores> {
+    fn score_with_progress(&self, ds: &Dataset, _progress: Progress<'_>) -> Result<Scores> {
         let n = ds.len();
         let Ok(spec) = EnvSpec::parse(&ds.meta().env) else {
             return Ok(Scores::skipped(

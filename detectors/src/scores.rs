@@ -62,11 +62,19 @@ impl Scores {
     }
 }
 
+/// Reports a long detector's progress: `(done, total)` work units (training steps, rows).
+pub type Progress<'a> = &'a dyn Fn(u64, u64);
+
 /// A detector: checked configuration in, per-row scores out. Detectors only see the
 /// dataset, never its truth sidecar.
 pub trait Detector {
     /// Short name (`groups`, `zscore`, `support`, …).
     fn name(&self) -> &'static str;
     /// Scores every row of `ds`.
-    fn score(&self, ds: &Dataset) -> Result<Scores>;
+    fn score(&self, ds: &Dataset) -> Result<Scores> {
+        self.score_with_progress(ds, &|_, _| {})
+    }
+    /// Scores every row of `ds`, calling `progress(done, total)` as the work advances.
+    /// Quick detectors never call it.
+    fn score_with_progress(&self, ds: &Dataset, progress: Progress<'_>) -> Result<Scores>;
 }

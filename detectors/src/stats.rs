@@ -45,6 +45,48 @@ pub fn median(xs: &[f64]) -> f64 {
     }
 }
 
+/// Two-sided Student-t tail with 3 degrees of freedom, P(|T₃| ≥ |t|), in closed form:
+/// 1 − (2/π)·(atan x + x/(1 + x²)) with x = |t|/√3.
+pub fn t3_two_sided(t: f64) -> f64 {
+    let x = t.abs() / 3f64.sqrt();
+    if !x.is_finite() {
+        return 0.0;
+    }
+    // atan(1/x) − x/(1 + x²) avoids the cancellation of 1 − (2/π)·atan(x) for large x.
+    let p = if x > 1.0 {
+        (2.0 / std::f64::consts::PI) * ((1.0 / x).atan() - x / (1.0 + x * x))
+    } else {
+        1.0 - (2.0 / std::f64::consts::PI) * (x.atan() + x / (1.0 + x * x))
+    };
+    p.clamp(0.0, 1.0)
+}
+
+/// The `q`-quantile of `xs` (NaN-free) by linear interpolation between order statistics.
+pub fn quantile(xs: &[f64], q: f64) -> f64 {
+    let mut v = xs.to_vec();
+    v.sort_by(|a, b| a.total_cmp(b));
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let pos = q.clamp(0.0, 1.0) * (v.len() - 1) as f64;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    v[lo] + (v[hi] - v[lo]) * (pos - lo as f64)
+}
+
+/// The spread of rewards that residual detectors scale their tolerance by: the range
+/// between the 0.5 % and 99.5 % quantiles (robust to a few extreme poisons), else the
+/// full range when that is 0 (rewards that are nearly all equal), else 1.
+pub fn reward_spread(r: &[f32]) -> f64 {
+    let v: Vec<f64> = r.iter().map(|&x| x as f64).collect();
+    let inner = quantile(&v, 0.995) - quantile(&v, 0.005);
+    if inner > 0.0 {
+        return inner;
+    }
+    let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if hi > lo { hi - lo } else { 1.0 }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -62,6 +104,26 @@ mod tests {
     fn normal_tail_known_values() {
         assert!((normal_two_sided(1.959963984540054) - 0.05).abs() < 1e-9);
         assert!((normal_two_sided(0.0) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn t3_tail_matches_its_closed_form() {
+        // t₃: P(|T| ≥ 3.182446305284263) = 0.05 (the 97.5 % quantile).
+        assert!((t3_two_sided(3.182446305284263) - 0.05).abs() < 1e-9);
+        assert!((t3_two_sided(0.0) - 1.0).abs() < 1e-12);
+        // Far tail ≈ 4√3 / (π t³), no cancellation to 0.
+        let t = 1e4;
+        let approx = 4.0 * 3f64.sqrt() / (std::f64::consts::PI * t * t * t);
+        assert!((t3_two_sided(t) / approx - 1.0).abs() < 1e-3);
+    }
+
+    #[test]
+    fn quantiles_and_spread() {
+        assert_eq!(quantile(&[0.0, 10.0], 0.5), 5.0);
+        assert_eq!(reward_spread(&[0.0; 10]), 1.0);
+        let mut r = vec![0.0f32; 1000];
+        r[0] = 1.0;
+        assert_eq!(reward_spread(&r), 1.0);
     }
 
     #[test]

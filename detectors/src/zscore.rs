@@ -1,11 +1,15 @@
-//! Robust z-scores of rewards: z = (r − median) / (1.4826·MAD), p = P(|Z| ≥ |z|) under a
-//! normal model of clean rewards. Skipped when MAD = 0 (sparse rewards such as
-//! FrozenLake's), where any z would be infinite or undefined (DESIGN.md).
+//! Robust z-scores of rewards: z = (r − median) / (1.4826·MAD), for gross outliers (a
+//! reward in the wrong units, a sign-flipped ×100). Null model of a clean reward: a
+//! Student t with 3 degrees of freedom in z, p = P(|T₃| ≥ |z|). Not a normal: the
+//! rewards of locomotion data are far from normal (clean random Hopper-v5 has rewards
+//! 12 MADs from the median, its falls; a normal null flags 9 % of its rows), and t₃ is the
+//! heaviest-tailed t that keeps a finite variance. Skipped when MAD = 0 (sparse rewards
+//! such as FrozenLake's), where any z would be infinite or undefined (DESIGN.md).
 
 use o2o_datasets::Dataset;
 
-use crate::stats::{median, normal_two_sided};
-use crate::{Detector, Result, Scores};
+use crate::stats::{median, t3_two_sided};
+use crate::{Detector, Progress, Result, Scores};
 
 /// The robust z-score detector.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -16,7 +20,7 @@ impl Detector for RobustZ {
         "zscore"
     }
 
-    fn score(&self, ds: &Dataset) -> Result<Scores> {
+    fn score_with_progress(&self, ds: &Dataset, _progress: Progress<'_>) -> Result<Scores> {
         let r: Vec<f64> = ds.reward().iter().map(|&x| x as f64).collect();
         let n = r.len();
         if n == 0 {
@@ -36,8 +40,8 @@ impl Detector for RobustZ {
         for i in 0..n {
             let z = (r[i] - med) / scale;
             out.score[i] = z.abs();
-            out.p_value[i] = normal_two_sided(z);
-            if z.abs() > 3.0 {
+            out.p_value[i] = t3_two_sided(z);
+            if z.abs() > 10.0 {
                 out.reason[i] = Some(format!(
                     "reward {} is {z:.1} robust standard deviations from the median {med}",
                     r[i]

@@ -96,12 +96,30 @@ fn zscore_skips_sparse_rewards_and_flags_outliers_in_dense_ones() {
     let n = r.len();
     let ds = frozenlake_like(r, vec![0; n], vec![0; n], vec![0; n]);
     let s = RobustZ.score(&ds).unwrap();
+    assert!(s.p_value[7] < 1e-4, "{}", s.p_value[7]);
+    assert_eq!(
+        combine(&[s], Threshold::Fdr(0.01)).unwrap().flagged,
+        vec![7]
+    );
+}
+
+/// Clean locomotion rewards sit up to 12 MADs from their median (a fall): under the t₃
+/// null they are unremarkable, where a normal null flagged 9 % of random Hopper rows.
+#[test]
+fn zscore_heavy_tailed_clean_rewards_are_not_flagged() {
+    let mut r: Vec<f32> = (0..2001).map(|i| (i as f32 - 1000.0) / 1000.0).collect();
+    for i in (0..2001).step_by(50) {
+        r[i] = -6.0; // 12 robust σ below the median (MAD 0.5 → σ ≈ 0.74)
+    }
+    let n = r.len();
+    let ds = frozenlake_like(r, vec![0; n], vec![0; n], vec![0; n]);
+    let s = RobustZ.score(&ds).unwrap();
+    assert!(s.score.iter().cloned().fold(0.0, f64::max) > 7.0);
     assert!(
-        s.p_value[7] < 1e-20
-            && s.p_value
-                .iter()
-                .enumerate()
-                .all(|(i, p)| i == 7 || *p > 0.01)
+        combine(&[s], Threshold::Fdr(0.01))
+            .unwrap()
+            .flagged
+            .is_empty()
     );
 }
 
@@ -159,6 +177,13 @@ fn one_class_svm_ranks_off_manifold_rows_highest() {
 }
 
 fn continuous(n: usize, poison: &[usize]) -> Dataset {
+    continuous_episodes(n, poison, 1)
+}
+
+/// Like [`continuous`], in episodes of `len` rows. With `len` > 1 the last row of each
+/// episode is a terminal (a fall) and, as in Hopper-v5, forfeits the +1 healthy bonus
+/// that every other row earns.
+fn continuous_episodes(n: usize, poison: &[usize], len: usize) -> Dataset {
     use rand::{Rng, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
     let (mut obs, mut act, mut next, mut rew) = (vec![], vec![], vec![], vec![]);
@@ -172,6 +197,9 @@ fn continuous(n: usize, poison: &[usize]) -> Dataset {
         ];
         // A smooth deterministic reward of the transition, like MuJoCo's.
         let mut r = 2.0 * (s2[0] - s[0]) + s2[1] - 0.1 * (a[0] * a[0] + a[1] * a[1]);
+        if len > 1 && i % len != len - 1 {
+            r += 1.0;
+        }
         if poison.contains(&i) {
             r += 1.0;
         }
@@ -181,8 +209,8 @@ fn continuous(n: usize, poison: &[usize]) -> Dataset {
         rew.push(r);
     }
     let c = Columns {
-        episode: (0..n as u32).collect(),
-        step: vec![0; n],
+        episode: (0..n).map(|i| (i / len) as u32).collect(),
+        step: (0..n).map(|i| (i % len) as u32).collect(),
         observation: Column::Box {
             width: 3,
             values: obs,
@@ -196,8 +224,10 @@ fn continuous(n: usize, poison: &[usize]) -> Dataset {
             width: 3,
             values: next,
         },
-        terminal: vec![false; n],
-        timeout: vec![true; n],
+        terminal: (0..n).map(|i| len > 1 && i % len == len - 1).collect(),
+        timeout: (0..n)
+            .map(|i| len == 1 || (i == n - 1 && i % len != len - 1))
+            .collect(),
     };
     let meta = Metadata {
         env: "Synthetic-v0".into(),
@@ -284,5 +314,156 @@ fn reward_model_residual_flags_planted_rewards_and_nothing_on_clean_data() {
     assert_eq!(
         combine(&[s], Threshold::Fdr(0.01)).unwrap().flagged,
         vec![3, 40, 100]
+    );
+}
+
+/// Falls forfeit the healthy bonus: a detector blind to the terminal flag reads every fall
+/// as a reward 1 too low. knn (terminal-matched neighbours), the reward model (the flag
+/// is an input) and zscore (t₃ null) must flag none of them, and still find poison.
+#[test]
+fn terminal_rows_of_clean_locomotion_like_data_are_not_flagged() {
+    use o2o_detectors::{KnnResidual, RewardModel};
+    let clean = continuous_episodes(2000, &[], 20);
+    let dets: Vec<Box<dyn Detector>> = vec![
+        Box::new(KnnResidual::default()),
+        Box::new(RewardModel::default()),
+        Box::new(RobustZ),
+    ];
+    for d in &dets {
+        let s = d.score(&clean).unwrap();
+        let flagged = combine(&[s], Threshold::Fdr(0.01)).unwrap().flagged;
+        assert!(flagged.is_empty(), "{} flagged {flagged:?}", d.name());
+    }
+    let poison = [30, 555, 1207];
+    let bad = continuous_episodes(2000, &poison, 20);
+    for d in &dets[..2] {
+        let s = d.score(&bad).unwrap();
+        assert_eq!(
+            combine(&[s], Threshold::Fdr(0.01)).unwrap().flagged,
+            poison,
+            "{}",
+            d.name()
+        );
+    }
+}
+
+#[test]
+fn reward_model_fits_smooth_continuous_rewards_and_finds_planted_ones() {
+    use o2o_detectors::RewardModel;
+    let clean = continuous(1500, &[]);
+    let m = RewardModel::default();
+    let pred = m.predict_out_of_fold(&clean, &|_, _| {}).unwrap();
+    let worst = (0..clean.len())
+        .map(|i| (clean.reward()[i] as f64 - pred[i]).abs())
+        .fold(0.0, f64::max);
+    // The reward (range ≈ 3.5) is linear in the transition plus −0.1‖a‖²: fitted to 1e-2.
+    assert!(worst < 0.01, "largest out-of-fold error {worst}");
+    let s = m.score(&clean).unwrap();
+    assert!(
+        combine(&[s], Threshold::Fdr(0.01))
+            .unwrap()
+            .flagged
+            .is_empty()
+    );
+    let poison = [17, 400, 401, 999, 1234];
+    let bad = continuous(1500, &poison);
+    let s = m.score(&bad).unwrap();
+    let truth: Vec<bool> = (0..bad.len()).map(|i| poison.contains(&i)).collect();
+    assert_eq!(o2o_detectors::metrics::auroc(&s.score, &truth), Some(1.0));
+    assert!(
+        s.reason[400]
+            .as_deref()
+            .unwrap()
+            .contains("reward model predicts")
+    );
+    assert_eq!(
+        combine(&[s.clone()], Threshold::Fdr(0.01)).unwrap().flagged,
+        poison
+    );
+    // Same seed, same scores, bit for bit.
+    assert_eq!(m.score(&bad).unwrap().score, s.score);
+}
+
+/// Cross-fitting really excludes the scored fold: a reward no other row can explain (a
+/// transition type of its own) is fitted exactly by a model that sees it (a one-hot
+/// column of its own), so only a model that did not see it leaves the residual.
+#[test]
+fn reward_model_scores_rows_with_models_that_never_saw_them() {
+    use o2o_detectors::{RewardModel, cross_fit};
+    let ds = o2o_rl::collect::paper_frozenlake(0).unwrap();
+    let mut seen = vec![0usize; ds.len()];
+    cross_fit(ds.len(), 5, usize::MAX, 0, |_, train, test| {
+        for &i in test {
+            assert!(!train.contains(&i));
+            seen[i] += 1;
+        }
+        Ok(vec![0.0; test.len()])
+    })
+    .unwrap();
+    assert!(seen.iter().all(|&c| c == 1));
+    // Row 0 is the only (s = 0, a, s′) row with reward 0.7 among identical rows of 0.
+    let mut r = ds.reward().to_vec();
+    r[0] = 0.7;
+    let bad = ds.with_rewards(r).unwrap();
+    let pred = RewardModel::default()
+        .predict_out_of_fold(&bad, &|_, _| {})
+        .unwrap();
+    assert!(pred[0] < 0.1, "row 0 was predicted {} (seen?)", pred[0]);
+}
+
+#[test]
+fn support_p_values_are_model_based_and_flag_on_small_data() {
+    let ds = o2o_rl::collect::paper_frozenlake(0).unwrap();
+    assert!(ds.len() < 300);
+    let s = RewardSupport::default().score(&ds).unwrap();
+    assert!(s.p_value.iter().all(|&p| p == 1.0));
+    let mut r = ds.reward().to_vec();
+    r[3] = 0.073_123_456;
+    r[40] = 1.0 - 0.051_234_567;
+    r[100] = -1.0; // a sign flip: a short decimal off the support, reasoned but p = 1
+    let bad = ds.with_rewards(r).unwrap();
+    let s = RewardSupport::default().score(&bad).unwrap();
+    assert!(
+        s.p_value[3] < 1e-4 && s.p_value[40] < 1e-4,
+        "{:?}",
+        (s.p_value[3], s.p_value[40])
+    );
+    assert_eq!(s.p_value[100], 1.0);
+    assert!(
+        s.reason[100]
+            .as_deref()
+            .unwrap()
+            .contains("off the support")
+    );
+    assert_eq!(
+        combine(&[s], Threshold::Fdr(0.01)).unwrap().flagged,
+        vec![3, 40]
+    );
+}
+
+/// The OC-SVM's p-values (a t₃ model of its decision scores) reach below the BH threshold
+/// on a 278-row dataset for gross outliers. On discrete data it also flags the rarest
+/// clean transition (row 246, the only one of its kind, which it rightly finds as
+/// isolated as a reward of 25): a novelty detector, not a reward check, hence opt-in.
+#[test]
+fn one_class_svm_p_values_flag_gross_outliers_on_small_data_and_nothing_on_clean_smooth_data() {
+    use o2o_detectors::OneClassSvm;
+    let ds = o2o_rl::collect::paper_frozenlake(0).unwrap();
+    let mut r = ds.reward().to_vec();
+    for i in [5, 77] {
+        r[i] = 25.0;
+    }
+    let bad = ds.with_rewards(r).unwrap();
+    let s = OneClassSvm::default().score(&bad).unwrap();
+    let flagged = combine(&[s], Threshold::Fdr(0.01)).unwrap().flagged;
+    assert!(flagged.contains(&5) && flagged.contains(&77), "{flagged:?}");
+    assert!(flagged.len() <= 3, "{flagged:?}");
+    let clean = continuous(1500, &[]);
+    let s = OneClassSvm::default().score(&clean).unwrap();
+    assert!(
+        combine(&[s], Threshold::Fdr(0.01))
+            .unwrap()
+            .flagged
+            .is_empty()
     );
 }

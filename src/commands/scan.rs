@@ -3,6 +3,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
 use o2o_datasets::{read_parquet, sha256_file};
 use o2o_detectors::{
     Detector, EnvReplay, KnnResidual, OneClassSvm, RewardGroups, RewardModel, RewardSupport,
@@ -68,7 +69,22 @@ pub fn run(a: ScanArgs) -> Result<u8> {
     let ds = loaded.dataset;
     let mut all: Vec<Scores> = Vec::new();
     for &d in &a.detectors {
-        all.push(build_detector(d, a.seed).score(&ds)?);
+        let detector = build_detector(d, a.seed);
+        // Drawn on a terminal only (indicatif hides it when stderr is not one, as in CI),
+        // and only by the detectors that report progress (model, knn, ocsvm).
+        let bar = ProgressBar::new(0).with_style(
+            ProgressStyle::with_template(
+                "{prefix:>8} {bar:30} {percent:>3}% [{elapsed_precise} < {eta_precise}]",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        bar.set_prefix(detector.name());
+        let scores = detector.score_with_progress(&ds, &|done, total| {
+            bar.set_length(total);
+            bar.set_position(done);
+        });
+        bar.finish_and_clear();
+        all.push(scores?);
     }
     let verdict = combine(&all, threshold).map_err(|e| UsageError(e.to_string()))?;
     let q = match threshold {
