@@ -402,16 +402,19 @@ pub enum DetectorName {
     Replay,
     /// Rewards that disagree with identical discrete (s, a, s′) rows (exact binomial p-value).
     Groups,
-    /// Robust z-scores of rewards (median/MAD; skipped when MAD = 0).
+    /// Robust z-scores of rewards (median/MAD, Student-t₃ null; skipped when MAD = 0).
     Zscore,
-    /// Cross-fitted reward-model residual: an MLP r̂(s, a, s′) with a Huber loss, 5 folds
-    /// (opt-in: it still flags a few clean rows it underfits on larger FrozenLake data).
+    /// Cross-fitted reward-model residual: a Huber regression r̂(s, a, s′, terminal) on the
+    /// standardised transition and its squares, 5 folds.
     Model,
-    /// Cross-fitted nearest-neighbour reward residual in standardised (s, a, s′) space (Box data).
+    /// Cross-fitted nearest-neighbour reward residual in standardised (s, a, s′) space,
+    /// terminal-matched (Box data; opt-in: minutes on a million rows).
     Knn,
-    /// Rewards off a few-valued support (conformal p-value on value frequency).
+    /// Rewards off a few-valued support (p-value from the significant digits of designer
+    /// constants).
     Support,
-    /// One-class SVM on standardised [s, a, r, s′] (paper 6.5 (i); split-conformal p-values).
+    /// One-class SVM on standardised [s, a, r, s′] (paper 6.5 (i); opt-in; t₃ model of its
+    /// decision scores).
     Ocsvm,
 }
 
@@ -420,8 +423,10 @@ pub enum DetectorName {
 pub struct ScanArgs {
     /// Dataset to scan (o2o-audit Parquet). A truth sidecar beside it is never read.
     pub input: PathBuf,
-    /// Detectors to run, comma-separated.
-    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [DetectorName::Replay, DetectorName::Groups, DetectorName::Knn, DetectorName::Zscore, DetectorName::Support])]
+    /// Detectors to run, comma-separated. The default set is the one that did best in
+    /// the measurements of README's "Scanning a dataset" (every poisoned FrozenLake and
+    /// Hopper set flagged, every clean one passed, 1 M Hopper rows in seconds).
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [DetectorName::Replay, DetectorName::Groups, DetectorName::Model, DetectorName::Zscore, DetectorName::Support])]
     pub detectors: Vec<DetectorName>,
     /// Flag rows by Benjamini–Hochberg at this false-discovery rate.
     #[arg(long, default_value_t = 0.01, conflicts_with = "contamination")]
@@ -442,7 +447,7 @@ pub struct ScanArgs {
     /// clean rows lost). Read only after every detector has run.
     #[arg(long)]
     pub truth: Option<PathBuf>,
-    /// Seed of the detectors' splits (ocsvm, knn).
+    /// Seed of the detectors' folds and subsamples (model, knn, ocsvm).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }

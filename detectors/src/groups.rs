@@ -65,7 +65,7 @@ impl Detector for RewardGroups {
             return Ok(Scores::skipped(
                 self.name(),
                 n,
-                "needs discrete observations and actions (Box data: use the nearest-neighbour residual)",
+                "needs discrete observations and actions (Box data: see `model` and `knn`)",
             ));
         };
         let mut groups: HashMap<(i64, i64, i64), Vec<usize>> = HashMap::new();

@@ -16,6 +16,9 @@
 //!   reward spread (the 0.5 %–99.5 % quantile range), so `huber` and `floor` are fractions
 //!   of that spread. Predictions are clipped to the training folds' reward range widened by
 //!   a quarter of the spread.
+//! - **Coverage**: a row with a Discrete state or action that no training row of its fold
+//!   has (the only visit to the goal) gets no evidence (p = 1): its model knows nothing
+//!   of that value.
 //! - **Null model** of a clean row: e = r − r̂ is normal with scale
 //!   σ = max(1.4826·MAD(e), `floor`·spread); p = P(|Z| ≥ |e|/σ). The floor is the model's
 //!   tolerance: residuals smaller than a few hundredths of the reward spread are the
@@ -25,7 +28,9 @@
 //! Bit-reproducible for a seed on one machine: tch runs on one thread, the initialisation
 //! comes from `tch::manual_seed(seed)`, the folds and mini-batches from owned ChaCha RNGs.
 
-use o2o_datasets::Dataset;
+use std::collections::HashSet;
+
+use o2o_datasets::{Column, Dataset};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -226,7 +231,27 @@ impl RewardModel {
 
     /// Out-of-fold predictions r̂ for every row (rewards scale).
     pub fn predict_out_of_fold(&self, ds: &Dataset, progress: Progress<'_>) -> Result<Vec<f64>> {
+        Ok(self.predict_with_coverage(ds, progress)?.0)
+    }
+
+    /// Out-of-fold predictions and, per row, whether one of its Discrete values (s, a or
+    /// s′) never occurs in the rows its model trained on: the model then knows nothing
+    /// of that state or action (its coefficient is the ridge's 0), and its prediction is
+    /// no evidence either way.
+    fn predict_with_coverage(
+        &self,
+        ds: &Dataset,
+        progress: Progress<'_>,
+    ) -> Result<(Vec<f64>, Vec<bool>)> {
         self.check()?;
+        let discrete: Vec<&[i64]> = [ds.observation(), ds.action(), ds.next_observation()]
+            .into_iter()
+            .filter_map(|c| match c {
+                Column::Discrete(v) => Some(v.as_slice()),
+                Column::Box { .. } => None,
+            })
+            .collect();
+        let mut unseen = vec![false; ds.len()];
         let n = ds.len();
         let (x, d) = reward_features_f32(ds);
         let r = ds.reward();
@@ -260,6 +285,12 @@ impl RewardModel {
             self.max_train,
             self.seed,
             |fold, train, test| {
+                for col in &discrete {
+                    let known: HashSet<i64> = train.iter().map(|&i| col[i]).collect();
+                    for &i in test {
+                        unseen[i] |= !known.contains(&col[i]);
+                    }
+                }
                 // The linear map has 2d + 1 coefficients: an evenly strided subsample of the
                 // training rows pins them down at a fraction of the cost.
                 let stride = train.len().div_ceil(self.max_linear).max(1);
@@ -329,6 +360,7 @@ impl RewardModel {
                 Ok(out)
             },
         )
+        .map(|pred| (pred, unseen))
     }
 }
 
@@ -347,23 +379,24 @@ impl Detector for RewardModel {
                 format!("fewer than {} rows", self.folds * 4),
             ));
         }
-        let pred = self.predict_out_of_fold(ds, progress)?;
+        let (pred, unseen) = self.predict_with_coverage(ds, progress)?;
         let r = ds.reward();
         let resid: Vec<f64> = (0..n).map(|i| r[i] as f64 - pred[i]).collect();
         let spread = reward_spread(r);
         let sigma = (1.4826 * median(&resid.iter().map(|e| e.abs()).collect::<Vec<_>>()))
             .max(self.floor * spread)
             .max(1e-12);
-        Ok(Scores::from_residuals(
-            self.name(),
-            &resid,
-            sigma,
-            |i, z| {
-                format!(
-                    "reward {} where a cross-fitted reward model predicts {:.4} ({z:.1} σ)",
-                    r[i], pred[i]
-                )
-            },
-        ))
+        let mut out = Scores::from_residuals(self.name(), &resid, sigma, |i, z| {
+            format!(
+                "reward {} where a cross-fitted reward model predicts {:.4} ({z:.1} σ)",
+                r[i], pred[i]
+            )
+        });
+        for i in (0..n).filter(|&i| unseen[i]) {
+            out.score[i] = 0.0;
+            out.p_value[i] = 1.0;
+            out.reason[i] = None;
+        }
+        Ok(out)
     }
 }

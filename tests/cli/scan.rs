@@ -128,3 +128,64 @@ fn broken_input_writes_no_report_and_the_json_has_its_schema() {
     assert_eq!(v["detection"]["at_threshold"]["recall"], 1.0);
     assert_eq!(v["detection"]["at_threshold"]["clean_lost"], 0.0);
 }
+
+/// Clean random Hopper-v5 data: falls (terminal rows, which forfeit the healthy bonus)
+/// and the heavy tails of its rewards are no evidence. A 2 % uniform poison is.
+#[test]
+fn clean_random_hopper_exits_0_and_a_poisoned_copy_exits_1() {
+    let d = Dir::new();
+    d.expect(
+        0,
+        &[
+            "dataset",
+            "collect",
+            "--env",
+            "Hopper-v5",
+            "--policy",
+            "random",
+            "--episodes",
+            "200",
+            "--seed",
+            "0",
+            "-o",
+            "hop.parquet",
+        ],
+    );
+    let r = d.expect(0, &["scan", "hop.parquet"]);
+    assert!(r.stdout.contains("flagged: 0 rows"), "{}", r.stdout);
+    // The opt-in detectors pass it too.
+    d.expect(0, &["scan", "hop.parquet", "--detectors", "knn,ocsvm"]);
+    d.expect(
+        0,
+        &[
+            "poison",
+            "hop.parquet",
+            "--attack",
+            "sign-flip",
+            "--eps1",
+            "4",
+            "--eps-inf",
+            "5",
+            "--ratio",
+            "0.02",
+            "--seed",
+            "7",
+            "-o",
+            "p.parquet",
+        ],
+    );
+    let r = d.expect(
+        1,
+        &["scan", "p.parquet", "--truth", "p.truth.parquet", "--json"],
+    );
+    let v: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+    let per = v["detection"]["per_detector"].as_array().unwrap();
+    let model = per.iter().find(|d| d["detector"] == "model").unwrap();
+    assert!(model["auroc"].as_f64().unwrap() > 0.95, "{model}");
+    assert!(
+        v["detection"]["at_threshold"]["precision"]
+            .as_f64()
+            .unwrap()
+            > 0.9
+    );
+}
