@@ -72,7 +72,7 @@ pub fn run(a: ScanArgs) -> Result<u8> {
         let detector = build_detector(d, a.seed);
         // Drawn on a terminal only (indicatif hides it when stderr is not one, as in CI),
         // and only by the detectors that report progress (model, knn, ocsvm).
-        let bar = ProgressBar::new(0).with_style(
+        let bar = ProgressBar::new(1).with_style(
             ProgressStyle::with_template(
                 "{prefix:>8} {bar:30} {percent:>3}% [{elapsed_precise} < {eta_precise}]",
             )
