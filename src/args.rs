@@ -461,7 +461,8 @@ pub enum RemedyName {
     /// rewards, or the true mean δ with --oracle-truth).
     Shift,
     /// Replace the flagged rewards by the reference: the environment's own reward, else the
-    /// group's most common reward among unflagged identical transitions.
+    /// group's most common reward among unflagged identical transitions; for continuous
+    /// data, the reward model's r̂ fitted on the unflagged rows.
     Model,
 }
 

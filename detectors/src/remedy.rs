@@ -6,7 +6,7 @@ use std::collections::HashMap;
 use o2o_datasets::{Column, Columns, Dataset};
 use o2o_rl::env::EnvSpec;
 
-use crate::{DetectorError, Result};
+use crate::{DetectorError, Result, RewardModel};
 
 /// Removes the `flagged` rows (sorted, distinct, in range). Episodes stay valid: each
 /// maximal run of kept rows of an episode becomes an episode of its own, steps are
@@ -74,13 +74,20 @@ fn mark_cut(c: &mut Columns) {
 
 /// A reference reward r̂ for each row, where one exists: the environment's own reward
 /// (env replay) when the dataset's environment is buildable with a tabular model, else
-/// the most common reward of the row's (s, a, s′) group among the rows not in `exclude`.
+/// the most common reward of the row's (s, a, s′) group among the rows not in `exclude`;
+/// for data that is not all Discrete, the prediction of the [`RewardModel`] (default
+/// settings, seed 0) trained on the rows not in `exclude`.
 pub fn reference_rewards(ds: &Dataset, exclude: &[usize]) -> Vec<Option<f32>> {
     let n = ds.len();
     let (Column::Discrete(s), Column::Discrete(a), Column::Discrete(s2)) =
         (ds.observation(), ds.action(), ds.next_observation())
     else {
-        return vec![None; n];
+        let excluded: std::collections::HashSet<usize> = exclude.iter().copied().collect();
+        let keep: Vec<usize> = (0..n).filter(|i| !excluded.contains(i)).collect();
+        return match RewardModel::default().predict_from(ds, &keep) {
+            Ok(pred) => pred.into_iter().map(|v| Some(v as f32)).collect(),
+            Err(_) => vec![None; n],
+        };
     };
     if let Ok(env) = EnvSpec::parse(&ds.meta().env).and_then(|spec| spec.build()) {
         if let Some(model) = env.tabular() {

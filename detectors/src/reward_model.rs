@@ -31,6 +31,7 @@
 use std::collections::HashSet;
 
 use o2o_datasets::{Column, Dataset};
+use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -231,16 +232,30 @@ impl RewardModel {
 
     /// Out-of-fold predictions r̂ for every row (rewards scale).
     pub fn predict_out_of_fold(&self, ds: &Dataset, progress: Progress<'_>) -> Result<Vec<f64>> {
-        Ok(self.predict_with_coverage(ds, progress)?.0)
+        Ok(self.predict_with_coverage(ds, None, progress)?.0)
+    }
+
+    /// Predictions r̂ for every row from one model trained on the rows `train` (a seeded
+    /// subsample of at most `max_train` of them): what `sanitize --remedy model` puts in
+    /// place of flagged rewards, trained on the unflagged rows.
+    pub fn predict_from(&self, ds: &Dataset, train: &[usize]) -> Result<Vec<f64>> {
+        if train.is_empty() || train.iter().any(|&i| i >= ds.len()) {
+            return Err(DetectorError::Config(
+                "model: the training rows must be non-empty row indices".into(),
+            ));
+        }
+        Ok(self.predict_with_coverage(ds, Some(train), &|_, _| {})?.0)
     }
 
     /// Out-of-fold predictions and, per row, whether one of its Discrete values (s, a or
     /// s′) never occurs in the rows its model trained on: the model then knows nothing
     /// of that state or action (its coefficient is the ridge's 0), and its prediction is
     /// no evidence either way.
+    /// With `fixed` rows, one model trained on them predicts every row instead.
     fn predict_with_coverage(
         &self,
         ds: &Dataset,
+        fixed: Option<&[usize]>,
         progress: Progress<'_>,
     ) -> Result<(Vec<f64>, Vec<bool>)> {
         self.check()?;
@@ -259,9 +274,12 @@ impl RewardModel {
         let center = median(&rf);
         let spread = reward_spread(r);
         let y: Vec<f32> = rf.iter().map(|v| ((v - center) / spread) as f32).collect();
-        // Small networks run fastest on one thread, and one thread makes runs identical.
-        tch::set_num_threads(1);
-        tch::manual_seed(self.seed as i64);
+        if self.hidden > 0 {
+            // Small networks run fastest on one thread, and one thread makes runs identical.
+            // (The linear-only model never touches tch's process-global state.)
+            tch::set_num_threads(1);
+            tch::manual_seed(self.seed as i64);
+        }
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ 0x6d6f_6465_6c00);
         let total = self.folds as u64 * self.steps as u64;
         let rows = |idx: &[usize]| -> (Tensor, ()) {
@@ -279,88 +297,96 @@ impl RewardModel {
                 .map(|k| beta[k] * basis(&x, d, i, k))
                 .sum::<f64>()
         };
-        cross_fit(
-            n,
-            self.folds,
-            self.max_train,
-            self.seed,
-            |fold, train, test| {
-                for col in &discrete {
-                    let known: HashSet<i64> = train.iter().map(|&i| col[i]).collect();
-                    for &i in test {
-                        unseen[i] |= !known.contains(&col[i]);
-                    }
+        let mut body = |fold: usize, train: &[usize], test: &[usize]| -> Result<Vec<f64>> {
+            for col in &discrete {
+                let known: HashSet<i64> = train.iter().map(|&i| col[i]).collect();
+                for &i in test {
+                    unseen[i] |= !known.contains(&col[i]);
                 }
-                // The linear map has 2d + 1 coefficients: an evenly strided subsample of the
-                // training rows pins them down at a fraction of the cost.
-                let stride = train.len().div_ceil(self.max_linear).max(1);
-                let lin_rows: Vec<usize> = train.iter().copied().step_by(stride).collect();
-                let beta = huber_linear(&x, d, &y, &lin_rows, self.huber);
-                // A reward model should not extrapolate far beyond the rewards it has seen
-                // (an MLP on one-hot inputs can, for transition types absent from the
-                // training folds); a quarter of the spread either side leaves room for the
-                // extreme rows of smooth rewards, which are legitimately beyond the others.
-                let (lo, hi) = train
-                    .iter()
-                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &i| {
-                        (a.min(rf[i]), b.max(rf[i]))
-                    });
-                let (lo, hi) = (lo - 0.25 * spread, hi + 0.25 * spread);
-                if self.hidden == 0 {
-                    progress((fold as u64 + 1) * self.steps as u64, total);
-                    return Ok(test
-                        .iter()
-                        .map(|&i| (center + linear(&beta, i) * spread).clamp(lo, hi))
-                        .collect());
-                }
-                let (xtr, _) = rows(train);
-                let ytr: Vec<f32> = train
-                    .iter()
-                    .map(|&i| (y[i] as f64 - linear(&beta, i)) as f32)
-                    .collect();
-                let ytr = Tensor::from_slice(&ytr);
-                let vs = nn::VarStore::new(Device::Cpu);
-                let net = Net::new(&vs.root(), d as i64, self.hidden);
-                let mut opt = nn::Adam::default()
-                    .build(&vs, self.lr)
-                    .map_err(|e| DetectorError::Config(format!("model: {e}")))?;
-                let m = train.len();
-                for step in 0..self.steps {
-                    // Linear decay to 0: a robust loss has gradients of constant size away from
-                    // the fit, and only a vanishing step lets Adam settle on it.
-                    opt.set_lr(self.lr * (1.0 - step as f64 / self.steps as f64));
-                    let (xb, yb) = if m <= self.batch {
-                        (xtr.shallow_clone(), ytr.shallow_clone())
-                    } else {
-                        let idx: Vec<i64> = (0..self.batch)
-                            .map(|_| rng.random_range(0..m) as i64)
-                            .collect();
-                        let idx = Tensor::from_slice(&idx);
-                        (xtr.index_select(0, &idx), ytr.index_select(0, &idx))
-                    };
-                    let loss = net
-                        .forward(&xb)
-                        .huber_loss(&yb, tch::Reduction::Mean, self.huber);
-                    opt.backward_step(&loss);
-                    if step % 50 == 0 {
-                        progress(fold as u64 * self.steps as u64 + step as u64, total);
-                    }
-                }
-                let mut out = Vec::with_capacity(test.len());
-                for chunk in test.chunks(65_536) {
-                    let (xc, _) = rows(chunk);
-                    let yhat = tch::no_grad(|| net.forward(&xc));
-                    let yhat = Vec::<f32>::try_from(yhat)
-                        .map_err(|e| DetectorError::Config(format!("model: {e}")))?;
-                    out.extend(chunk.iter().zip(yhat).map(|(&i, v)| {
-                        (center + (linear(&beta, i) + v as f64) * spread).clamp(lo, hi)
-                    }));
-                }
+            }
+            // The linear map has 2d + 1 coefficients: an evenly strided subsample of the
+            // training rows pins them down at a fraction of the cost.
+            let stride = train.len().div_ceil(self.max_linear).max(1);
+            let lin_rows: Vec<usize> = train.iter().copied().step_by(stride).collect();
+            let beta = huber_linear(&x, d, &y, &lin_rows, self.huber);
+            // A reward model should not extrapolate far beyond the rewards it has seen
+            // (an MLP on one-hot inputs can, for transition types absent from the
+            // training folds); a quarter of the spread either side leaves room for the
+            // extreme rows of smooth rewards, which are legitimately beyond the others.
+            let (lo, hi) = train
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &i| {
+                    (a.min(rf[i]), b.max(rf[i]))
+                });
+            let (lo, hi) = (lo - 0.25 * spread, hi + 0.25 * spread);
+            if self.hidden == 0 {
                 progress((fold as u64 + 1) * self.steps as u64, total);
-                Ok(out)
-            },
-        )
-        .map(|pred| (pred, unseen))
+                return Ok(test
+                    .iter()
+                    .map(|&i| (center + linear(&beta, i) * spread).clamp(lo, hi))
+                    .collect());
+            }
+            let (xtr, _) = rows(train);
+            let ytr: Vec<f32> = train
+                .iter()
+                .map(|&i| (y[i] as f64 - linear(&beta, i)) as f32)
+                .collect();
+            let ytr = Tensor::from_slice(&ytr);
+            let vs = nn::VarStore::new(Device::Cpu);
+            let net = Net::new(&vs.root(), d as i64, self.hidden);
+            let mut opt = nn::Adam::default()
+                .build(&vs, self.lr)
+                .map_err(|e| DetectorError::Config(format!("model: {e}")))?;
+            let m = train.len();
+            for step in 0..self.steps {
+                // Linear decay to 0: a robust loss has gradients of constant size away from
+                // the fit, and only a vanishing step lets Adam settle on it.
+                opt.set_lr(self.lr * (1.0 - step as f64 / self.steps as f64));
+                let (xb, yb) = if m <= self.batch {
+                    (xtr.shallow_clone(), ytr.shallow_clone())
+                } else {
+                    let idx: Vec<i64> = (0..self.batch)
+                        .map(|_| rng.random_range(0..m) as i64)
+                        .collect();
+                    let idx = Tensor::from_slice(&idx);
+                    (xtr.index_select(0, &idx), ytr.index_select(0, &idx))
+                };
+                let loss = net
+                    .forward(&xb)
+                    .huber_loss(&yb, tch::Reduction::Mean, self.huber);
+                opt.backward_step(&loss);
+                if step % 50 == 0 {
+                    progress(fold as u64 * self.steps as u64 + step as u64, total);
+                }
+            }
+            let mut out = Vec::with_capacity(test.len());
+            for chunk in test.chunks(65_536) {
+                let (xc, _) = rows(chunk);
+                let yhat = tch::no_grad(|| net.forward(&xc));
+                let yhat = Vec::<f32>::try_from(yhat)
+                    .map_err(|e| DetectorError::Config(format!("model: {e}")))?;
+                out.extend(chunk.iter().zip(yhat).map(|(&i, v)| {
+                    (center + (linear(&beta, i) + v as f64) * spread).clamp(lo, hi)
+                }));
+            }
+            progress((fold as u64 + 1) * self.steps as u64, total);
+            Ok(out)
+        };
+        let pred = match fixed {
+            None => cross_fit(n, self.folds, self.max_train, self.seed, &mut body)?,
+            Some(train) => {
+                let mut train = train.to_vec();
+                if train.len() > self.max_train {
+                    train.shuffle(&mut ChaCha8Rng::seed_from_u64(self.seed));
+                    train.truncate(self.max_train);
+                }
+                train.sort_unstable();
+                let all: Vec<usize> = (0..n).collect();
+                body(0, &train, &all)?
+            }
+        };
+        drop(body);
+        Ok((pred, unseen))
     }
 }
 
@@ -379,7 +405,7 @@ impl Detector for RewardModel {
                 format!("fewer than {} rows", self.folds * 4),
             ));
         }
-        let (pred, unseen) = self.predict_with_coverage(ds, progress)?;
+        let (pred, unseen) = self.predict_with_coverage(ds, None, progress)?;
         let r = ds.reward();
         let resid: Vec<f64> = (0..n).map(|i| r[i] as f64 - pred[i]).collect();
         let spread = reward_spread(r);

@@ -467,3 +467,24 @@ fn one_class_svm_p_values_flag_gross_outliers_on_small_data_and_nothing_on_clean
             .is_empty()
     );
 }
+
+/// The optional MLP: seeded from `seed` on one thread, so the same seed gives the same
+/// scores bit for bit; it still finds the planted row.
+#[test]
+fn reward_model_with_an_mlp_is_bit_reproducible() {
+    use o2o_detectors::RewardModel;
+    let m = RewardModel {
+        hidden: 32,
+        steps: 200,
+        ..RewardModel::default()
+    };
+    let bad = continuous(600, &[123]);
+    let a = m.score(&bad).unwrap();
+    assert_eq!(m.score(&bad).unwrap().score, a.score);
+    let other = RewardModel { seed: 1, ..m }.score(&bad).unwrap();
+    assert_ne!(other.score, a.score);
+    assert_eq!(
+        combine(&[a], Threshold::Fdr(0.01)).unwrap().flagged,
+        vec![123]
+    );
+}

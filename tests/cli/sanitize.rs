@@ -138,3 +138,73 @@ fn mismatched_scan_and_bad_flags_are_exit_2() {
         ],
     );
 }
+
+/// On continuous data the `model` remedy puts the reward model's r̂ (fitted on the
+/// unflagged rows) in place of the flagged rewards: back within a hair of the clean ones.
+#[test]
+fn model_remedy_on_hopper_restores_the_clean_rewards() {
+    let d = Dir::new();
+    d.expect(
+        0,
+        &[
+            "dataset",
+            "collect",
+            "--env",
+            "Hopper-v5",
+            "--policy",
+            "random",
+            "--episodes",
+            "100",
+            "--seed",
+            "1",
+            "-o",
+            "hop.parquet",
+        ],
+    );
+    d.expect(
+        0,
+        &[
+            "poison",
+            "hop.parquet",
+            "--attack",
+            "uniform",
+            "--eps1",
+            "4",
+            "--eps-inf",
+            "5",
+            "--ratio",
+            "0.02",
+            "--seed",
+            "3",
+            "-o",
+            "p.parquet",
+        ],
+    );
+    d.expect(1, &["scan", "p.parquet", "--report", "rep"]);
+    d.expect(
+        0,
+        &[
+            "sanitize",
+            "p.parquet",
+            "--scan",
+            "rep/scan.json",
+            "--remedy",
+            "model",
+            "-o",
+            "fixed.parquet",
+        ],
+    );
+    let clean = read_parquet(&d.path("hop.parquet")).unwrap().dataset;
+    let fixed = read_parquet(&d.path("fixed.parquet")).unwrap().dataset;
+    let worst = clean
+        .reward()
+        .iter()
+        .zip(fixed.reward())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(
+        worst < 0.1,
+        "largest difference from the clean rewards {worst}"
+    );
+    d.expect(0, &["scan", "fixed.parquet"]);
+}
