@@ -4,14 +4,18 @@
 //! reward of its `k` nearest neighbours in standardised (s, a, s′) space among the rows of
 //! the *other* folds with the same terminal flag (so no row is predicted from itself, and
 //! a fall, which forfeits a locomotion task's healthy bonus, is compared with falls), the
-//! residual e = r − r̂ is scaled by σ = max(1.4826·MAD(e), `floor`·spread), with the MAD
-//! taken within the row's terminal class (falls are few, their neighbours farther) and
-//! spread the rewards' 0.5 %–99.5 % quantile range, and p = P(|Z| ≥ |e|/σ) under a normal model. In
+//! residual e = r − r̂ is scaled by σ = max(1.4826·MAD(e), 1.4826·MAD of the row's own
+//! neighbours' rewards, `floor`·spread), with the first MAD taken within the row's
+//! terminal class (falls are few, their neighbours farther), the second making σ local
+//! (neighbours that disagree, in a sparse region, predict poorly), and spread the
+//! rewards' 0.5 %–99.5 % quantile range, and p = P(|Z| ≥ |e|/σ) under a normal model. In
 //! MuJoCo-like data the reward is a smooth deterministic function of the transition, so a
 //! poisoned reward stands out from its neighbours'. Discrete data is left to `replay` and
 //! `groups` (skipped here). References are capped at `max_reference` rows per fold
-//! (brute-force distances, two threads): the cost is rows × `max_reference` × features,
-//! so on a million rows this detector takes minutes where `model` takes seconds.
+//! (brute-force distances, two threads): the cost is rows × `max_reference` × features.
+//! Measured on 100 000 clean random Hopper-v5 rows: 130–210 s, and 1 row flagged (13
+//! without the local scale), where `model` takes about a second and flags none; hence
+//! opt-in.
 
 use ndarray::Array2;
 use o2o_datasets::{Column, Dataset};
@@ -91,6 +95,9 @@ impl Detector for KnnResidual {
         let r = ds.reward();
         let term = ds.terminal();
         let done = std::sync::atomic::AtomicU64::new(0);
+        // 1.4826·MAD of each row's neighbours' rewards: where neighbours disagree (a sparse
+        // region, a rare fast state) their median is a poor guess.
+        let mut local = vec![0.0f64; n];
         let pred = cross_fit(
             n,
             self.folds,
@@ -101,7 +108,7 @@ impl Detector for KnnResidual {
                     train.iter().copied().filter(|&j| !term[j]).collect(),
                     train.iter().copied().filter(|&j| term[j]).collect(),
                 ];
-                let predict = |i: usize| -> f64 {
+                let predict = |i: usize| -> (f64, f64) {
                     let same = &by_flag[term[i] as usize];
                     let reference = if same.len() >= self.k { same } else { train };
                     let xi = x.row(i);
@@ -119,13 +126,15 @@ impl Detector for KnnResidual {
                     let k = self.k.min(d.len());
                     d.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
                     let rewards: Vec<f64> = d[..k].iter().map(|&(_, j)| r[j] as f64).collect();
-                    median(&rewards)
+                    let m = median(&rewards);
+                    let mad = median(&rewards.iter().map(|v| (v - m).abs()).collect::<Vec<_>>());
+                    (m, mad)
                 };
                 // Two threads over disjoint halves of the fold: each row's prediction is
                 // computed the same way whatever the split, so results do not depend on it.
                 let half = test.len().div_ceil(2);
                 let (a, b) = test.split_at(half);
-                let count = |rows: &[usize]| -> Vec<f64> {
+                let count = |rows: &[usize]| -> Vec<(f64, f64)> {
                     let mut out = Vec::with_capacity(rows.len());
                     for (c, &i) in rows.iter().enumerate() {
                         out.push(predict(i));
@@ -148,7 +157,10 @@ impl Detector for KnnResidual {
                 pa.extend(
                     pb.map_err(|_| DetectorError::Config("knn: a worker thread panicked".into()))?,
                 );
-                Ok(pa)
+                for (&i, &(_, mad)) in test.iter().zip(&pa) {
+                    local[i] = 1.4826 * mad;
+                }
+                Ok(pa.into_iter().map(|(m, _)| m).collect())
             },
         )?;
         let resid: Vec<f64> = (0..n).map(|i| r[i] as f64 - pred[i]).collect();
@@ -170,7 +182,9 @@ impl Detector for KnnResidual {
         if sigma[0] == 0.0 || sigma[1] == 0.0 {
             return Ok(Scores::skipped(self.name(), n, "residual MAD = 0"));
         }
-        let z: Vec<f64> = (0..n).map(|i| resid[i] / sigma[term[i] as usize]).collect();
+        let z: Vec<f64> = (0..n)
+            .map(|i| resid[i] / sigma[term[i] as usize].max(local[i]))
+            .collect();
         Ok(Scores::from_residuals(self.name(), &z, 1.0, |i, z| {
             format!(
                 "reward {} where its {} nearest transitions suggest {:.4} ({z:.1} robust σ)",

@@ -259,7 +259,16 @@ fn knn_residual_finds_poisoned_rewards_in_continuous_data_and_nothing_in_clean()
             .unwrap()
             .contains("nearest transitions")
     );
-    assert_eq!(combine(&[s], Threshold::Fdr(0.01)).unwrap().flagged, poison);
+    let truth: Vec<bool> = (0..bad.len()).map(|i| poison.contains(&i)).collect();
+    let auc = o2o_detectors::metrics::auroc(&s.score, &truth).unwrap();
+    assert!(auc > 0.999, "AUROC {auc}");
+    // The local scale (its neighbours' own disagreement) costs a little power: 4 of 5,
+    // and never a clean row.
+    let flagged = combine(&[s], Threshold::Fdr(0.01)).unwrap().flagged;
+    assert!(
+        flagged.len() >= 4 && flagged.iter().all(|i| poison.contains(i)),
+        "{flagged:?}"
+    );
     // Discrete data is left to replay and groups.
     assert!(
         KnnResidual::default()
