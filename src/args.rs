@@ -405,7 +405,8 @@ pub enum DetectorName {
     /// Robust z-scores of rewards (median/MAD, Student-t₃ null; skipped when MAD = 0).
     Zscore,
     /// Cross-fitted reward-model residual: a Huber regression r̂(s, a, s′, terminal) on the
-    /// standardised transition and its squares, 5 folds.
+    /// standardised transition and its squares, 5 folds (alias `reward-model`).
+    #[value(alias = "reward-model")]
     Model,
     /// Cross-fitted nearest-neighbour reward residual in standardised (s, a, s′) space,
     /// terminal-matched (Box data; opt-in: minutes on a million rows).

@@ -62,6 +62,14 @@ fn poisoned_data_exits_1_with_reports_and_never_reads_the_truth() {
     let r = d.expect(1, &["scan", "p.parquet", "--json", "--detectors", "replay"]);
     let v: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
     assert_eq!(v["detectors"].as_array().unwrap().len(), 1);
+    // The name for the reward model is an alias. (Alone it flags none of these
+    // δ = 0.1 rows: its tolerance is 5 % of the reward range.)
+    let r = d.expect(
+        0,
+        &["scan", "p.parquet", "--json", "--detectors", "reward-model"],
+    );
+    let v: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+    assert_eq!(v["detectors"][0]["detector"], "model");
 }
 
 #[test]
