@@ -402,7 +402,8 @@ pub enum DetectorName {
     Replay,
     /// Rewards that disagree with identical discrete (s, a, s′) rows (exact binomial p-value).
     Groups,
-    /// Robust z-scores of rewards (median/MAD, Student-t₃ null; skipped when MAD = 0).
+    /// Robust z-scores of rewards (median/MAD, Student-t₃ null; skipped when MAD = 0;
+    /// opt-in: `model` catches the gross outliers it would).
     Zscore,
     /// Cross-fitted reward-model residual: a Huber regression r̂(s, a, s′, terminal) on the
     /// standardised transition and its squares, 5 folds (alias `reward-model`).
@@ -427,7 +428,7 @@ pub struct ScanArgs {
     /// Detectors to run, comma-separated. The default set is the one that did best in
     /// the measurements of README's "Scanning a dataset" (every poisoned FrozenLake and
     /// Hopper set flagged, every clean one passed, 1 M Hopper rows in seconds).
-    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [DetectorName::Replay, DetectorName::Groups, DetectorName::Model, DetectorName::Zscore, DetectorName::Support])]
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [DetectorName::Replay, DetectorName::Groups, DetectorName::Model, DetectorName::Support])]
     pub detectors: Vec<DetectorName>,
     /// Flag rows by Benjamini–Hochberg at this false-discovery rate.
     #[arg(long, default_value_t = 0.01, conflicts_with = "contamination")]
