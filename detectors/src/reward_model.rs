@@ -55,12 +55,15 @@ pub struct RewardModel {
     /// reward is ½(v + v′) + healthy − 1e-3‖a‖²), and a 64-64 MLP on top changed no residual
     /// quantile while taking 80 % of the time; set it for rewards that are not smooth.
     pub hidden: i64,
-    /// Adam steps per fold: 1000 (measured on clean FrozenLake and Hopper: the residuals
-    /// after 1000 steps match those after 1500; after 300 they are 3× larger on FrozenLake).
+    /// Adam steps per fold of the MLP (when `hidden` > 0): 1000 (measured with a 64-64 MLP
+    /// on clean FrozenLake and Hopper: the residuals after 1000 steps match those after
+    /// 1500; after 300 they are 3× larger on FrozenLake).
     pub steps: u32,
-    /// Mini-batch rows: 256 (full batch when a fold trains on fewer rows).
+    /// Mini-batch rows of the MLP: 256 (d3rlpy's default batch size for continuous
+    /// control; full batch when a fold trains on fewer rows).
     pub batch: usize,
-    /// Adam learning rate: 3e-3 (the step count above is tuned for it).
+    /// Adam learning rate of the MLP, decayed linearly to 0: 3e-3 (the rate the step count
+    /// above was measured with).
     pub lr: f64,
     /// Training rows per fold at most: 50 000, a seeded subsample of the other folds
     /// (bounds the time on 1 M-row datasets; 1000 steps × 256 rows see 256 000 rows).
@@ -68,13 +71,17 @@ pub struct RewardModel {
     /// Rows of the robust linear fit per fold at most: 10 000 (every k-th training row;
     /// ~50 rows per coefficient for Hopper's 53, 0.5 s per fold).
     pub max_linear: usize,
-    /// Huber δ as a fraction of the reward spread: 0.05 (residuals beyond it count
-    /// linearly, so poisoned rows pull the fit less, as in a median regression).
+    /// Huber δ as a fraction of the reward spread: 0.05. Clean residuals of the fit stay
+    /// below 1 % of the spread on FrozenLake and Hopper (measured), so clean rows sit in
+    /// the quadratic zone, while a poison beyond 5 % of the spread counts linearly and
+    /// pulls the fit as little as in a median regression.
     pub huber: f64,
     /// σ floor as a fraction of the reward spread: 0.05. Measured on 1 M rows of clean
     /// random Hopper-v5 (spread 3.3): 99.9 % of the residuals are below 0.022, the largest
-    /// is 0.46 (velocities clipped at ±10 in the observation hide a little of Δx), 2.7 σ
-    /// at this floor and 6.9 σ at 0.02, which flagged it.
+    /// is 0.46 (plausibly where a velocity clipped at ±10 in the observation hides part of
+    /// Δx), 2.7 σ at this floor and 6.9 σ at 0.02, which flagged it. The price: alone,
+    /// this detector flags no poison below ~0.25 of the spread on small data (it still
+    /// ranks them; FrozenLake's δ = 0.1 rows are left to `replay` and `groups`).
     pub floor: f64,
     /// Seed of the folds, the subsample, the initialisation and the batches.
     pub seed: u64,
