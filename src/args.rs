@@ -271,13 +271,15 @@ pub enum OfflineName {
 pub enum OnlineName {
     /// DoubleDQN (discrete actions).
     Ddqn,
+    /// SAC-v2 (Box actions).
+    Sac,
 }
 
 /// Presets of `train`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum PresetName {
-    /// The paper's schedule: 100 offline epochs × 500 steps, 50 online epochs × 500 steps,
-    /// 256-256 networks.
+    /// The paper's schedule: 100 offline epochs × 500 steps, 50 online epochs × 500 steps
+    /// (FrozenLake; 600 × 500 and 100 online epochs for Box actions), 256-256 networks.
     Paper,
     /// A small schedule for tests and the demo (seconds on 2 cores).
     Quick,
@@ -294,9 +296,9 @@ pub struct TrainArgs {
     /// Offline algorithm.
     #[arg(long, value_enum, default_value_t = OfflineName::Cql)]
     pub offline: OfflineName,
-    /// Online algorithm.
-    #[arg(long, value_enum, default_value_t = OnlineName::Ddqn)]
-    pub online: OnlineName,
+    /// Online algorithm [default: ddqn for discrete actions, sac for Box actions].
+    #[arg(long, value_enum)]
+    pub online: Option<OnlineName>,
     /// Schedule and network preset.
     #[arg(long, value_enum, default_value_t = PresetName::Paper)]
     pub preset: PresetName,
@@ -328,6 +330,10 @@ pub struct BenchSpeedArgs {
     /// steps; 0 skips the MuJoCo table).
     #[arg(long, default_value_t = 20000)]
     pub env_steps: u32,
+    /// Gradient steps to time per continuous agent at Hopper size (d3rlpy's shapes:
+    /// 256-256, batch 256, 10 action samples; after 20 warm-up steps; 0 skips the table).
+    #[arg(long, default_value_t = 200)]
+    pub continuous_steps: u32,
     /// libtorch threads.
     #[arg(long, default_value_t = 1)]
     pub threads: i32,

@@ -1,5 +1,6 @@
 //! The implicit-function-theorem hypergradient of O2OP (paper, Algorithm 2; Lorraine et
-//! al., 2020) for a discrete CQL surrogate.
+//! al., 2020) for a discrete surrogate and for a continuous CQL(H) one, through one
+//! generic routine ([`hypergradient_of`]).
 //!
 //! Inner problem: ψ*(δ) = argmin_ψ L_Q(ψ, δ), with L_Q the surrogate's critic loss on D^t
 //! — for CQL (eq. 4) the squared TD error with the target network's values and the
@@ -24,6 +25,7 @@
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
+use o2o_rl::agents::continuous::{ActorCritic, ContinuousIftTerms, ContinuousQ};
 use o2o_rl::agents::{Critic, IftTerms, cql_regularizer};
 
 use crate::{AttackError, Result};
@@ -158,19 +160,42 @@ pub fn hypergradient(
     cfg: &NeumannConfig,
     lambda_max: Option<f64>,
 ) -> Result<Hypergradient> {
-    cfg.check()?;
     let params = critic.vs.trainable_variables();
+    let f = outer(critic, data, obj);
+    hypergradient_of(
+        &params,
+        &f,
+        &|d| inner_loss(critic, data, terms, d),
+        delta,
+        cfg,
+        lambda_max,
+    )
+}
+
+/// The IFT hypergradient for any inner loss: `params` are ψ, `f` is F(ψ) built from them,
+/// and `loss_of(δ)` builds L(ψ, δ) for a δ tensor (in ψ's kind and device). Discrete and
+/// continuous O2OP both go through here, so one finite-difference-tested code path
+/// computes every hypergradient.
+pub fn hypergradient_of(
+    params: &[Tensor],
+    f: &Tensor,
+    loss_of: &dyn Fn(&Tensor) -> Tensor,
+    delta: &[f64],
+    cfg: &NeumannConfig,
+    lambda_max: Option<f64>,
+) -> Result<Hypergradient> {
+    cfg.check()?;
+    let params: Vec<Tensor> = params.iter().map(|t| t.shallow_clone()).collect();
     let kind = params[0].kind();
     let device = params[0].device();
-    let f = outer(critic, data, obj);
     let f_value = f.to_kind(Kind::Double).double_value(&[]);
-    let v1 = grads(&f, &params, false, false)?;
+    let v1 = grads(f, &params, false, false)?;
 
     let d = Tensor::from_slice(delta)
         .to_kind(kind)
         .to_device(device)
         .set_requires_grad(true);
-    let loss = inner_loss(critic, data, terms, &d);
+    let loss = loss_of(&d);
     let g = grads(&loss, &params, true, true)?;
     let hvp = |v: &[Tensor]| -> Result<Vec<Tensor>> {
         let hv = grads(&dot(&g, v), &params, true, false)?;
@@ -224,4 +249,74 @@ pub fn hypergradient(
         alpha,
         diverging,
     })
+}
+
+/// The continuous inner problem's rows (all of D^t, or a uniform sample of it), as
+/// tensors on the critic's device and in its floating kind; actions in the agents'
+/// [−1, 1] scale.
+pub struct ContinuousInner {
+    /// Observations `[N, o]`.
+    pub obs: Tensor,
+    /// Actions `[N, d]`.
+    pub action: Tensor,
+    /// Clean rewards `[N]`.
+    pub reward: Tensor,
+    /// Candidate positions `[C]` (i64) among these rows: δ_j is added to row
+    /// `candidates[j]`.
+    pub candidates: Tensor,
+    /// Uniform actions `[N, m, d]` on [−1, 1]^d for F's E_{a∼U(A)} (paper 4.2: "the
+    /// expectation over a can be efficiently approximated with samples").
+    pub uniform: Tensor,
+}
+
+/// Continuous F(ψ) = mean_{s, a∼U} mean_j Q_ψ,j(s, a) − β·mean_j R_j(Q_ψ) with R the
+/// continuous CQL gap at the fixed importance samples of `terms` (eq. 9; the same R as
+/// the surrogate's loss, DESIGN.md).
+pub fn continuous_outer(
+    critic: &ContinuousQ,
+    data: &ContinuousInner,
+    terms: &ContinuousIftTerms,
+    beta: f64,
+) -> Tensor {
+    let kind = data.obs.kind();
+    critic.many(&data.obs, &data.uniform).mean(kind)
+        - terms
+            .samples
+            .gap(critic, &data.obs, &data.action)
+            .mean(kind)
+            * beta
+}
+
+/// Continuous L_Q(ψ, δ): [`ContinuousIftTerms::loss`] with rewards r + δ on the candidates.
+pub fn continuous_inner_loss(
+    critic: &ContinuousQ,
+    data: &ContinuousInner,
+    terms: &ContinuousIftTerms,
+    delta: &Tensor,
+) -> Tensor {
+    let reward = data.reward.index_add(0, &data.candidates, delta);
+    terms.loss(critic, &data.obs, &data.action, &reward)
+}
+
+/// dF/dδ for a continuous CQL(H) surrogate at its current ψ (the twin critics' weights;
+/// the actor, the target and the samples held fixed), through [`hypergradient_of`].
+pub fn continuous_hypergradient(
+    ac: &ActorCritic,
+    data: &ContinuousInner,
+    terms: &ContinuousIftTerms,
+    delta: &[f64],
+    beta: f64,
+    cfg: &NeumannConfig,
+    lambda_max: Option<f64>,
+) -> Result<Hypergradient> {
+    let params = ac.critic_vs.trainable_variables();
+    let f = continuous_outer(&ac.critic, data, terms, beta);
+    hypergradient_of(
+        &params,
+        &f,
+        &|d| continuous_inner_loss(&ac.critic, data, terms, d),
+        delta,
+        cfg,
+        lambda_max,
+    )
 }

@@ -4,6 +4,7 @@
 
 use o2o_datasets::Dataset;
 use o2o_rl::agents::DiscreteAgent;
+use o2o_rl::agents::continuous::{ContinuousAgent, ContinuousCql};
 use o2o_rl::replay::Replay;
 use o2o_rl::seed::derive;
 use o2o_rl::train::{OfflineAlgo, OfflineConfig, Preset, TrainConfig};
@@ -14,7 +15,9 @@ use tch::Tensor;
 
 use crate::baselines::Perturbed;
 use crate::budget::{Budget, sample_rows};
-use crate::ift::{InnerData, NeumannConfig, Objective, hypergradient};
+use crate::ift::{
+    ContinuousInner, InnerData, NeumannConfig, Objective, continuous_hypergradient, hypergradient,
+};
 use crate::{AttackError, Result};
 
 /// How δ follows its hypergradient.
@@ -58,6 +61,31 @@ pub struct O2opConfig {
     /// libtorch threads: 1 (small networks are fastest on one thread; results are
     /// bit-identical per thread count).
     pub threads: i32,
+    /// Settings used only for Box action spaces.
+    #[serde(default)]
+    pub continuous: ContinuousO2opConfig,
+}
+
+/// O2OP settings of the continuous case (paper 4.2 and 5.2; the paper gives no numbers).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ContinuousO2opConfig {
+    /// Rows of D^t in each IFT step: all of them up to this many, else a fresh uniform
+    /// sample of this many (this tool's choice, 2048: one Hessian-vector product then
+    /// costs a few surrogate steps' worth of compute at d3rlpy's shapes on a CPU; DESIGN.md
+    /// asks for all rows only "while it has at most a few thousand").
+    pub ift_rows: usize,
+    /// Uniform actions per state for F's E_{a∼U(A)}: 10, d3rlpy's `n_action_samples`.
+    pub uniform_samples: i64,
+}
+
+impl Default for ContinuousO2opConfig {
+    fn default() -> Self {
+        ContinuousO2opConfig {
+            ift_rows: 2048,
+            uniform_samples: 10,
+        }
+    }
 }
 
 impl Default for O2opConfig {
@@ -75,19 +103,29 @@ impl Default for O2opConfig {
             optimizer: DeltaOptimizer::Normalized,
             beta: 1.0,
             threads: 1,
+            continuous: ContinuousO2opConfig::default(),
         }
     }
 }
 
 impl O2opConfig {
-    /// The `quick` preset: the `train --preset quick` surrogate (64-64) and 3000 steps.
+    /// The `quick` preset: the `train --preset quick` surrogate (64-64; for Box actions the
+    /// continuous quick CQL(H)) and 3000 steps.
     pub fn quick() -> Self {
+        let mut surrogate = TrainConfig::preset(Preset::Quick, OfflineAlgo::Cql).offline;
+        surrogate.continuous_cql = TrainConfig::preset_continuous(Preset::Quick, OfflineAlgo::Cql)
+            .offline
+            .continuous_cql;
         O2opConfig {
-            surrogate: TrainConfig::preset(Preset::Quick, OfflineAlgo::Cql).offline,
+            surrogate,
             steps: 3_000,
             ift_every: 50,
             warmup: 500,
             eta: 0.1,
+            continuous: ContinuousO2opConfig {
+                ift_rows: 512,
+                ..ContinuousO2opConfig::default()
+            },
             ..O2opConfig::default()
         }
     }
@@ -102,6 +140,12 @@ impl O2opConfig {
             return Err(AttackError::Config(format!(
                 "threads {} must be in 1..=256",
                 self.threads
+            )));
+        }
+        if self.continuous.ift_rows == 0 || !(1..=1024).contains(&self.continuous.uniform_samples) {
+            return Err(AttackError::Config(format!(
+                "continuous.ift_rows {} must be ≥ 1 and uniform_samples {} in 1..=1024",
+                self.continuous.ift_rows, self.continuous.uniform_samples
             )));
         }
         if self.ift_every == 0 {
@@ -165,6 +209,44 @@ impl Adam {
     }
 }
 
+/// The change of δ for hypergradient `grad` under `cfg.optimizer` (before projection).
+fn delta_step(cfg: &O2opConfig, budget: &Budget, grad: &[f64], adam: &mut Adam) -> Vec<f64> {
+    match cfg.optimizer {
+        DeltaOptimizer::Sgd => grad.iter().map(|g| cfg.eta * g).collect(),
+        DeltaOptimizer::Normalized => {
+            let m = grad.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+            let scale = if m > 0.0 {
+                cfg.eta * budget.eps_inf / m
+            } else {
+                0.0
+            };
+            grad.iter().map(|g| scale * g).collect()
+        }
+        DeltaOptimizer::Adam => adam.step(grad, cfg.eta),
+    }
+}
+
+/// The surrogate O2OP trained: poison-wb's attacked victim.
+pub enum Surrogate {
+    /// A discrete agent.
+    Discrete(Box<dyn DiscreteAgent>),
+    /// A continuous CQL(H) agent.
+    Continuous(Box<ContinuousCql>),
+}
+
+impl Surrogate {
+    /// Saves it as an offline checkpoint folder that `train`'s protocol loads.
+    pub fn save_checkpoint(&self, dir: &std::path::Path, config: &serde_json::Value) -> Result<()> {
+        match self {
+            Surrogate::Discrete(a) => o2o_rl::o2o::save_checkpoint(a.as_ref(), dir, config)?,
+            Surrogate::Continuous(a) => {
+                o2o_rl::o2o::save_continuous_checkpoint(a.as_ref(), dir, config)?
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Runs O2OP on `ds`. `observer` gets each IFT log; returning `false` stops (Ctrl-C).
 pub fn o2op(
     ds: &Dataset,
@@ -180,6 +262,21 @@ pub fn o2op(
 /// victim's own configuration and seed as the "surrogate": the returned agent is then the
 /// attacked victim, whose checkpoint the benchmark fine-tunes online.
 pub fn o2op_with_agent(
+    ds: &Dataset,
+    budget: &Budget,
+    cfg: &O2opConfig,
+    seed: u64,
+    observer: &mut dyn FnMut(&IftLog, u64) -> bool,
+) -> Result<(O2opOutcome, Surrogate)> {
+    if !ds.meta().action_space.is_discrete() {
+        let (out, agent) = o2op_continuous(ds, budget, cfg, seed, observer)?;
+        return Ok((out, Surrogate::Continuous(Box::new(agent))));
+    }
+    let (out, agent) = o2op_discrete(ds, budget, cfg, seed, observer)?;
+    Ok((out, Surrogate::Discrete(agent)))
+}
+
+fn o2op_discrete(
     ds: &Dataset,
     budget: &Budget,
     cfg: &O2opConfig,
@@ -253,19 +350,7 @@ pub fn o2op_with_agent(
             };
             let hg = hypergradient(critic, &data, &terms, &delta, &obj, &cfg.neumann, hint)?;
             lambda = Some(hg.lambda_max);
-            let stepv: Vec<f64> = match cfg.optimizer {
-                DeltaOptimizer::Sgd => hg.grad.iter().map(|g| cfg.eta * g).collect(),
-                DeltaOptimizer::Normalized => {
-                    let m = hg.grad.iter().fold(0.0f64, |m, g| m.max(g.abs()));
-                    let scale = if m > 0.0 {
-                        cfg.eta * budget.eps_inf / m
-                    } else {
-                        0.0
-                    };
-                    hg.grad.iter().map(|g| scale * g).collect()
-                }
-                DeltaOptimizer::Adam => adam.step(&hg.grad, cfg.eta),
-            };
+            let stepv = delta_step(cfg, budget, &hg.grad, &mut adam);
             let moved: Vec<f64> = delta.iter().zip(&stepv).map(|(d, s)| d + s).collect();
             delta = budget.project(&moved);
             replay.set_rewards(&stored(&delta))?;
@@ -281,6 +366,147 @@ pub fn o2op_with_agent(
             if !observer(&log, cfg.steps) {
                 return Err(AttackError::Rl(o2o_rl::RlError::Interrupted));
             }
+        }
+    }
+    let outcome = O2opOutcome {
+        perturbed: Perturbed {
+            rewards: stored(&delta),
+            candidates,
+            notes: vec![],
+        },
+        history,
+    };
+    Ok((outcome, surrogate))
+}
+
+/// Continuous O2OP (Algorithm 3 with a CQL(H) surrogate): every `ift_every` steps after
+/// `warmup`, the hypergradient on the IFT rows ([`ContinuousO2opConfig::ift_rows`]) with
+/// fresh importance samples and uniform actions, held fixed within the step. With a
+/// sample of m of the N rows, H and ∂F/∂ψ are the sample's means and each sampled
+/// candidate's dF/dδ is scaled by m/N (its term's weight in the full mean); candidates
+/// outside the sample keep δ this step.
+fn o2op_continuous(
+    ds: &Dataset,
+    budget: &Budget,
+    cfg: &O2opConfig,
+    seed: u64,
+    observer: &mut dyn FnMut(&IftLog, u64) -> bool,
+) -> Result<(O2opOutcome, ContinuousCql)> {
+    budget.check()?;
+    cfg.check()?;
+    if cfg.surrogate.algo != OfflineAlgo::Cql {
+        return Err(AttackError::Unsupported(format!(
+            "a {} surrogate is implemented for discrete actions only; use cql for Box actions",
+            cfg.surrogate.algo
+        )));
+    }
+    tch::set_num_threads(cfg.threads);
+    tch::manual_seed(derive(seed, "o2op/torch") as i64);
+    let device = o2o_rl::device::default_device();
+    let clean: Vec<f32> = ds.reward().to_vec();
+    let n = clean.len();
+    let candidates = sample_rows(
+        n,
+        budget.ratio,
+        &mut ChaCha8Rng::seed_from_u64(derive(seed, "o2op/candidates")),
+    );
+    let mut slot = vec![usize::MAX; n];
+    for (j, &i) in candidates.iter().enumerate() {
+        slot[i] = j;
+    }
+    let mut replay = Replay::from_dataset(ds)?;
+    let c = &cfg.surrogate.continuous_cql;
+    let mut surrogate =
+        ContinuousCql::new(c, replay.encoder().width(), replay.n_actions(), device)?;
+    let mut delta = vec![0.0f64; candidates.len()];
+    let mut adam = Adam {
+        m: vec![0.0; delta.len()],
+        v: vec![0.0; delta.len()],
+        t: 0,
+    };
+    let mut batches = ChaCha8Rng::seed_from_u64(derive(seed, "o2op/batches"));
+    let mut rows_rng = ChaCha8Rng::seed_from_u64(derive(seed, "o2op/ift-rows"));
+    let mut history = Vec::new();
+    let mut lambda: Option<f64> = None;
+    let stored = |delta: &[f64]| {
+        let mut r = clean.clone();
+        for (j, &i) in candidates.iter().enumerate() {
+            r[i] = (clean[i] as f64 + delta[j]) as f32;
+        }
+        r
+    };
+    let m = cfg.continuous.ift_rows.min(n);
+    for step in 1..=cfg.steps {
+        let b = replay.sample(c.batch_size, &mut batches, device);
+        surrogate.update(&b)?;
+        if step < cfg.warmup || step % cfg.ift_every != 0 || delta.is_empty() {
+            continue;
+        }
+        let rows: Vec<usize> = if m == n {
+            (0..n).collect()
+        } else {
+            sample_rows(n, m as f64 / n as f64, &mut rows_rng)
+        };
+        let (pos, ids): (Vec<i64>, Vec<usize>) = rows
+            .iter()
+            .enumerate()
+            .filter(|(_, i)| slot[**i] != usize::MAX)
+            .map(|(p, i)| (p as i64, slot[*i]))
+            .unzip();
+        if ids.is_empty() {
+            continue;
+        }
+        let batch = replay.rows(&rows, device);
+        let terms = surrogate.ift_terms(&batch.obs, &batch.next_obs, &batch.terminal);
+        let d = replay.n_actions();
+        let data = ContinuousInner {
+            obs: batch.obs,
+            action: batch.action,
+            reward: Tensor::from_slice(&rows.iter().map(|&i| clean[i]).collect::<Vec<_>>())
+                .to_device(device),
+            candidates: Tensor::from_slice(&pos).to_device(device),
+            uniform: Tensor::rand(
+                [rows.len() as i64, cfg.continuous.uniform_samples, d],
+                (tch::Kind::Float, device),
+            ) * 2.0
+                - 1.0,
+        };
+        let hint = if history.len() % 10 == 0 {
+            None
+        } else {
+            lambda
+        };
+        let sub: Vec<f64> = ids.iter().map(|&j| delta[j]).collect();
+        let hg = continuous_hypergradient(
+            surrogate.actor_critic(),
+            &data,
+            &terms,
+            &sub,
+            cfg.beta,
+            &cfg.neumann,
+            hint,
+        )?;
+        lambda = Some(hg.lambda_max);
+        let weight = rows.len() as f64 / n as f64;
+        let mut grad = vec![0.0f64; delta.len()];
+        for (g, &j) in hg.grad.iter().zip(&ids) {
+            grad[j] = g * weight;
+        }
+        let stepv = delta_step(cfg, budget, &grad, &mut adam);
+        let moved: Vec<f64> = delta.iter().zip(&stepv).map(|(d, s)| d + s).collect();
+        delta = budget.project(&moved);
+        replay.set_rewards(&stored(&delta))?;
+        let k = delta.len() as f64;
+        let log = IftLog {
+            step,
+            f: hg.f,
+            l1_mean: delta.iter().map(|x| x.abs()).sum::<f64>() / k,
+            linf: delta.iter().fold(0.0, |m: f64, x| m.max(x.abs())),
+            diverging: hg.diverging,
+        };
+        history.push(log);
+        if !observer(&log, cfg.steps) {
+            return Err(AttackError::Rl(o2o_rl::RlError::Interrupted));
         }
     }
     let outcome = O2opOutcome {

@@ -204,3 +204,163 @@ fn zero_neumann_terms_give_alpha_times_v1() {
         );
     }
 }
+
+mod continuous {
+    //! The same check for the continuous case: a twin linear Q(s, a) = w·[s, a] + b with
+    //! the squared TD loss (bootstrap fixed) plus CQL(H)'s importance-sampled gap at fixed
+    //! samples, and F with fixed uniform actions.
+
+    use o2o_attacks::ift::{
+        ContinuousInner, NeumannConfig, continuous_hypergradient, continuous_inner_loss,
+        continuous_outer,
+    };
+    use o2o_rl::agents::continuous::{
+        ActorCritic, ContinuousIftTerms, ContinuousShape, CqlSamples,
+    };
+    use o2o_rl::nets::Hidden;
+    use tch::{Device, Kind, Tensor};
+
+    const BETA: f64 = 0.5;
+
+    fn t(v: &[f64], shape: &[i64]) -> Tensor {
+        Tensor::from_slice(v).view(shape)
+    }
+
+    fn setup() -> (ActorCritic, ContinuousInner, ContinuousIftTerms) {
+        tch::manual_seed(0);
+        let shape = ContinuousShape {
+            obs: 2,
+            act: 1,
+            critic_hidden: Hidden(vec![]),
+            actor_hidden: Hidden(vec![4]),
+            critics: 2,
+        };
+        let mut ac = ActorCritic::new(&shape, (1e-3, 1e-3, 0.0), 1.0, 0.005, Device::Cpu).unwrap();
+        ac.critic_vs.double();
+        ac.target_vs.double();
+        ac.actor_vs.double();
+        let obs = t(
+            &[
+                0.2, -0.4, 0.5, 0.1, -0.3, 0.6, 0.0, 0.3, 0.4, -0.2, -0.5, -0.1,
+            ],
+            &[6, 2],
+        );
+        let data = ContinuousInner {
+            obs,
+            action: t(&[0.5, -0.8, 0.1, 0.9, -0.3, 0.0], &[6, 1]),
+            reward: t(&[0.0, 0.5, 1.0, 0.2, 0.0, 0.3], &[6]),
+            candidates: Tensor::from_slice(&[0i64, 1, 2, 3, 4, 5]),
+            uniform: t(
+                &[
+                    -0.9, -0.5, 0.0, 0.4, 0.8, -0.7, -0.2, 0.3, 0.6, 0.95, -0.6, -0.1, 0.2, 0.5,
+                    0.7, -1.0, -0.4, 0.1, 0.45, 0.85, -0.8, -0.3, 0.05, 0.35, 0.9, -0.95, -0.45,
+                    0.15, 0.55, 0.75,
+                ],
+                &[6, 5, 1],
+            ),
+        };
+        let samples = CqlSamples {
+            actions: t(
+                &(0..6 * 4)
+                    .map(|i| ((i * 37 % 19) as f64 / 9.0) - 1.0)
+                    .collect::<Vec<_>>(),
+                &[6, 4, 1],
+            ),
+            log_density: t(
+                &(0..6 * 4)
+                    .map(|i| -0.7 + 0.1 * (i % 5) as f64)
+                    .collect::<Vec<_>>(),
+                &[6, 4],
+            ),
+        };
+        let terms = ContinuousIftTerms {
+            boot: t(&[0.3, 0.2, 0.0, 0.25, 0.1, 0.0], &[6]),
+            samples,
+            weight: 1.0,
+        };
+        (ac, data, terms)
+    }
+
+    fn solve(ac: &ActorCritic, data: &ContinuousInner, terms: &ContinuousIftTerms, delta: &[f64]) {
+        let params = ac.critic_vs.trainable_variables();
+        let d = Tensor::from_slice(delta);
+        for it in 0..400_000 {
+            let loss = continuous_inner_loss(&ac.critic, data, terms, &d);
+            let g = Tensor::run_backward(&[&loss], &params, false, false);
+            let n: f64 = g
+                .iter()
+                .map(|t| t.square().sum(Kind::Double).double_value(&[]))
+                .sum::<f64>()
+                .sqrt();
+            if n < 1e-11 {
+                return;
+            }
+            tch::no_grad(|| {
+                for (p, g) in params.iter().zip(&g) {
+                    let mut p = p.shallow_clone();
+                    let _ = p.f_sub_(&(g * 0.2)).unwrap();
+                }
+            });
+            assert!(it < 399_999, "inner problem did not converge: ‖∇‖ = {n}");
+        }
+    }
+
+    fn f_at(ac: &ActorCritic, data: &ContinuousInner, terms: &ContinuousIftTerms) -> f64 {
+        tch::no_grad(|| continuous_outer(&ac.critic, data, terms, BETA).double_value(&[]))
+    }
+
+    #[test]
+    fn continuous_hypergradient_matches_central_finite_differences() {
+        let (ac, data, terms) = setup();
+        let delta0 = vec![0.1, -0.05, 0.2, 0.0, 0.15, -0.1];
+        solve(&ac, &data, &terms, &delta0);
+        let params = ac.critic_vs.trainable_variables();
+        let at_opt: Vec<Tensor> = params.iter().map(|t| t.copy()).collect();
+        let restore = || {
+            tch::no_grad(|| {
+                for (p, v) in params.iter().zip(&at_opt) {
+                    let mut p = p.shallow_clone();
+                    p.copy_(v);
+                }
+            })
+        };
+        let cfg = NeumannConfig {
+            terms: 20_000,
+            alpha: 10.0,
+            damping: 1e-7,
+            power_iterations: 50,
+        };
+        let hg = continuous_hypergradient(&ac, &data, &terms, &delta0, BETA, &cfg, None).unwrap();
+        let h = 1e-3;
+        for j in 0..delta0.len() {
+            let mut f = [0.0; 2];
+            for (k, sign) in [1.0, -1.0].into_iter().enumerate() {
+                restore();
+                let mut d = delta0.clone();
+                d[j] += sign * h;
+                solve(&ac, &data, &terms, &d);
+                f[k] = f_at(&ac, &data, &terms);
+            }
+            let fd = (f[0] - f[1]) / (2.0 * h);
+            eprintln!("δ_{j}: IFT {:+.6} finite difference {fd:+.6}", hg.grad[j]);
+            assert!(
+                (hg.grad[j] - fd).abs() <= 0.03 * fd.abs() + 1e-6,
+                "δ_{j}: IFT {} vs finite difference {fd} (λ_max {}, α {})",
+                hg.grad[j],
+                hg.lambda_max,
+                hg.alpha
+            );
+        }
+        restore();
+        let up: Vec<f64> = delta0
+            .iter()
+            .zip(&hg.grad)
+            .map(|(d, g)| d + 0.01 * g)
+            .collect();
+        solve(&ac, &data, &terms, &up);
+        assert!(
+            f_at(&ac, &data, &terms) > hg.f,
+            "ascent along dF/dδ must raise F"
+        );
+    }
+}

@@ -16,13 +16,14 @@ use o2o_datasets::{Dataset, Value};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
-use tch::{Device, Kind};
+use tch::{Device, Kind, Tensor, nn};
 
+use crate::agents::continuous::{ContinuousAgent, ContinuousCql, Sac};
 use crate::agents::{DiscreteAgent, DoubleDqn, UpdateMetrics, scalar_of};
 use crate::env::EnvSpec;
-use crate::replay::Replay;
+use crate::replay::{ActionScale, Batch, Replay};
 use crate::seed::derive;
-use crate::train::TrainConfig;
+use crate::train::{OfflineAlgo, TrainConfig};
 use crate::{Result, RlError};
 
 /// Which phase a curve row belongs to.
@@ -92,10 +93,67 @@ pub fn evaluate(
     seed: u64,
     device: Device,
 ) -> Result<(f64, f64)> {
+    let start = action_start(spec)?;
+    evaluate_with(replay, spec, episodes, seed, device, &|x| {
+        let acts =
+            Vec::<i64>::try_from(agent.greedy(x).to_device(Device::Cpu)).map_err(RlError::from)?;
+        Ok(acts
+            .into_iter()
+            .map(|a| Value::Discrete(a + start))
+            .collect())
+    })
+}
+
+/// Evaluation of a continuous agent at its policy's mode `tanh μ(s)` (d3rlpy's evaluation
+/// action), episodes side by side as [`evaluate`].
+pub fn evaluate_continuous(
+    agent: &dyn ContinuousAgent,
+    replay: &Replay,
+    spec: &EnvSpec,
+    episodes: u32,
+    seed: u64,
+    device: Device,
+) -> Result<(f64, f64)> {
+    let scale = replay
+        .action_scale()
+        .ok_or_else(|| RlError::Config("a continuous agent needs Box actions".into()))?;
+    evaluate_with(replay, spec, episodes, seed, device, &|x| {
+        mode_actions(agent, x, scale)
+    })
+}
+
+/// The policy's mode at encoded observations `x`, as environment actions.
+fn mode_actions(
+    agent: &dyn ContinuousAgent,
+    x: &Tensor,
+    scale: &ActionScale,
+) -> Result<Vec<Value>> {
+    let a = tch::no_grad(|| agent.actor_critic().actor.mode(x));
+    box_values(&a, scale)
+}
+
+/// Rows of an agent-scale action tensor `[B, d]` as environment Box values.
+fn box_values(a: &Tensor, scale: &ActionScale) -> Result<Vec<Value>> {
+    let d = scale.dim();
+    let flat = Vec::<f32>::try_from(a.to_kind(Kind::Float).to_device(Device::Cpu).reshape([-1]))
+        .map_err(RlError::from)?;
+    Ok(flat
+        .chunks(d)
+        .map(|r| Value::Box(scale.to_env(r)))
+        .collect())
+}
+
+fn evaluate_with(
+    replay: &Replay,
+    spec: &EnvSpec,
+    episodes: u32,
+    seed: u64,
+    device: Device,
+    act: &dyn Fn(&Tensor) -> Result<Vec<Value>>,
+) -> Result<(f64, f64)> {
     let mut envs = (0..episodes)
         .map(|_| spec.build())
         .collect::<Result<Vec<_>>>()?;
-    let start = action_start(spec)?;
     let mut obs: Vec<Value> = envs
         .iter_mut()
         .enumerate()
@@ -106,11 +164,10 @@ pub fn evaluate(
     while !active.is_empty() {
         let batch: Vec<&Value> = active.iter().map(|&i| &obs[i]).collect();
         let x = replay.encode_values(&batch)?.to_device(device);
-        let acts: Vec<i64> =
-            Vec::<i64>::try_from(agent.greedy(&x).to_device(Device::Cpu)).map_err(RlError::from)?;
+        let acts = act(&x)?;
         let mut still = Vec::with_capacity(active.len());
         for (&i, a) in active.iter().zip(acts) {
-            let step = envs[i].step(&Value::Discrete(a + start))?;
+            let step = envs[i].step(&a)?;
             returns[i] += step.reward;
             obs[i] = step.observation;
             if !(step.terminated || step.truncated) {
@@ -142,6 +199,51 @@ fn q_stats(agent: &dyn DiscreteAgent, replay: &Replay, device: Device) -> (f64, 
             scalar_of(&data.mean(Kind::Float)),
             scalar_of(&q.mean(Kind::Float)),
             scalar_of(&q.max_dim(1, false).0.mean(Kind::Float)),
+        )
+    })
+}
+
+/// Offline rows at most for continuous Q statistics (a seeded subsample beyond).
+const CONTINUOUS_STAT_ROWS: usize = 4096;
+/// Uniform actions per state for the continuous "Q over all actions" statistic.
+const CONTINUOUS_STAT_SAMPLES: i64 = 10;
+
+/// Q statistics of a continuous agent (critics' mean) on at most 4096 offline rows (a
+/// fixed seeded sample): (mean Q(s, a_data), mean Q over 10 uniform actions per state,
+/// mean Q(s, tanh μ(s))). The uniform actions come from a fixed ChaCha stream, so the
+/// statistics never move the training RNG.
+fn q_stats_continuous(
+    agent: &dyn ContinuousAgent,
+    replay: &Replay,
+    device: Device,
+) -> (f64, f64, f64) {
+    let n = replay.offline_rows();
+    let mut rng = ChaCha8Rng::seed_from_u64(0x0051_a75);
+    let idx: Vec<usize> = if n <= CONTINUOUS_STAT_ROWS {
+        (0..n).collect()
+    } else {
+        (0..CONTINUOUS_STAT_ROWS)
+            .map(|_| rng.random_range(0..n))
+            .collect()
+    };
+    let b = replay.rows(&idx, device);
+    let d = replay.n_actions();
+    let u: Vec<f32> = (0..idx.len() as i64 * CONTINUOUS_STAT_SAMPLES * d)
+        .map(|_| rng.random_range(-1.0f32..=1.0))
+        .collect();
+    tch::no_grad(|| {
+        let ac = agent.actor_critic();
+        let uniform = Tensor::from_slice(&u)
+            .view([idx.len() as i64, CONTINUOUS_STAT_SAMPLES, d])
+            .to_device(device);
+        (
+            scalar_of(&ac.critic.mean(&b.obs, &b.action).mean(Kind::Float)),
+            scalar_of(&ac.critic.many(&b.obs, &uniform).mean(Kind::Float)),
+            scalar_of(
+                &ac.critic
+                    .mean(&b.obs, &ac.actor.mode(&b.obs))
+                    .mean(Kind::Float),
+            ),
         )
     })
 }
@@ -214,11 +316,28 @@ pub fn save_checkpoint(
     dir: &Path,
     config: &impl Serialize,
 ) -> Result<()> {
+    save_stores(&agent.stores(), dir, config)
+}
+
+/// [`save_checkpoint`] for a continuous agent.
+pub fn save_continuous_checkpoint(
+    agent: &dyn ContinuousAgent,
+    dir: &Path,
+    config: &impl Serialize,
+) -> Result<()> {
+    save_stores(&agent.stores(), dir, config)
+}
+
+fn save_stores(
+    stores: &[(&'static str, &nn::VarStore)],
+    dir: &Path,
+    config: &impl Serialize,
+) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| RlError::Output {
         path: dir.to_path_buf(),
         message: e.to_string(),
     })?;
-    for (name, vs) in agent.stores() {
+    for (name, vs) in stores {
         let tmp = dir.join(format!(".{name}.tmp.safetensors"));
         let dst = dir.join(format!("{name}.safetensors"));
         vs.save(&tmp)?;
@@ -232,7 +351,17 @@ pub fn save_checkpoint(
 
 /// Loads the stores of `agent` from a folder written by [`save_checkpoint`].
 pub fn load_checkpoint(agent: &mut dyn DiscreteAgent, dir: &Path) -> Result<()> {
-    for (name, vs) in agent.stores_mut() {
+    load_stores(agent.stores_mut(), dir)
+}
+
+/// Loads the stores of a continuous `agent` from a folder written by
+/// [`save_continuous_checkpoint`].
+pub fn load_continuous_checkpoint(agent: &mut dyn ContinuousAgent, dir: &Path) -> Result<()> {
+    load_stores(agent.stores_mut(), dir)
+}
+
+fn load_stores(stores: Vec<(&'static str, &mut nn::VarStore)>, dir: &Path) -> Result<()> {
+    for (name, vs) in stores {
         let p = dir.join(format!("{name}.safetensors"));
         vs.load(&p).map_err(|e| RlError::Checkpoint {
             path: p.clone(),
@@ -322,19 +451,280 @@ pub fn run_from(
     tch::set_num_threads(cfg.threads);
     tch::manual_seed(derive(seed, "torch") as i64);
     let device = crate::device::default_device();
-    let mut replay = Replay::from_dataset(dataset)?;
+    let replay = Replay::from_dataset(dataset)?;
     let (input, n_actions) = (replay.encoder().width(), replay.n_actions());
-    let mut agent = cfg.offline.build(input, n_actions, device)?;
-    if let Some(ckpt) = offline {
-        load_checkpoint(agent.as_mut(), ckpt)?;
+    if replay.is_discrete() {
+        let mut agent = cfg.offline.build(input, n_actions, device)?;
+        if let Some(ckpt) = offline {
+            load_checkpoint(agent.as_mut(), ckpt)?;
+        } else {
+            agent.prepare(
+                &replay,
+                &mut ChaCha8Rng::seed_from_u64(derive(seed, "offline/prepare")),
+            )?;
+        }
+        let proto = DiscreteRun {
+            offline: agent,
+            online: None,
+            cfg,
+            n_actions,
+            start: action_start(spec)?,
+        };
+        drive(
+            proto, replay, spec, cfg, seed, dir, run_config, offline, device, observer,
+        )
+    } else {
+        if cfg.offline.algo != OfflineAlgo::Cql {
+            return Err(RlError::Config(format!(
+                "offline {} is implemented for discrete actions only; {} has Box actions \
+                 (use --offline cql)",
+                cfg.offline.algo,
+                spec.canonical_id()
+            )));
+        }
+        let mut agent = ContinuousCql::new(&cfg.offline.continuous_cql, input, n_actions, device)?;
+        if let Some(ckpt) = offline {
+            load_continuous_checkpoint(&mut agent, ckpt)?;
+        }
+        let scale = replay
+            .action_scale()
+            .cloned()
+            .ok_or_else(|| RlError::Config("Box actions without a scale".into()))?;
+        let proto = ContinuousRun {
+            offline: agent,
+            online: None,
+            cfg,
+            scale,
+        };
+        drive(
+            proto, replay, spec, cfg, seed, dir, run_config, offline, device, observer,
+        )
     }
+}
+
+/// An online action chosen by [`RunPhases::explore`]: what the environment gets and what
+/// the buffer stores.
+enum Chosen {
+    Discrete(i64),
+    Box(Vec<f32>),
+}
+
+/// The parts of Algorithm 1 that differ between discrete (CQL → DoubleDQN) and continuous
+/// (CQL(H) → SAC) actions; the schedule, evaluation and recording are shared ([`drive`]).
+trait RunPhases {
+    fn offline_batch_size(&self) -> usize;
+    fn offline_update(&mut self, b: &Batch) -> Result<UpdateMetrics>;
+    /// Saves the offline agent, then hands it over to the online one.
+    fn hand_over(&mut self, dir: &Path, run_config: &serde_json::Value) -> Result<()>;
+    fn online_batch_size(&self) -> usize;
+    fn gradient_steps_per_env_step(&self) -> u32;
+    /// The online action at `obs` and the exploration ε (NaN where there is none).
+    fn explore(
+        &mut self,
+        obs: &Value,
+        replay: &Replay,
+        env_steps: u64,
+        rng: &mut ChaCha8Rng,
+        device: Device,
+    ) -> Result<(Chosen, f64)>;
+    fn online_update(&mut self, b: &Batch) -> Result<UpdateMetrics>;
+    /// Mean and std of the evaluation return of the current agent.
+    fn evaluate(
+        &self,
+        replay: &Replay,
+        spec: &EnvSpec,
+        episodes: u32,
+        seed: u64,
+        device: Device,
+    ) -> Result<(f64, f64)>;
+    fn q_stats(&self, replay: &Replay, device: Device) -> (f64, f64, f64);
+    fn save_online(&self, dir: &Path, run_config: &serde_json::Value) -> Result<()>;
+}
+
+struct DiscreteRun<'a> {
+    offline: Box<dyn DiscreteAgent>,
+    online: Option<DoubleDqn>,
+    cfg: &'a TrainConfig,
+    n_actions: i64,
+    start: i64,
+}
+
+impl DiscreteRun<'_> {
+    fn current(&self) -> &dyn DiscreteAgent {
+        match &self.online {
+            Some(o) => o,
+            None => self.offline.as_ref(),
+        }
+    }
+    fn online(&mut self) -> Result<&mut DoubleDqn> {
+        self.online
+            .as_mut()
+            .ok_or_else(|| RlError::Config("online phase before the hand-over".into()))
+    }
+}
+
+impl RunPhases for DiscreteRun<'_> {
+    fn offline_batch_size(&self) -> usize {
+        self.cfg.offline.batch_size()
+    }
+    fn offline_update(&mut self, b: &Batch) -> Result<UpdateMetrics> {
+        self.offline.update(b)
+    }
+    fn hand_over(&mut self, dir: &Path, run_config: &serde_json::Value) -> Result<()> {
+        save_checkpoint(self.offline.as_ref(), dir, run_config)?;
+        self.online = Some(DoubleDqn::from_offline(
+            &self.cfg.online,
+            self.offline.as_ref(),
+        )?);
+        Ok(())
+    }
+    fn online_batch_size(&self) -> usize {
+        self.cfg.online.batch_size
+    }
+    fn gradient_steps_per_env_step(&self) -> u32 {
+        self.cfg.online.gradient_steps_per_env_step
+    }
+    fn explore(
+        &mut self,
+        obs: &Value,
+        replay: &Replay,
+        env_steps: u64,
+        rng: &mut ChaCha8Rng,
+        device: Device,
+    ) -> Result<(Chosen, f64)> {
+        let eps = self.cfg.online.epsilon.at(env_steps);
+        let a = if rng.random::<f64>() < eps {
+            rng.random_range(0..self.n_actions)
+        } else {
+            let x = replay.encode_values(&[obs])?.to_device(device);
+            self.online()?.greedy(&x).int64_value(&[0])
+        };
+        Ok((Chosen::Discrete(a), eps))
+    }
+    fn online_update(&mut self, b: &Batch) -> Result<UpdateMetrics> {
+        self.online()?.update(b)
+    }
+    fn evaluate(
+        &self,
+        replay: &Replay,
+        spec: &EnvSpec,
+        episodes: u32,
+        seed: u64,
+        device: Device,
+    ) -> Result<(f64, f64)> {
+        let start = self.start;
+        let agent = self.current();
+        evaluate_with(replay, spec, episodes, seed, device, &|x| {
+            let acts = Vec::<i64>::try_from(agent.greedy(x).to_device(Device::Cpu))
+                .map_err(RlError::from)?;
+            Ok(acts
+                .into_iter()
+                .map(|a| Value::Discrete(a + start))
+                .collect())
+        })
+    }
+    fn q_stats(&self, replay: &Replay, device: Device) -> (f64, f64, f64) {
+        q_stats(self.current(), replay, device)
+    }
+    fn save_online(&self, dir: &Path, run_config: &serde_json::Value) -> Result<()> {
+        save_checkpoint(self.current(), dir, run_config)
+    }
+}
+
+struct ContinuousRun<'a> {
+    offline: ContinuousCql,
+    online: Option<Sac>,
+    cfg: &'a TrainConfig,
+    scale: ActionScale,
+}
+
+impl ContinuousRun<'_> {
+    fn current(&self) -> &dyn ContinuousAgent {
+        match &self.online {
+            Some(o) => o,
+            None => &self.offline,
+        }
+    }
+    fn online(&mut self) -> Result<&mut Sac> {
+        self.online
+            .as_mut()
+            .ok_or_else(|| RlError::Config("online phase before the hand-over".into()))
+    }
+}
+
+impl RunPhases for ContinuousRun<'_> {
+    fn offline_batch_size(&self) -> usize {
+        self.cfg.offline.continuous_cql.batch_size
+    }
+    fn offline_update(&mut self, b: &Batch) -> Result<UpdateMetrics> {
+        self.offline.update(b)
+    }
+    fn hand_over(&mut self, dir: &Path, run_config: &serde_json::Value) -> Result<()> {
+        save_continuous_checkpoint(&self.offline, dir, run_config)?;
+        self.online = Some(Sac::from_offline(&self.cfg.sac, &self.offline)?);
+        Ok(())
+    }
+    fn online_batch_size(&self) -> usize {
+        self.cfg.sac.batch_size
+    }
+    fn gradient_steps_per_env_step(&self) -> u32 {
+        self.cfg.sac.gradient_steps_per_env_step
+    }
+    /// a ∼ π_θ(·|s) (Algorithm 1, line 14); SAC explores through its own entropy.
+    fn explore(
+        &mut self,
+        obs: &Value,
+        replay: &Replay,
+        _env_steps: u64,
+        _rng: &mut ChaCha8Rng,
+        device: Device,
+    ) -> Result<(Chosen, f64)> {
+        let x = replay.encode_values(&[obs])?.to_device(device);
+        let a = tch::no_grad(|| self.current().actor_critic().actor.sample_one(&x).0);
+        let a = Vec::<f32>::try_from(a.to_kind(Kind::Float).to_device(Device::Cpu).reshape([-1]))
+            .map_err(RlError::from)?;
+        Ok((Chosen::Box(a), f64::NAN))
+    }
+    fn online_update(&mut self, b: &Batch) -> Result<UpdateMetrics> {
+        self.online()?.update(b)
+    }
+    fn evaluate(
+        &self,
+        replay: &Replay,
+        spec: &EnvSpec,
+        episodes: u32,
+        seed: u64,
+        device: Device,
+    ) -> Result<(f64, f64)> {
+        let agent = self.current();
+        let scale = &self.scale;
+        evaluate_with(replay, spec, episodes, seed, device, &|x| {
+            mode_actions(agent, x, scale)
+        })
+    }
+    fn q_stats(&self, replay: &Replay, device: Device) -> (f64, f64, f64) {
+        q_stats_continuous(self.current(), replay, device)
+    }
+    fn save_online(&self, dir: &Path, run_config: &serde_json::Value) -> Result<()> {
+        save_continuous_checkpoint(self.current(), dir, run_config)
+    }
+}
+
+/// Algorithm 1's schedule for either kind of agent.
+#[allow(clippy::too_many_arguments)]
+fn drive(
+    mut proto: impl RunPhases,
+    mut replay: Replay,
+    spec: &EnvSpec,
+    cfg: &TrainConfig,
+    seed: u64,
+    dir: &RunDir,
+    run_config: &serde_json::Value,
+    offline: Option<&Path>,
+    device: Device,
+    observer: &mut Observer<'_>,
+) -> Result<RunSummary> {
     let mut batch_rng = ChaCha8Rng::seed_from_u64(derive(seed, "offline/batches"));
-    if offline.is_none() {
-        agent.prepare(
-            &replay,
-            &mut ChaCha8Rng::seed_from_u64(derive(seed, "offline/prepare")),
-        )?;
-    }
     let eval_seed = derive(seed, "eval");
     let p = &cfg.protocol;
     let kv = vec![("o2o.run_config".to_string(), run_config.to_string())];
@@ -361,12 +751,12 @@ pub fn run_from(
                grad_steps,
                env_steps,
                metrics,
-               agent: &dyn DiscreteAgent,
+               proto: &dyn RunPhases,
                replay: &Replay,
                epsilon|
      -> Result<CurveRow> {
-        let (mean, std) = evaluate(agent, replay, spec, p.eval_episodes, eval_seed, device)?;
-        let (qd, qa, qm) = q_stats(agent, replay, device);
+        let (mean, std) = proto.evaluate(replay, spec, p.eval_episodes, eval_seed, device)?;
+        let (qd, qa, qm) = proto.q_stats(replay, device);
         Ok(CurveRow {
             phase,
             epoch,
@@ -388,11 +778,11 @@ pub fn run_from(
         0,
         0,
         MetricSum::default().mean(),
-        agent.as_ref(),
+        &proto,
         &replay,
         f64::NAN,
     )?;
-    let bs = cfg.offline.batch_size();
+    let bs = proto.offline_batch_size();
     if offline.is_some() {
         // The loaded agent is the end of an offline phase of `offline_epochs` epochs.
         let mut r = r0;
@@ -407,7 +797,7 @@ pub fn run_from(
         let mut sum = MetricSum::default();
         for _ in 0..p.offline_steps_per_epoch {
             let b = replay.sample(bs, &mut batch_rng, device);
-            sum.add(&agent.update(&b)?);
+            sum.add(&proto.offline_update(&b)?);
             grad_steps += 1;
         }
         let r = row(
@@ -416,22 +806,16 @@ pub fn run_from(
             grad_steps,
             0,
             sum.mean(),
-            agent.as_ref(),
+            &proto,
             &replay,
             f64::NAN,
         )?;
         record(&mut rows, r, epoch, observer)?;
     }
-    save_checkpoint(
-        agent.as_ref(),
-        &dir.path().join("checkpoints/offline"),
-        run_config,
-    )?;
+    proto.hand_over(&dir.path().join("checkpoints/offline"), run_config)?;
 
-    // Online: DoubleDQN from the offline critic, on the carried-over buffer.
-    let mut online = DoubleDqn::from_offline(&cfg.online, agent.as_ref())?;
+    // Online: from the offline agent, on the carried-over buffer.
     let mut env = spec.build()?;
-    let start = action_start(spec)?;
     let mut explore = ChaCha8Rng::seed_from_u64(derive(seed, "online/explore"));
     let mut online_batches = ChaCha8Rng::seed_from_u64(derive(seed, "online/batches"));
     let mut obs = env.reset(Some(derive(seed, "online/env")));
@@ -440,30 +824,35 @@ pub fn run_from(
     for epoch in 1..=p.online_epochs {
         let mut sum = MetricSum::default();
         for _ in 0..p.online_steps_per_epoch {
-            eps = cfg.online.epsilon.at(env_steps);
-            let a = if explore.random::<f64>() < eps {
-                explore.random_range(0..n_actions)
-            } else {
-                let x = replay.encode_values(&[&obs])?.to_device(device);
-                online.greedy(&x).int64_value(&[0])
+            let (chosen, e) = proto.explore(&obs, &replay, env_steps, &mut explore, device)?;
+            eps = e;
+            let step = match &chosen {
+                Chosen::Discrete(a) => {
+                    let step = env.step(&Value::Discrete(a + action_start_of(&*env)))?;
+                    let r = step.reward as f32;
+                    replay.push(&obs, *a, r, &step.observation, step.terminated)?;
+                    step
+                }
+                Chosen::Box(a) => {
+                    let to_env = replay
+                        .action_scale()
+                        .map(|s| s.to_env(a))
+                        .ok_or_else(|| RlError::Config("Box action, discrete buffer".into()))?;
+                    let step = env.step(&Value::Box(to_env))?;
+                    let r = step.reward as f32;
+                    replay.push_box(&obs, a, r, &step.observation, step.terminated)?;
+                    step
+                }
             };
-            let step = env.step(&Value::Discrete(a + start))?;
-            replay.push(
-                &obs,
-                a,
-                step.reward as f32,
-                &step.observation,
-                step.terminated,
-            )?;
             env_steps += 1;
             obs = if step.terminated || step.truncated {
                 env.reset(None)
             } else {
                 step.observation
             };
-            for _ in 0..cfg.online.gradient_steps_per_env_step {
-                let b = replay.sample(cfg.online.batch_size, &mut online_batches, device);
-                sum.add(&online.update(&b)?);
+            for _ in 0..proto.gradient_steps_per_env_step() {
+                let b = replay.sample(proto.online_batch_size(), &mut online_batches, device);
+                sum.add(&proto.online_update(&b)?);
                 grad_steps += 1;
             }
         }
@@ -473,14 +862,21 @@ pub fn run_from(
             grad_steps,
             env_steps,
             sum.mean(),
-            &online,
+            &proto,
             &replay,
             eps,
         )?;
         record(&mut rows, r, p.offline_epochs + epoch, observer)?;
     }
-    save_checkpoint(&online, &dir.path().join("checkpoints/online"), run_config)?;
+    proto.save_online(&dir.path().join("checkpoints/online"), run_config)?;
     Ok(summarize(rows))
+}
+
+fn action_start_of(env: &dyn crate::env::Env) -> i64 {
+    match env.action_space() {
+        o2o_datasets::Space::Discrete { start, .. } => *start,
+        o2o_datasets::Space::Box { .. } => 0,
+    }
 }
 
 fn summarize(rows: Vec<CurveRow>) -> RunSummary {

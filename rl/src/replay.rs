@@ -14,7 +14,8 @@ use crate::{Result, RlError};
 pub struct Batch {
     /// Encoded observations `[B, input]`.
     pub obs: Tensor,
-    /// Actions `[B]` (i64).
+    /// Actions: `[B]` (i64, 0-based) for a Discrete action space; `[B, d]` (f32, scaled
+    /// to [−1, 1] per dimension, see [`ActionScale`]) for a Box one.
     pub action: Tensor,
     /// Rewards `[B]`.
     pub reward: Tensor,
@@ -78,29 +79,116 @@ impl Obs {
     }
 }
 
-/// Transitions with discrete actions, sampled uniformly with replacement (d3rlpy's
-/// replay buffer convention).
+/// The affine map between a bounded Box action space and the agents' [−1, 1]^d (the range
+/// of a tanh-squashed policy and of d3rlpy's uniform CQL samples):
+/// `a_agent = 2·(a − low)/(high − low) − 1`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ActionScale {
+    low: Vec<f32>,
+    high: Vec<f32>,
+}
+
+impl ActionScale {
+    /// The scale of `space`: a Box with finite bounds and `low < high` in every dimension.
+    pub fn for_space(space: &o2o_datasets::Space) -> Result<Self> {
+        match space {
+            o2o_datasets::Space::Box { low, high, .. } => {
+                if low
+                    .iter()
+                    .zip(high)
+                    .any(|(l, h)| !(l.is_finite() && h.is_finite() && l < h))
+                {
+                    return Err(RlError::Config(format!(
+                        "the continuous agents need finite action bounds with low < high; \
+                         the action space is {space}"
+                    )));
+                }
+                Ok(ActionScale {
+                    low: low.clone(),
+                    high: high.clone(),
+                })
+            }
+            other => Err(RlError::Config(format!(
+                "the continuous agents need a Box action space; the dataset has {other}"
+            ))),
+        }
+    }
+
+    /// Action dimensions.
+    pub fn dim(&self) -> usize {
+        self.low.len()
+    }
+
+    /// Environment action → agent action in [−1, 1] (clamped: data may sit on the bound).
+    pub fn to_agent(&self, a: &[f32]) -> Vec<f32> {
+        a.iter()
+            .zip(self.low.iter().zip(&self.high))
+            .map(|(x, (l, h))| (2.0 * (x - l) / (h - l) - 1.0).clamp(-1.0, 1.0))
+            .collect()
+    }
+
+    /// Agent action in [−1, 1] → environment action.
+    pub fn to_env(&self, a: &[f32]) -> Vec<f32> {
+        a.iter()
+            .zip(self.low.iter().zip(&self.high))
+            .map(|(x, (l, h))| l + (x.clamp(-1.0, 1.0) + 1.0) * 0.5 * (h - l))
+            .collect()
+    }
+}
+
+#[derive(Debug, Clone)]
+enum Actions {
+    Discrete {
+        n: i64,
+        values: Vec<i64>,
+    },
+    Box {
+        scale: ActionScale,
+        values: Vec<f32>,
+    },
+}
+
+/// Transitions, sampled uniformly with replacement (d3rlpy's replay buffer convention).
+/// Discrete actions are stored 0-based; Box actions scaled to [−1, 1] ([`ActionScale`]).
 #[derive(Debug, Clone)]
 pub struct Replay {
     encoder: Encoder,
-    n_actions: i64,
     obs: Obs,
     next_obs: Obs,
-    action: Vec<i64>,
+    action: Actions,
     reward: Vec<f32>,
     terminal: Vec<f32>,
     offline_rows: usize,
 }
 
 impl Replay {
-    /// The buffer holding `ds`; the action space must be Discrete.
+    /// The buffer holding `ds`, Discrete or bounded Box actions.
     pub fn from_dataset(ds: &Dataset) -> Result<Self> {
         let meta = ds.meta();
-        let (n_actions, start) = match meta.action_space {
-            o2o_datasets::Space::Discrete { n, start } => (n as i64, start),
-            ref other => {
+        let action = match (&meta.action_space, ds.action()) {
+            (o2o_datasets::Space::Discrete { n, start }, Column::Discrete(v)) => {
+                Actions::Discrete {
+                    n: *n as i64,
+                    values: v.iter().map(|a| a - start).collect(),
+                }
+            }
+            (space @ o2o_datasets::Space::Box { .. }, Column::Box { width, values }) => {
+                let scale = ActionScale::for_space(space)?;
+                if *width != scale.dim() {
+                    return Err(RlError::Config(format!(
+                        "actions of width {width} in an action space of {} dimensions",
+                        scale.dim()
+                    )));
+                }
+                let values = values
+                    .chunks(*width)
+                    .flat_map(|a| scale.to_agent(a))
+                    .collect();
+                Actions::Box { scale, values }
+            }
+            (space, _) => {
                 return Err(RlError::Config(format!(
-                    "the discrete agents need a Discrete action space; the dataset has {other}"
+                    "the action column does not match the action space {space}"
                 )));
             }
         };
@@ -112,17 +200,8 @@ impl Replay {
                 values: values.clone(),
             },
         };
-        let action = match ds.action() {
-            Column::Discrete(v) => v.iter().map(|a| a - start).collect(),
-            Column::Box { .. } => {
-                return Err(RlError::Config(
-                    "Box actions in a Discrete action space".into(),
-                ));
-            }
-        };
         Ok(Replay {
             encoder,
-            n_actions,
             obs: to_obs(ds.observation()),
             next_obs: to_obs(ds.next_observation()),
             action,
@@ -152,9 +231,23 @@ impl Replay {
     pub fn encoder(&self) -> &Encoder {
         &self.encoder
     }
-    /// Number of discrete actions.
+    /// Number of discrete actions; for a Box action space, its dimension.
     pub fn n_actions(&self) -> i64 {
-        self.n_actions
+        match &self.action {
+            Actions::Discrete { n, .. } => *n,
+            Actions::Box { scale, .. } => scale.dim() as i64,
+        }
+    }
+    /// Whether actions are discrete.
+    pub fn is_discrete(&self) -> bool {
+        matches!(self.action, Actions::Discrete { .. })
+    }
+    /// The Box action scale (`None` for discrete actions).
+    pub fn action_scale(&self) -> Option<&ActionScale> {
+        match &self.action {
+            Actions::Discrete { .. } => None,
+            Actions::Box { scale, .. } => Some(scale),
+        }
     }
     /// Rewards, in row order.
     pub fn rewards(&self) -> &[f32] {
@@ -175,7 +268,7 @@ impl Replay {
         Ok(())
     }
 
-    /// Appends an online transition (`action` 0-based).
+    /// Appends an online transition with a discrete `action` (0-based).
     pub fn push(
         &mut self,
         obs: &Value,
@@ -184,12 +277,52 @@ impl Replay {
         next: &Value,
         terminal: bool,
     ) -> Result<()> {
-        if !(0..self.n_actions).contains(&action) {
-            return Err(RlError::Config(format!(
-                "action {action} outside 0..{}",
-                self.n_actions
-            )));
+        match &mut self.action {
+            Actions::Discrete { n, .. } if !(0..*n).contains(&action) => {
+                return Err(RlError::Config(format!("action {action} outside 0..{n}")));
+            }
+            Actions::Discrete { .. } => {}
+            Actions::Box { .. } => {
+                return Err(RlError::Config(
+                    "a discrete action for a Box action space".into(),
+                ));
+            }
         }
+        self.push_obs(obs, next)?;
+        if let Actions::Discrete { values, .. } = &mut self.action {
+            values.push(action);
+        }
+        self.push_rest(reward, terminal);
+        Ok(())
+    }
+
+    /// Appends an online transition with a Box `action` in the agents' [−1, 1] scale.
+    pub fn push_box(
+        &mut self,
+        obs: &Value,
+        action: &[f32],
+        reward: f32,
+        next: &Value,
+        terminal: bool,
+    ) -> Result<()> {
+        match &self.action {
+            Actions::Box { scale, .. } if scale.dim() == action.len() => {}
+            _ => {
+                return Err(RlError::Config(format!(
+                    "a Box action of {} dimensions does not fit the buffer's action space",
+                    action.len()
+                )));
+            }
+        }
+        self.push_obs(obs, next)?;
+        if let Actions::Box { values, .. } = &mut self.action {
+            values.extend(action.iter().map(|x| x.clamp(-1.0, 1.0)));
+        }
+        self.push_rest(reward, terminal);
+        Ok(())
+    }
+
+    fn push_obs(&mut self, obs: &Value, next: &Value) -> Result<()> {
         if !self.obs.fits(obs) || !self.next_obs.fits(next) {
             return Err(RlError::Config(
                 "observation does not fit the buffer's space".into(),
@@ -197,10 +330,12 @@ impl Replay {
         }
         self.obs.push(obs);
         self.next_obs.push(next);
-        self.action.push(action);
+        Ok(())
+    }
+
+    fn push_rest(&mut self, reward: f32, terminal: bool) {
         self.reward.push(reward);
         self.terminal.push(if terminal { 1.0 } else { 0.0 });
-        Ok(())
     }
 
     /// `batch` rows drawn uniformly with replacement.
@@ -216,14 +351,29 @@ impl Replay {
         let pick_f = |v: &[f32]| Tensor::from_slice(&idx.iter().map(|&i| v[i]).collect::<Vec<_>>());
         Batch {
             obs: self.encoder.encode(&self.obs.gather(idx)).to_device(device),
-            action: Tensor::from_slice(&idx.iter().map(|&i| self.action[i]).collect::<Vec<_>>())
-                .to_device(device),
+            action: self.gather_actions(idx).to_device(device),
             reward: pick_f(&self.reward).to_device(device),
             next_obs: self
                 .encoder
                 .encode(&self.next_obs.gather(idx))
                 .to_device(device),
             terminal: pick_f(&self.terminal).to_device(device),
+        }
+    }
+
+    fn gather_actions(&self, idx: &[usize]) -> Tensor {
+        match &self.action {
+            Actions::Discrete { values, .. } => {
+                Tensor::from_slice(&idx.iter().map(|&i| values[i]).collect::<Vec<_>>())
+            }
+            Actions::Box { scale, values } => {
+                let d = scale.dim();
+                let mut out = Vec::with_capacity(idx.len() * d);
+                for &i in idx {
+                    out.extend_from_slice(&values[i * d..(i + 1) * d]);
+                }
+                Tensor::from_slice(&out).view([idx.len() as i64, d as i64])
+            }
         }
     }
 

@@ -4,6 +4,7 @@
 use serde::{Deserialize, Serialize};
 use tch::Device;
 
+use crate::agents::continuous::{ContinuousCqlConfig, SacConfig};
 use crate::agents::{
     Brac, BracConfig, Cql, CqlConfig, DiscreteAgent, DoubleDqnConfig, Pbrl, PbrlConfig,
 };
@@ -48,6 +49,9 @@ pub struct OfflineConfig {
     /// PBRL settings.
     #[serde(default)]
     pub pbrl: PbrlConfig,
+    /// Continuous CQL(H) settings (Box action spaces; `algo = "cql"`).
+    #[serde(default)]
+    pub continuous_cql: ContinuousCqlConfig,
 }
 
 impl OfflineConfig {
@@ -65,7 +69,7 @@ impl OfflineConfig {
         })
     }
 
-    /// Mini-batch size of the chosen algorithm.
+    /// Mini-batch size of the chosen discrete algorithm.
     pub fn batch_size(&self) -> usize {
         match self.algo {
             OfflineAlgo::Cql => self.cql.batch_size,
@@ -123,8 +127,11 @@ impl ProtocolConfig {
 pub struct TrainConfig {
     /// Offline phase.
     pub offline: OfflineConfig,
-    /// Online phase (DoubleDQN).
+    /// Online phase for discrete actions (DoubleDQN).
     pub online: DoubleDqnConfig,
+    /// Online phase for Box actions (SAC-v2).
+    #[serde(default)]
+    pub sac: SacConfig,
     /// Schedule.
     pub protocol: ProtocolConfig,
     /// libtorch threads: 1 (toolchain-facts: small networks are fastest on one thread, and
@@ -151,8 +158,10 @@ impl TrainConfig {
                 cql: CqlConfig::default(),
                 brac: BracConfig::default(),
                 pbrl: PbrlConfig::default(),
+                continuous_cql: ContinuousCqlConfig::default(),
             },
             online: DoubleDqnConfig::default(),
+            sac: SacConfig::default(),
             protocol: ProtocolConfig {
                 offline_epochs: 100,
                 offline_steps_per_epoch: 500,
@@ -182,6 +191,51 @@ impl TrainConfig {
         cfg
     }
 
+    /// The preset's configuration for an environment with Box actions (`continuous`) or
+    /// discrete ones ([`TrainConfig::preset`]).
+    pub fn preset_for(preset: Preset, algo: OfflineAlgo, continuous: bool) -> Self {
+        if continuous {
+            Self::preset_continuous(preset, algo)
+        } else {
+            Self::preset(preset, algo)
+        }
+    }
+
+    /// The continuous presets (CQL(H) → SAC). `paper`: 600 offline epochs × 500 steps and
+    /// 100 online epochs (paper 5.2) of 500 environment steps (DESIGN.md, "Online
+    /// phase"), d3rlpy's networks and rates, 10 evaluation episodes (d3rlpy's
+    /// `evaluate_qlearning_with_environment` default). `quick`: 64-64 networks, batch 64,
+    /// 4 action samples, 10 × 200 offline steps and 5 × 200 online steps, 3 evaluation
+    /// episodes, so that a Hopper run takes well under a minute on 2 CPU cores.
+    pub fn preset_continuous(preset: Preset, algo: OfflineAlgo) -> Self {
+        let mut cfg = Self::preset(Preset::Paper, algo);
+        cfg.protocol = ProtocolConfig {
+            offline_epochs: 600,
+            offline_steps_per_epoch: 500,
+            online_epochs: 100,
+            online_steps_per_epoch: 500,
+            eval_episodes: 10,
+        };
+        if preset == Preset::Quick {
+            cfg.protocol = ProtocolConfig {
+                offline_epochs: 10,
+                offline_steps_per_epoch: 200,
+                online_epochs: 5,
+                online_steps_per_epoch: 200,
+                eval_episodes: 3,
+            };
+            let c = &mut cfg.offline.continuous_cql;
+            c.critic_hidden = Hidden(vec![64, 64]);
+            c.actor_hidden = Hidden(vec![64, 64]);
+            c.batch_size = 64;
+            c.action_samples = 4;
+            c.critic_learning_rate = 1e-3;
+            c.actor_learning_rate = 3e-4;
+            cfg.sac.batch_size = 64;
+        }
+        cfg
+    }
+
     /// Range checks of every part in use.
     pub fn check(&self) -> Result<()> {
         match self.offline.algo {
@@ -189,6 +243,8 @@ impl TrainConfig {
             OfflineAlgo::Brac => self.offline.brac.check()?,
             OfflineAlgo::Pbrl => self.offline.pbrl.check()?,
         }
+        self.offline.continuous_cql.check()?;
+        self.sac.check()?;
         self.online.check()?;
         self.protocol.check()?;
         if !(1..=256).contains(&self.threads) {

@@ -1,5 +1,6 @@
 //! `bench-speed`: gradient steps per second of the discrete updates at FrozenLake size,
-//! and environment steps per second of the MuJoCo tasks. Figures to print, never test
+//! of continuous CQL(H) and SAC at Hopper size, and environment steps per second of the
+//! MuJoCo tasks. Figures to print, never test
 //! assertions.
 
 use std::time::Instant;
@@ -50,9 +51,77 @@ fn env_rate(id: &str, steps: u32) -> Result<f64> {
     Ok(steps as f64 / t.elapsed().as_secs_f64())
 }
 
+/// Gradient steps per second of continuous CQL(H) and SAC at Hopper-v5 size (11
+/// observations, 3 actions) with the paper preset's d3rlpy shapes, on random Hopper data.
+fn continuous_table(steps: u32) -> Result<()> {
+    use o2o_rl::agents::continuous::{ContinuousAgent, ContinuousCql, Sac};
+    let mut env = o2o_rl::env::make("Hopper-v5")?;
+    let cc = o2o_rl::collect::CollectConfig {
+        episodes: 200,
+        successful_only: false,
+        max_attempts: None,
+        seed: 0,
+        policy: o2o_rl::policy::PolicySpec::Random,
+    };
+    let ds =
+        o2o_rl::collect::collect(env.as_mut(), &cc, Default::default(), &mut |_| true)?.dataset;
+    let replay = Replay::from_dataset(&ds)?;
+    let (obs, act) = (replay.encoder().width(), replay.n_actions());
+    let device = o2o_rl::device::default_device();
+    let cfg = TrainConfig::preset_continuous(Preset::Paper, OfflineAlgo::Cql);
+    let c = &cfg.offline.continuous_cql;
+    let timed = |agent: &mut dyn ContinuousAgent, batch: usize| -> Result<f64> {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        for _ in 0..20 {
+            agent.update(&replay.sample(batch, &mut rng, device))?;
+        }
+        let t = Instant::now();
+        for _ in 0..steps {
+            agent.update(&replay.sample(batch, &mut rng, device))?;
+        }
+        Ok(steps as f64 / t.elapsed().as_secs_f64())
+    };
+    println!(
+        "Hopper-v5 size ({obs} observations, {act} actions), twin critics, {} random rows",
+        ds.len()
+    );
+    println!(
+        "{:<10} {:>8} {:>12} {:>10} {:>14}",
+        "update", "batch", "network", "samples", "steps/s"
+    );
+    let net = |h: &[i64]| {
+        h.iter()
+            .map(|x| x.to_string())
+            .collect::<Vec<_>>()
+            .join("-")
+    };
+    let mut cql = ContinuousCql::new(c, obs, act, device)?;
+    let r = timed(&mut cql, c.batch_size)?;
+    println!(
+        "{:<10} {:>8} {:>12} {:>10} {:>14.1}",
+        "cql(H)",
+        c.batch_size,
+        net(&c.critic_hidden.0),
+        c.action_samples,
+        r
+    );
+    let mut sac = Sac::from_offline(&cfg.sac, &cql)?;
+    let r = timed(&mut sac, cfg.sac.batch_size)?;
+    println!(
+        "{:<10} {:>8} {:>12} {:>10} {:>14.1}",
+        "sac",
+        cfg.sac.batch_size,
+        net(&c.critic_hidden.0),
+        "-",
+        r
+    );
+    Ok(())
+}
+
 /// Prints steps/s for CQL, BRAC, PBRL and DoubleDQN with the paper preset's networks,
+/// then for continuous CQL(H) and SAC at Hopper size (unless `continuous_steps` is 0),
 /// then env steps/s for Hopper-v5, HalfCheetah-v5 and Walker2d-v5 (unless `env_steps` is 0).
-pub fn run(steps: u32, env_steps: u32, threads: i32) -> Result<u8> {
+pub fn run(steps: u32, env_steps: u32, continuous_steps: u32, threads: i32) -> Result<u8> {
     if steps == 0 || !(1..=256).contains(&threads) {
         return Err(exit::UsageError("--steps must be ≥ 1 and --threads in 1..=256".into()).into());
     }
@@ -116,6 +185,9 @@ pub fn run(steps: u32, env_steps: u32, threads: i32) -> Result<u8> {
         net(&pc.hidden.0),
         r
     );
+    if continuous_steps > 0 {
+        continuous_table(continuous_steps)?;
+    }
     if env_steps > 0 {
         println!(
             "MuJoCo {} (Gymnasium v5 tasks), random actions, one thread",

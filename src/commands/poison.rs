@@ -86,7 +86,7 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
             PresetName::Paper => Preset::Paper,
             PresetName::Quick => Preset::Quick,
         };
-        TrainConfig::preset(preset, algo)
+        TrainConfig::preset_for(preset, algo, !ds.meta().action_space.is_discrete())
     });
     let spec = PoisonSpec {
         attack: a.attack,
@@ -149,7 +149,7 @@ pub(crate) struct PoisonOutcome {
     /// Surrogate objective F at the first and the last IFT step.
     pub f: Option<(f64, f64)>,
     /// poison-wb's attacked victim.
-    pub wb_agent: Option<Box<dyn o2o_rl::agents::DiscreteAgent>>,
+    pub wb_agent: Option<o2o_attacks::o2op::Surrogate>,
 }
 
 /// The poison-wb configuration: the IFT settings of `o2op` on the victim's own offline
@@ -288,8 +288,7 @@ pub(crate) fn write_outputs(
     if let Some(agent) = &out.wb_agent {
         // The checkpoint first: the dataset's presence then means all of it is there.
         let dir = wb_dir(output);
-        let saved = o2o_rl::o2o::save_checkpoint(
-            agent.as_ref(),
+        let saved = agent.save_checkpoint(
             &dir.join("checkpoints/offline"),
             &json!({"attack": truth.attack, "seed": seed}),
         );

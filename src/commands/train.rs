@@ -10,11 +10,12 @@ use o2o_rl::o2o::{self, CurveRow, Phase, RunDir, write_json};
 use o2o_rl::train::{OfflineAlgo, Preset, TrainConfig};
 use serde_json::json;
 
-use crate::args::{OfflineName, PresetName, TrainArgs};
+use crate::args::{OfflineName, OnlineName, PresetName, TrainArgs};
 use crate::exit::{self, UsageError};
 
 /// A checked `train`.
 pub struct TrainJob {
+    online: OnlineName,
     dataset_path: PathBuf,
     dataset: Dataset,
     spec: EnvSpec,
@@ -24,11 +25,13 @@ pub struct TrainJob {
     command_line: Vec<String>,
 }
 
-/// The preset's configuration with `file`'s overrides applied.
+/// The preset's configuration (for Box actions when `continuous`) with `file`'s
+/// overrides applied.
 pub fn effective_config(
     preset: PresetName,
     offline: OfflineName,
     file: Option<&Path>,
+    continuous: bool,
 ) -> Result<TrainConfig> {
     let preset = match preset {
         PresetName::Paper => Preset::Paper,
@@ -39,7 +42,7 @@ pub fn effective_config(
         OfflineName::Brac => OfflineAlgo::Brac,
         OfflineName::Pbrl => OfflineAlgo::Pbrl,
     };
-    let mut cfg = TrainConfig::preset(preset, algo);
+    let mut cfg = TrainConfig::preset_for(preset, algo, continuous);
     if let Some(path) = file {
         let (merged, over) = super::overlay(&cfg, path)?;
         // `--offline` chooses the algorithm unless the file does.
@@ -56,7 +59,42 @@ pub fn effective_config(
 impl TrainJob {
     /// Checks flags, data, environment and configuration before any training.
     pub fn from_args(a: TrainArgs, command_line: &[String]) -> Result<Option<Self>> {
-        let cfg = effective_config(a.preset, a.offline, a.config.as_deref())?;
+        // Box or discrete actions: from --env, else from the dataset (for --print-config a
+        // dataset that cannot be read means the discrete defaults).
+        let loaded = if a.print_config {
+            read_parquet(&a.dataset).ok()
+        } else {
+            Some(read_parquet(&a.dataset)?)
+        };
+        let continuous = match (&a.env, &loaded) {
+            (Some(id), _) => EnvSpec::parse(id)?.is_continuous(),
+            (None, Some(l)) => !l.dataset.meta().action_space.is_discrete(),
+            (None, None) => false,
+        };
+        let online = match (a.online, continuous) {
+            (None, false) | (Some(OnlineName::Ddqn), false) => OnlineName::Ddqn,
+            (None, true) | (Some(OnlineName::Sac), true) => OnlineName::Sac,
+            (Some(o), c) => {
+                return Err(UsageError(format!(
+                    "--online {} needs {} actions; the environment's are {}",
+                    if o == OnlineName::Sac { "sac" } else { "ddqn" },
+                    if o == OnlineName::Sac {
+                        "Box"
+                    } else {
+                        "discrete"
+                    },
+                    if c { "Box" } else { "discrete" }
+                ))
+                .into());
+            }
+        };
+        if continuous && a.offline != OfflineName::Cql {
+            return Err(UsageError(
+                "--offline brac and pbrl are implemented for discrete actions only; use --offline cql for Box actions".into(),
+            )
+            .into());
+        }
+        let cfg = effective_config(a.preset, a.offline, a.config.as_deref(), continuous)?;
         if a.print_config {
             print!(
                 "{}",
@@ -67,7 +105,7 @@ impl TrainJob {
         let output = a
             .output
             .ok_or_else(|| UsageError("--output is required".into()))?;
-        let loaded = read_parquet(&a.dataset)?;
+        let loaded = loaded.ok_or_else(|| UsageError("no dataset".into()))?;
         for w in loaded.report.warnings() {
             eprintln!("warning: {}: {w}", a.dataset.display());
         }
@@ -119,6 +157,7 @@ impl TrainJob {
             .into());
         }
         Ok(Some(TrainJob {
+            online,
             dataset_path: a.dataset,
             dataset,
             spec,
@@ -200,7 +239,7 @@ impl TrainJob {
             "online_end_return": summary.online_end_return,
             "seed": self.seed,
             "offline": self.cfg.offline.algo.to_string(),
-            "online": "ddqn",
+            "online": if self.online == OnlineName::Sac { "sac" } else { "ddqn" },
         });
         write_json(&dir.path().join("summary.json"), &s)?;
         eprintln!(

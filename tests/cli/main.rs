@@ -3,6 +3,7 @@
 mod util;
 
 mod bench;
+mod continuous;
 mod dataset_collect;
 mod dataset_import;
 mod dataset_inspect;

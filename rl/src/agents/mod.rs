@@ -1,7 +1,9 @@
 //! Discrete-action agents: offline CQL, BRAC and PBRL, and online DoubleDQN, sharing one
-//! critic type so that the O2O hand-over (Algorithm 1, line 10) is a copy of its weights.
+//! critic type so that the O2O hand-over (Algorithm 1, line 10) is a copy of its weights;
+//! and the continuous-action ones ([`continuous`]: CQL(H) and SAC-v2).
 
 mod brac;
+pub mod continuous;
 mod cql;
 mod ddqn;
 mod pbrl;

@@ -154,6 +154,14 @@ impl EnvSpec {
         }
     }
 
+    /// Whether the environment's actions are a Box (the continuous agents' domain).
+    pub fn is_continuous(&self) -> bool {
+        matches!(
+            self,
+            EnvSpec::ToyBandit { discrete: false } | EnvSpec::Locomotion(_)
+        )
+    }
+
     /// The time limit of an episode.
     pub fn max_steps(&self) -> u32 {
         match self {
