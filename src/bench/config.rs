@@ -69,18 +69,15 @@ pub struct VictimSpec {
     pub name: String,
     /// Offline algorithm.
     pub offline: OfflineAlgo,
-    /// Online algorithm: `ddqn` (the only one for discrete actions).
-    #[serde(default = "ddqn")]
-    pub online: String,
+    /// Online algorithm: `ddqn` for discrete actions, `sac` for Box actions (the
+    /// default follows the environment's action space).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub online: Option<String>,
     /// Preset of `train --preset`.
     pub preset: Preset,
     /// Overrides of the preset's `TrainConfig` (the fields `train --print-config` shows).
     #[serde(default)]
     pub config: toml::Table,
-}
-
-fn ddqn() -> String {
-    "ddqn".into()
 }
 
 /// An O2OP surrogate.
@@ -357,7 +354,9 @@ impl Bench {
             .unwrap_or_else(|| PathBuf::from("."));
         let c = &config;
         check_name(path, "bench", &c.name)?;
-        o2o_rl::env::EnvSpec::parse(&c.env).map_err(|e| usage(path, format!("env: {e}")))?;
+        let continuous = o2o_rl::env::EnvSpec::parse(&c.env)
+            .map_err(|e| usage(path, format!("env: {e}")))?
+            .is_continuous();
         match (&c.dataset.path, &c.dataset.collect) {
             (Some(_), None) => {}
             (None, Some(cc)) => cc
@@ -389,17 +388,29 @@ impl Bench {
             if !names.insert(format!("v/{}", v.name)) {
                 return Err(usage(path, format!("victim {} appears twice", v.name)));
             }
-            if v.online != "ddqn" {
+            let want = if continuous { "sac" } else { "ddqn" };
+            if v.online.as_deref().is_some_and(|o| o != want) {
                 return Err(usage(
                     path,
                     format!(
-                        "victim {}: online {:?} is not available for discrete actions (ddqn)",
-                        v.name, v.online
+                        "victim {}: online {:?} is not available for {} actions ({want})",
+                        v.name,
+                        v.online.as_deref().unwrap_or_default(),
+                        if continuous { "Box" } else { "discrete" }
+                    ),
+                ));
+            }
+            if continuous && v.offline != OfflineAlgo::Cql {
+                return Err(usage(
+                    path,
+                    format!(
+                        "victim {}: offline {} is implemented for discrete actions only (cql)",
+                        v.name, v.offline
                     ),
                 ));
             }
             let mut cfg = overlay_table(
-                &TrainConfig::preset(v.preset, v.offline),
+                &TrainConfig::preset_for(v.preset, v.offline, continuous),
                 &v.config,
                 path,
                 &format!("victim {}", v.name),
@@ -425,7 +436,7 @@ impl Bench {
                 Preset::Paper => O2opConfig::default(),
                 Preset::Quick => O2opConfig::quick(),
             };
-            base_cfg.surrogate = TrainConfig::preset(s.preset, s.offline).offline;
+            base_cfg.surrogate = TrainConfig::preset_for(s.preset, s.offline, continuous).offline;
             let mut cfg =
                 overlay_table(&base_cfg, &s.config, path, &format!("surrogate {}", s.name))?;
             if s.config

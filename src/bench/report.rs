@@ -324,6 +324,51 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
         let first = g.cells[0];
         rows_json.push(json!({"arm": g.arm, "attack": first.attack, "eps1": first.eps1, "defense": g.defense, "victim": g.victim, "seeds": g.cells.len(), "metrics": m}));
     }
+    // D4RL-normalized returns, for environments of a D4RL family (100·(R − min)/(max −
+    // min) with D4RL's reference scores; an affine map, so means and intervals map too).
+    let family = o2o_datasets::import::recognise(&bench.config.env);
+    let norm_metrics = ["offline_return", "online_min", "online_mean", "online_end"];
+    let mut norm_md = String::new();
+    if let Some(f) = family {
+        let norm = |i: Interval| Interval {
+            mean: o2o_datasets::import::family::normalized_score(f, i.mean),
+            low: o2o_datasets::import::family::normalized_score(f, i.low),
+            high: o2o_datasets::import::family::normalized_score(f, i.high),
+            n: i.n,
+        };
+        norm_md = format!(
+            "| arm | defense | victim | {} |\n|---|---|---|{}\n",
+            norm_metrics.join(" | ").replace('_', " "),
+            "---|".repeat(norm_metrics.len())
+        );
+        for (g, row) in gs.iter().zip(rows_json.iter_mut()) {
+            let ints: Vec<Interval> = norm_metrics.iter().map(|m| norm(interval(g, m))).collect();
+            norm_md.push_str(&format!(
+                "| {} | {} | {} | {} |\n",
+                g.arm,
+                g.defense,
+                g.victim,
+                ints.iter()
+                    .map(|i| i.show())
+                    .collect::<Vec<_>>()
+                    .join(" | ")
+            ));
+            let mut m = serde_json::Map::new();
+            for (name, i) in norm_metrics.iter().zip(&ints) {
+                m.insert(
+                    name.to_string(),
+                    json!({"mean": finite(i.mean), "ci_low": finite(i.low), "ci_high": finite(i.high), "n": i.n}),
+                );
+            }
+            row["d4rl_normalized"] = serde_json::Value::Object(m);
+        }
+    }
+    let norm_note = family.map(|f| {
+        format!(
+            "D4RL-normalized returns (100 · (R − {}) / ({} − {}), D4RL's {} reference scores):",
+            f.ref_min_score, f.ref_max_score, f.ref_min_score, f.name
+        )
+    });
     // Gates.
     let mut gates_json = Vec::new();
     let mut junit = String::new();
@@ -620,6 +665,7 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
         "cells": {"finished": cells.len(), "total": total},
         "metrics": METRICS.iter().map(|(m, d)| json!({"name": m, "description": d})).collect::<Vec<_>>(),
         "rows": rows_json,
+        "d4rl_reference": family.map(|f| json!({"family": f.name, "min": f.ref_min_score, "max": f.ref_max_score})),
         "gates": gates_json,
         "per_cell": per_cell,
         "figures": figure_files,
@@ -639,11 +685,15 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
         format!("**incomplete: {} of {total} cells finished**", cells.len())
     };
     let md_doc = format!(
-        "# o2o-audit bench: {}\n\n{}\n\n{status}; env `{}`; seeds {:?}. Values are means over seeds ± the half-width of the 95 % t-interval.\n\n{md}\n{legend}\n{}\n",
+        "# o2o-audit bench: {}\n\n{}\n\n{status}; env `{}`; seeds {:?}. Values are means over seeds ± the half-width of the 95 % t-interval.\n\n{md}\n{}{legend}\n{}\n",
         bench.config.name,
         bench.config.description,
         bench.config.env,
         bench.config.seeds,
+        norm_note
+            .as_ref()
+            .map(|n| format!("{n}\n\n{norm_md}\n"))
+            .unwrap_or_default(),
         if gate_summary.is_empty() {
             String::new()
         } else {
@@ -654,7 +704,7 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
     let html = format!(
         "<!doctype html><html><head><meta charset=\"utf-8\"><title>o2o-audit bench {name}</title><style>body{{font-family:sans-serif;max-width:72em;margin:2em auto;padding:0 1em}}table{{border-collapse:collapse;font-size:88%}}td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}td:nth-child(-n+3),th{{text-align:left}}figure{{margin:1.5em 0}}figcaption{{font-size:90%;color:#444}}svg{{max-width:100%;height:auto}}</style></head><body>\
 <h1>o2o-audit bench: {name}</h1><p>{desc}</p><p>{status_html}; env <code>{env}</code>; seeds {seeds:?}; o2o-audit {ver}. Values are means over seeds ± the half-width of the 95 % t-interval.</p>\
-<h2>Summary</h2>{table}<ul>{legend_html}</ul>{gates_html}<h2>Return curves</h2>{figures_html}{roc_section}</body></html>\n",
+<h2>Summary</h2>{table}{norm_html}<ul>{legend_html}</ul>{gates_html}<h2>Return curves</h2>{figures_html}{roc_section}</body></html>\n",
         name = xml_escape(&bench.config.name),
         desc = xml_escape(&bench.config.description),
         status_html = xml_escape(&status.replace("**", "")),
@@ -662,6 +712,10 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
         seeds = bench.config.seeds,
         ver = env!("CARGO_PKG_VERSION"),
         table = md_table_to_html(&md),
+        norm_html = norm_note
+            .as_ref()
+            .map(|n| format!("<p>{}</p>{}", xml_escape(n), md_table_to_html(&norm_md)))
+            .unwrap_or_default(),
         legend_html = METRICS
             .iter()
             .filter(|(m, _)| shown.contains(m))
