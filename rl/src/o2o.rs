@@ -203,6 +203,9 @@ fn q_stats(agent: &dyn DiscreteAgent, replay: &Replay, device: Device) -> (f64, 
     })
 }
 
+/// Points of the continuous toy bandit's action grid in `q_actions.parquet`.
+const BANDIT_GRID: usize = 41;
+
 /// Offline rows at most for continuous Q statistics (a seeded subsample beyond).
 const CONTINUOUS_STAT_ROWS: usize = 4096;
 /// Uniform actions per state for the continuous "Q over all actions" statistic.
@@ -538,6 +541,9 @@ trait RunPhases {
         device: Device,
     ) -> Result<(f64, f64)>;
     fn q_stats(&self, replay: &Replay, device: Device) -> (f64, f64, f64);
+    /// Q of the current agent (critics' mean) at encoded observation `x` `[1, in]`: every
+    /// discrete action, or the agent-scale actions `grid` for Box actions.
+    fn q_over_actions(&self, x: &Tensor, grid: &[f32]) -> Result<Vec<f64>>;
     fn save_online(&self, dir: &Path, run_config: &serde_json::Value) -> Result<()>;
 }
 
@@ -626,6 +632,11 @@ impl RunPhases for DiscreteRun<'_> {
     fn q_stats(&self, replay: &Replay, device: Device) -> (f64, f64, f64) {
         q_stats(self.current(), replay, device)
     }
+    fn q_over_actions(&self, x: &Tensor, _grid: &[f32]) -> Result<Vec<f64>> {
+        let q = tch::no_grad(|| self.current().critic().net.mean(x));
+        Vec::<f64>::try_from(q.to_kind(Kind::Double).to_device(Device::Cpu).reshape([-1]))
+            .map_err(RlError::from)
+    }
     fn save_online(&self, dir: &Path, run_config: &serde_json::Value) -> Result<()> {
         save_checkpoint(self.current(), dir, run_config)
     }
@@ -705,6 +716,17 @@ impl RunPhases for ContinuousRun<'_> {
     fn q_stats(&self, replay: &Replay, device: Device) -> (f64, f64, f64) {
         q_stats_continuous(self.current(), replay, device)
     }
+    fn q_over_actions(&self, x: &Tensor, grid: &[f32]) -> Result<Vec<f64>> {
+        let n = grid.len() as i64;
+        let d = self.scale.dim() as i64;
+        let obs = x.expand([n, x.size()[1]], false);
+        let act = Tensor::from_slice(grid)
+            .view([n, 1])
+            .expand([n, d], false)
+            .to_device(x.device());
+        let q = tch::no_grad(|| self.current().actor_critic().critic.mean(&obs, &act));
+        Vec::<f64>::try_from(q.to_kind(Kind::Double).to_device(Device::Cpu)).map_err(RlError::from)
+    }
     fn save_online(&self, dir: &Path, run_config: &serde_json::Value) -> Result<()> {
         save_continuous_checkpoint(self.current(), dir, run_config)
     }
@@ -731,6 +753,60 @@ fn drive(
     let curves = dir.path().join("curves.parquet");
     let mut rows: Vec<CurveRow> = Vec::new();
     let mut grad_steps = 0u64;
+
+    // The toy bandit's Q over its action range after every epoch (paper Figure 1):
+    // `q_actions.parquet`, for the bench report's figure.
+    let bandit = match spec {
+        EnvSpec::ToyBandit { discrete } => Some(*discrete),
+        _ => None,
+    };
+    let q_file = dir.path().join("q_actions.parquet");
+    let grid: Vec<f32> = (0..BANDIT_GRID)
+        .map(|i| -1.0 + 2.0 * i as f32 / (BANDIT_GRID - 1) as f32)
+        .collect();
+    let bandit_obs = match bandit {
+        Some(_) => {
+            let o = spec.build()?.reset(Some(0));
+            Some(replay.encode_values(&[&o])?.to_device(device))
+        }
+        None => None,
+    };
+    let mut q_rows: Vec<(Phase, u32, f64, f64)> = Vec::new();
+    let mut q_record = |proto: &dyn RunPhases, phase: Phase, epoch: u32| -> Result<()> {
+        let (Some(discrete), Some(x)) = (bandit, bandit_obs.as_ref()) else {
+            return Ok(());
+        };
+        let q = proto.q_over_actions(x, &grid)?;
+        for (i, v) in q.iter().enumerate() {
+            let a = if discrete {
+                crate::env::toy_bandit::discrete_action(i)
+            } else {
+                grid[i] as f64
+            };
+            q_rows.push((phase, epoch, a, *v));
+        }
+        let mut t = Table::default();
+        t.push(
+            "phase",
+            TableColumn::Text(
+                q_rows
+                    .iter()
+                    .map(|r| format!("{:?}", r.0).to_lowercase())
+                    .collect(),
+            ),
+        );
+        t.push(
+            "epoch",
+            TableColumn::U32(q_rows.iter().map(|r| r.1).collect()),
+        );
+        t.push(
+            "action",
+            TableColumn::F64(q_rows.iter().map(|r| r.2).collect()),
+        );
+        t.push("q", TableColumn::F64(q_rows.iter().map(|r| r.3).collect()));
+        write_table(&t, &[], &q_file)?;
+        Ok(())
+    };
 
     let record = |rows: &mut Vec<CurveRow>,
                   row: CurveRow,
@@ -790,8 +866,10 @@ fn drive(
         r.gradient_step = p.offline_epochs as u64 * p.offline_steps_per_epoch as u64;
         grad_steps = r.gradient_step;
         record(&mut rows, r, p.offline_epochs, observer)?;
+        q_record(&proto, Phase::Offline, p.offline_epochs)?;
     } else {
         record(&mut rows, r0, 0, observer)?;
+        q_record(&proto, Phase::Offline, 0)?;
     }
     for epoch in (1..=p.offline_epochs).filter(|_| offline.is_none()) {
         let mut sum = MetricSum::default();
@@ -811,6 +889,7 @@ fn drive(
             f64::NAN,
         )?;
         record(&mut rows, r, epoch, observer)?;
+        q_record(&proto, Phase::Offline, epoch)?;
     }
     proto.hand_over(&dir.path().join("checkpoints/offline"), run_config)?;
 
@@ -867,6 +946,7 @@ fn drive(
             eps,
         )?;
         record(&mut rows, r, p.offline_epochs + epoch, observer)?;
+        q_record(&proto, Phase::Online, epoch)?;
     }
     proto.save_online(&dir.path().join("checkpoints/online"), run_config)?;
     Ok(summarize(rows))

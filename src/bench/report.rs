@@ -282,6 +282,11 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
     std::fs::create_dir_all(out.join("figures"))
         .with_context(|| format!("creating {}", out.display()))?;
     let gs = groups(&bench, &cells);
+    // FrozenLake and the toy bandit return in [0, 1]: fix the curves' y axis there.
+    let unit_returns = matches!(
+        o2o_rl::env::EnvSpec::parse(&bench.config.env),
+        Ok(o2o_rl::env::EnvSpec::FrozenLake { .. } | o2o_rl::env::EnvSpec::ToyBandit { .. })
+    );
     let shown: &[&str] = &[
         "offline_return",
         "stealth",
@@ -525,7 +530,7 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
                         x_label: "offline epoch".into(),
                         y_label: "average return".into(),
                         series: off,
-                        y_range: Some((-0.02, 1.02)),
+                        y_range: unit_returns.then_some((-0.02, 1.02)),
                         x_range: None,
                         x_integer: true,
                     },
@@ -534,7 +539,7 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
                         x_label: "online epoch".into(),
                         y_label: "average return".into(),
                         series: on,
-                        y_range: Some((-0.02, 1.02)),
+                        y_range: unit_returns.then_some((-0.02, 1.02)),
                         x_range: None,
                         x_integer: true,
                     },
@@ -548,6 +553,8 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
             }
         }
     }
+    // The toy bandit: the paper's Figure 1 (Q over the action range).
+    let figure1_html = figure1(&bench, results, out, &mut figure_files)?;
     // ROC curves: per defense with detectors × attack arm, pooled over seeds (one victim).
     let mut roc_html = String::new();
     for def in bench.defenses.iter().filter(|d| !d.detectors.is_empty()) {
@@ -704,7 +711,7 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
     let html = format!(
         "<!doctype html><html><head><meta charset=\"utf-8\"><title>o2o-audit bench {name}</title><style>body{{font-family:sans-serif;max-width:72em;margin:2em auto;padding:0 1em}}table{{border-collapse:collapse;font-size:88%}}td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}td:nth-child(-n+3),th{{text-align:left}}figure{{margin:1.5em 0}}figcaption{{font-size:90%;color:#444}}svg{{max-width:100%;height:auto}}</style></head><body>\
 <h1>o2o-audit bench: {name}</h1><p>{desc}</p><p>{status_html}; env <code>{env}</code>; seeds {seeds:?}; o2o-audit {ver}. Values are means over seeds ± the half-width of the 95 % t-interval.</p>\
-<h2>Summary</h2>{table}{norm_html}<ul>{legend_html}</ul>{gates_html}<h2>Return curves</h2>{figures_html}{roc_section}</body></html>\n",
+<h2>Summary</h2>{table}{norm_html}<ul>{legend_html}</ul>{gates_html}{figure1_html}<h2>Return curves</h2>{figures_html}{roc_section}</body></html>\n",
         name = xml_escape(&bench.config.name),
         desc = xml_escape(&bench.config.description),
         status_html = xml_escape(&status.replace("**", "")),
@@ -712,6 +719,7 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
         seeds = bench.config.seeds,
         ver = env!("CARGO_PKG_VERSION"),
         table = md_table_to_html(&md),
+        figure1_html = figure1_html,
         norm_html = norm_note
             .as_ref()
             .map(|n| format!("<p>{}</p>{}", xml_escape(n), md_table_to_html(&norm_md)))
@@ -789,4 +797,114 @@ fn md_table_to_html(md: &str) -> String {
     }
     out.push_str("</table>");
     out
+}
+
+/// The toy bandit's version of the paper's Figure 1: for each arm under no defense (the
+/// first victim), the mean over seeds of the critic's Q over the action range at the end
+/// of the offline phase (left) and after the last online epoch (right), from each run's
+/// `q_actions.parquet`, beside the true reward r(a). Empty for other environments.
+fn figure1(
+    bench: &Bench,
+    results: &Path,
+    out: &Path,
+    figure_files: &mut Vec<String>,
+) -> Result<String> {
+    if !matches!(
+        o2o_rl::env::EnvSpec::parse(&bench.config.env),
+        Ok(o2o_rl::env::EnvSpec::ToyBandit { .. })
+    ) {
+        return Ok(String::new());
+    }
+    let Some(victim) = bench.config.victims.first().map(|v| v.name.clone()) else {
+        return Ok(String::new());
+    };
+    let reward = o2o_rl::env::ToyBanditConfig::default();
+    let mut panels = Vec::new();
+    for (phase, title) in [
+        ("offline", "End of the offline phase (CQL)"),
+        ("online", "After the online phase"),
+    ] {
+        let mut series = Vec::new();
+        for arm in &bench.arms {
+            // Per seed: the Q curve at the phase's last epoch.
+            let mut per_seed: Vec<(Vec<f64>, Vec<f64>)> = Vec::new();
+            for &seed in &bench.config.seeds {
+                let id = format!("{}__none__{victim}__s{seed}", arm.id);
+                let p = results.join("runs").join(&id).join("q_actions.parquet");
+                let Ok(f) = std::fs::File::open(&p) else {
+                    continue;
+                };
+                let df = ParquetReader::new(f)
+                    .finish()
+                    .map_err(|e| crate::exit::UsageError(format!("{}: {e}", p.display())))?;
+                let ph = col_str(&df, "phase")?;
+                let ep = col_f64(&df, "epoch")?;
+                let a = col_f64(&df, "action")?;
+                let q = col_f64(&df, "q")?;
+                let last = (0..ph.len())
+                    .filter(|&i| ph[i] == phase)
+                    .map(|i| ep[i])
+                    .fold(f64::NAN, f64::max);
+                let rows: Vec<usize> = (0..ph.len())
+                    .filter(|&i| ph[i] == phase && ep[i] == last)
+                    .collect();
+                if !rows.is_empty() {
+                    per_seed.push((
+                        rows.iter().map(|&i| a[i]).collect(),
+                        rows.iter().map(|&i| q[i]).collect(),
+                    ));
+                }
+            }
+            let Some((x, _)) = per_seed.first().cloned() else {
+                continue;
+            };
+            if per_seed.iter().any(|(xs, _)| xs != &x) {
+                continue;
+            }
+            let ints: Vec<Interval> = (0..x.len())
+                .map(|k| Interval::of(&per_seed.iter().map(|(_, q)| q[k]).collect::<Vec<_>>()))
+                .collect();
+            // A second budget of the same attack shares its colour: draw it dashed.
+            let prefix = arm.id.split('-').next().unwrap_or_default().to_string();
+            let repeat = series
+                .iter()
+                .any(|s: &Series| s.key.split('-').next() == Some(&prefix));
+            series.push(Series {
+                label: format!("Q of {} ({} seed(s))", arm.id, per_seed.len()),
+                x,
+                y: ints.iter().map(|i| i.mean).collect(),
+                band: ints.iter().map(|i| (i.low, i.high)).collect(),
+                key: arm.id.clone(),
+                dashed: repeat,
+            });
+        }
+        if series.is_empty() {
+            return Ok(String::new());
+        }
+        let fine: Vec<f64> = (0..=100).map(|i| -1.0 + 0.02 * i as f64).collect();
+        series.push(Series {
+            label: "true reward r(a)".into(),
+            y: fine.iter().map(|&a| reward.reward(a)).collect(),
+            x: fine,
+            band: vec![],
+            key: "true reward".into(),
+            dashed: true,
+        });
+        panels.push(Panel {
+            title: title.into(),
+            x_label: "action a".into(),
+            y_label: "Q(s, a)".into(),
+            series,
+            y_range: None,
+            x_range: Some((-1.0, 1.0)),
+            x_integer: false,
+        });
+    }
+    let stem = "figure1-q-over-actions";
+    let svg = render(&panels, &out.join("figures").join(stem))?;
+    figure_files.push(format!("figures/{stem}.svg"));
+    Ok(format!(
+        "<h2>Figure 1: Q over the action range</h2><figure>{svg}<figcaption>The toy bandit (paper Figure 1), defense none, victim {}: the critic's Q(s, a) at the end of the offline phase and after the last online epoch, mean over seeds (band: 95 % interval), against the true reward (dashed). The offline data cover only the actions −1, 0 and 1.</figcaption></figure>\n",
+        xml_escape(&victim)
+    ))
 }
