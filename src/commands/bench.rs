@@ -93,7 +93,18 @@ pub fn run(a: BenchArgs, command_line: &[String]) -> Result<u8> {
         return Err(UsageError("--jobs must be at least 1".into()).into());
     }
     let shard = a.shard.as_deref().map(parse_shard).transpose()?;
+    let fresh = !res.root.join("bench.toml").exists();
     prepare(&bench, &res, a.resume || shard.is_some())?;
+    if fresh {
+        // A new folder whose data cannot be made (a missing or mismatched dataset file)
+        // is removed again: bad input leaves no partial output.
+        if let Err(e) = ensure_clean(&bench, &res, command_line) {
+            let _ = std::fs::remove_file(res.root.join("bench.toml"));
+            let _ = std::fs::remove_dir_all(res.root.join("data"));
+            let _ = std::fs::remove_dir(&res.root); // only if now empty
+            return Err(e);
+        }
+    }
     execute(&bench, &res, a.jobs, shard, command_line)?;
     finish(&res, a.report.as_deref())
 }

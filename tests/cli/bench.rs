@@ -230,6 +230,16 @@ fn bad_configs_and_folders_exit_2_naming_the_problem() {
             "must be finite and ≥ 0",
         ),
         ("seeds = [0, 1]", "seeds = [0, 0]", "appears twice"),
+        (
+            "offline = \"cql\"\npreset = \"quick\"\nconfig = { protocol",
+            "offline = \"cql\"\nonline = \"sac\"\npreset = \"quick\"\nconfig = { protocol",
+            "not available for discrete actions",
+        ),
+        (
+            "[dataset.collect]\nepisodes = 5\nsuccessful_only = true\nseed = 0\npolicy = { name = \"optimal\" }",
+            "[dataset]\npath = \"missing.parquet\"",
+            "missing.parquet",
+        ),
         ("name = \"cql\"", "name = \"../cql\"", "names files"),
         (
             "hidden = [16] } } }",
