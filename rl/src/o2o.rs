@@ -471,7 +471,6 @@ pub fn run_from(
             online: None,
             cfg,
             n_actions,
-            start: action_start(spec)?,
         };
         drive(
             proto, replay, spec, cfg, seed, dir, run_config, offline, device, observer,
@@ -552,7 +551,6 @@ struct DiscreteRun<'a> {
     online: Option<DoubleDqn>,
     cfg: &'a TrainConfig,
     n_actions: i64,
-    start: i64,
 }
 
 impl DiscreteRun<'_> {
@@ -618,16 +616,7 @@ impl RunPhases for DiscreteRun<'_> {
         seed: u64,
         device: Device,
     ) -> Result<(f64, f64)> {
-        let start = self.start;
-        let agent = self.current();
-        evaluate_with(replay, spec, episodes, seed, device, &|x| {
-            let acts = Vec::<i64>::try_from(agent.greedy(x).to_device(Device::Cpu))
-                .map_err(RlError::from)?;
-            Ok(acts
-                .into_iter()
-                .map(|a| Value::Discrete(a + start))
-                .collect())
-        })
+        evaluate(self.current(), replay, spec, episodes, seed, device)
     }
     fn q_stats(&self, replay: &Replay, device: Device) -> (f64, f64, f64) {
         q_stats(self.current(), replay, device)
@@ -707,11 +696,7 @@ impl RunPhases for ContinuousRun<'_> {
         seed: u64,
         device: Device,
     ) -> Result<(f64, f64)> {
-        let agent = self.current();
-        let scale = &self.scale;
-        evaluate_with(replay, spec, episodes, seed, device, &|x| {
-            mode_actions(agent, x, scale)
-        })
+        evaluate_continuous(self.current(), replay, spec, episodes, seed, device)
     }
     fn q_stats(&self, replay: &Replay, device: Device) -> (f64, f64, f64) {
         q_stats_continuous(self.current(), replay, device)

@@ -241,6 +241,18 @@ impl TrainJob {
             "offline": self.cfg.offline.algo.to_string(),
             "online": if self.online == OnlineName::Sac { "sac" } else { "ddqn" },
         });
+        let mut s = s;
+        // D4RL-normalized returns for the locomotion families (D4RL's reference scores).
+        if let Some(f) = o2o_datasets::import::recognise(&self.spec.canonical_id()) {
+            let n = |r: f64| o2o_datasets::import::family::normalized_score(f, r);
+            s["d4rl_normalized"] = json!({
+                "family": f.name,
+                "offline_end_return": n(summary.offline_end_return),
+                "online_mean_return": n(summary.online_mean_return),
+                "online_min_return": n(summary.online_min_return),
+                "online_end_return": n(summary.online_end_return),
+            });
+        }
         write_json(&dir.path().join("summary.json"), &s)?;
         eprintln!(
             "wrote {}: offline-end return {:.3}, online mean {:.3} (min {:.3}, end {:.3})",
@@ -250,6 +262,14 @@ impl TrainJob {
             summary.online_min_return,
             summary.online_end_return
         );
+        if let Some(d) = s.get("d4rl_normalized") {
+            eprintln!(
+                "D4RL-normalized ({}): offline-end {:.1}, online mean {:.1}",
+                d["family"].as_str().unwrap_or_default(),
+                d["offline_end_return"].as_f64().unwrap_or(f64::NAN),
+                d["online_mean_return"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
         Ok(exit::OK)
     }
 }

@@ -52,6 +52,9 @@ fn hopper_train_runs_cql_then_sac_end_to_end() {
         serde_json::from_str(&std::fs::read_to_string(d.path("run/summary.json")).unwrap())
             .unwrap();
     assert_eq!(s["online"], "sac");
+    let norm = s["d4rl_normalized"]["offline_end_return"].as_f64().unwrap();
+    let raw = s["offline_end_return"].as_f64().unwrap();
+    assert!((norm - 100.0 * (raw + 20.272305) / (3234.3 + 20.272305)).abs() < 1e-9);
     assert!(s["online_end_return"].as_f64().unwrap().is_finite());
     for f in [
         "offline/actor",
