@@ -56,6 +56,20 @@ metric = "online_min"
 min = 2.0
 "#;
 
+/// Finished cell files in `dir` (the atomic writer's hidden temporary files excluded).
+fn finished_cells(dir: &std::path::Path) -> usize {
+    std::fs::read_dir(dir)
+        .map(|r| {
+            r.filter_map(|e| e.ok())
+                .filter(|e| {
+                    let n = e.file_name().to_string_lossy().into_owned();
+                    !n.starts_with('.') && n.ends_with(".parquet")
+                })
+                .count()
+        })
+        .unwrap_or(0)
+}
+
 fn report_rows(dir: &Dir, results: &str) -> (serde_json::Value, serde_json::Value) {
     let text =
         std::fs::read_to_string(dir.path(results).join("report/report.json")).expect("report.json");
@@ -90,9 +104,7 @@ fn resume_after_kill_matches_an_uninterrupted_run() {
     let cells_dir = d.path("killed/cells");
     let t0 = Instant::now();
     loop {
-        let n = std::fs::read_dir(&cells_dir)
-            .map(|r| r.count())
-            .unwrap_or(0);
+        let n = finished_cells(&cells_dir);
         if n >= 3 || t0.elapsed() > Duration::from_secs(300) {
             break;
         }
@@ -100,9 +112,8 @@ fn resume_after_kill_matches_an_uninterrupted_run() {
     }
     child.kill().expect("kill -9");
     let _ = child.wait();
-    let finished = std::fs::read_dir(&cells_dir)
-        .map(|r| r.count())
-        .unwrap_or(0);
+    // A cell killed mid-write leaves a hidden `.NAME.*.o2o-tmp` file, never a cell.
+    let finished = finished_cells(&cells_dir);
     assert!(
         (3..12).contains(&finished),
         "{finished} cells finished before the kill"
