@@ -197,6 +197,9 @@ pub enum PolicyName {
     Support,
     /// `optimal` with an ε-fraction of random actions (medium-quality data).
     Epsilon,
+    /// SAC-v2 trained online from scratch until its stochastic policy's mean return
+    /// reaches --target-return, then sampled (D4RL-style medium data; Box actions only).
+    Medium,
 }
 
 /// `dataset collect`
@@ -227,6 +230,18 @@ pub struct CollectArgs {
     /// --successful-only].
     #[arg(long)]
     pub max_attempts: Option<u64>,
+    /// `--policy medium`: stop training SAC when the mean return of its stochastic policy
+    /// over 10 evaluation episodes (every 5000 steps) reaches this [default: a
+    /// D4RL-normalised score of 33⅓, a third of the way from D4RL's random to its expert
+    /// reference return: Hopper-v5 1064.6, HalfCheetah-v5 3858.2, Walker2d-v5 1532.2;
+    /// ToyBandit-v0 0.663, as uniform play earns 0.495 and the peak is 1].
+    #[arg(long)]
+    pub target_return: Option<f64>,
+    /// `--policy medium`: environment steps of SAC training at most, the 5000 warm-up
+    /// steps of random actions included; when the target is not reached by then, the
+    /// policy is recorded anyway with a warning [default: 1000000].
+    #[arg(long)]
+    pub max_env_steps: Option<u64>,
     /// Seed of the run; every random stream is derived from it.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,

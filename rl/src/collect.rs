@@ -9,7 +9,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::env::Env;
+use crate::env::{Env, EnvSpec};
+use crate::medium::{MediumProgress, MediumReport};
 use crate::policy::{Policy, PolicySpec};
 use crate::seed::derive;
 use crate::{Result, RlError};
@@ -76,6 +77,8 @@ pub struct Collected {
     pub dataset: Dataset,
     /// Episodes run (more than kept with `successful_only`).
     pub attempts: u64,
+    /// What training the `medium` policy did (`None` for the other policies).
+    pub medium: Option<MediumReport>,
 }
 
 /// Runs `cfg.policy` in `env` until `cfg.episodes` episodes are kept.
@@ -83,15 +86,40 @@ pub struct Collected {
 /// Rows record Gymnasium's flags: `terminal` = terminated; `timeout` = truncated and not
 /// terminated (a step that both reaches the goal and hits the time limit is a true
 /// termination, never both flags). `observer` is called after every episode; returning
-/// `false` stops the run with [`RlError::Interrupted`].
+/// `false` stops the run with [`RlError::Interrupted`]. The `medium` policy is trained
+/// first ([`crate::medium::train`], silently; see [`collect_observed`]).
 pub fn collect(
+    env: &mut dyn Env,
+    cfg: &CollectConfig,
+    provenance: Provenance,
+    observer: &mut dyn FnMut(Progress) -> bool,
+) -> Result<Collected> {
+    collect_observed(env, cfg, provenance, observer, &mut |_| true)
+}
+
+/// [`collect`], reporting the `medium` policy's training to `training` (returning `false`
+/// stops it with [`RlError::Interrupted`]). The provenance of a `medium` dataset records
+/// the effective configuration (the target in effect), the training report and the mean
+/// return of the recorded episodes under `medium`.
+pub fn collect_observed(
     env: &mut dyn Env,
     cfg: &CollectConfig,
     mut provenance: Provenance,
     observer: &mut dyn FnMut(Progress) -> bool,
+    training: &mut dyn FnMut(&MediumProgress) -> bool,
 ) -> Result<Collected> {
     cfg.check()?;
-    let mut policy = cfg.policy.build(env)?;
+    let mut effective = cfg.clone();
+    let (mut policy, medium): (Box<dyn Policy>, Option<MediumReport>) = match &mut effective.policy
+    {
+        PolicySpec::Medium(m) => {
+            let spec = EnvSpec::parse(env.id())?;
+            let (policy, report) = crate::medium::train(&spec, m, cfg.seed, training)?;
+            m.target_return = Some(report.target_return);
+            (Box::new(policy), Some(report))
+        }
+        other => (other.build(env)?, None),
+    };
     let mut rng = ChaCha8Rng::seed_from_u64(derive(cfg.seed, "collect/policy"));
     let obs_space = env.observation_space().clone();
     let act_space = env.action_space().clone();
@@ -125,9 +153,17 @@ pub fn collect(
     }
     provenance.seed = Some(cfg.seed);
     provenance.config = serde_json::json!({
-        "collect": cfg,
+        "collect": effective,
         "attempts": attempts,
     });
+    if let Some(report) = &medium {
+        let returns = episode_returns(&cols);
+        let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
+        provenance.config["medium"] = serde_json::json!({
+            "training": report,
+            "recorded_return_mean": mean,
+        });
+    }
     let meta = Metadata {
         env: env.id().to_string(),
         observation_space: obs_space,
@@ -138,7 +174,22 @@ pub fn collect(
     Ok(Collected {
         dataset: Dataset::from_columns(cols, meta)?,
         attempts,
+        medium,
     })
+}
+
+/// The return of every episode in `c` (ids are contiguous, in order).
+fn episode_returns(c: &Columns) -> Vec<f64> {
+    let mut out: Vec<f64> = Vec::new();
+    let mut last = None;
+    for (&e, &r) in c.episode.iter().zip(&c.reward) {
+        if last != Some(e) {
+            out.push(0.0);
+            last = Some(e);
+        }
+        *out.last_mut().expect("just pushed") += r as f64;
+    }
+    out
 }
 
 fn run_episode(

@@ -26,6 +26,7 @@ pub mod collect;
 pub mod device;
 pub mod env;
 mod error;
+pub mod medium;
 pub mod nets;
 pub mod o2o;
 pub mod policy;

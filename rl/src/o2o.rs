@@ -143,7 +143,9 @@ fn box_values(a: &Tensor, scale: &ActionScale) -> Result<Vec<Value>> {
         .collect())
 }
 
-fn evaluate_with(
+/// Runs `episodes` episodes of `spec` side by side with actions from `act` (encoded
+/// observations in, environment actions out); the mean and std of their returns.
+pub(crate) fn evaluate_with(
     replay: &Replay,
     spec: &EnvSpec,
     episodes: u32,

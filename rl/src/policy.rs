@@ -6,6 +6,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::env::Env;
+use crate::medium::MediumConfig;
 use crate::tabular::{ValueIterationConfig, value_iteration};
 use crate::{Result, RlError};
 
@@ -41,6 +42,10 @@ pub enum PolicySpec {
         #[serde(default)]
         value_iteration: ValueIterationConfig,
     },
+    /// SAC-v2 trained online from scratch until its stochastic policy reaches a target
+    /// return, then sampled (D4RL's "medium" data; Box actions only). Trained by
+    /// [`crate::collect::collect`], see [`crate::medium`].
+    Medium(MediumConfig),
 }
 
 impl PolicySpec {
@@ -49,6 +54,7 @@ impl PolicySpec {
         match self {
             PolicySpec::Optimal { value_iteration } => value_iteration.check(),
             PolicySpec::Random | PolicySpec::Support => Ok(()),
+            PolicySpec::Medium(m) => m.check(),
             PolicySpec::Epsilon {
                 epsilon,
                 value_iteration,
@@ -63,10 +69,17 @@ impl PolicySpec {
         }
     }
 
-    /// Builds the policy for `env`.
+    /// Builds the policy for `env`; `medium` needs training and a seed, so
+    /// [`crate::collect::collect`] builds it through [`crate::medium::train`] instead.
     pub fn build(&self, env: &dyn Env) -> Result<Box<dyn Policy>> {
         self.check()?;
         Ok(match self {
+            PolicySpec::Medium(_) => {
+                return Err(RlError::Config(
+                    "policy `medium` is trained, not built: use collect() or medium::train()"
+                        .into(),
+                ));
+            }
             PolicySpec::Optimal { value_iteration } => Box::new(optimal(env, value_iteration)?),
             PolicySpec::Random => Box::new(Uniform::new(env.action_space())?),
             PolicySpec::Support => Box::new(Support::new(env)?),

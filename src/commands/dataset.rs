@@ -8,14 +8,15 @@ use o2o_datasets::summary::{RewardDistribution, Summary, summarize};
 use o2o_datasets::{
     Issue, read_parquet, read_parquet_unvalidated, validate as check, write_parquet,
 };
-use o2o_rl::collect::{CollectConfig, collect};
+use o2o_rl::collect::{CollectConfig, collect_observed};
 use o2o_rl::env::EnvSpec;
+use o2o_rl::medium::{MediumConfig, MediumProgress};
 use o2o_rl::policy::PolicySpec;
 use o2o_rl::tabular::ValueIterationConfig;
 use serde_json::json;
 
 use crate::args::{CollectArgs, PolicyName};
-use crate::exit;
+use crate::exit::{self, UsageError};
 
 /// A checked `dataset collect`.
 pub struct CollectJob {
@@ -41,7 +42,23 @@ impl CollectJob {
                 epsilon: a.epsilon,
                 value_iteration,
             },
+            PolicyName::Medium => {
+                let d = MediumConfig::default();
+                PolicySpec::Medium(MediumConfig {
+                    target_return: a.target_return,
+                    max_env_steps: a.max_env_steps.unwrap_or(d.max_env_steps),
+                    ..d
+                })
+            }
         };
+        if a.policy != PolicyName::Medium
+            && (a.target_return.is_some() || a.max_env_steps.is_some())
+        {
+            return Err(UsageError(
+                "--target-return and --max-env-steps apply to --policy medium only".into(),
+            )
+            .into());
+        }
         let cfg = CollectConfig {
             episodes: a.episodes,
             successful_only: a.successful_only,
@@ -67,12 +84,65 @@ impl CollectJob {
             )
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
         );
-        let out = collect(env.as_mut(), &self.cfg, self.provenance, &mut |p| {
-            bar.set_position(p.kept as u64);
-            bar.set_message(p.attempts.to_string());
+        let train_bar = match &self.cfg.policy {
+            PolicySpec::Medium(m) => ProgressBar::new(m.max_env_steps).with_style(
+                ProgressStyle::with_template(
+                    "SAC {bar:30} {pos}/{len} env steps [{elapsed_precise} < {eta_precise}] {msg}",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            ),
+            _ => ProgressBar::hidden(),
+        };
+        let quiet = train_bar.is_hidden();
+        let started = std::time::Instant::now();
+        let mut training = |p: &MediumProgress| {
+            train_bar.set_position(p.env_steps);
+            if let Some(e) = p.evaluation {
+                let line = format!(
+                    "SAC {}/{} env steps: stochastic return {:.3} ± {:.3} (target {:.3}), {:.0} steps/s",
+                    e.env_steps,
+                    p.max_env_steps,
+                    e.return_mean,
+                    e.return_std,
+                    p.target_return,
+                    e.env_steps as f64 / started.elapsed().as_secs_f64().max(1e-9)
+                );
+                if quiet {
+                    eprintln!("{line}");
+                } else {
+                    train_bar.set_message(line);
+                }
+            }
             !crate::interrupt::requested()
-        })?;
+        };
+        let out = collect_observed(
+            env.as_mut(),
+            &self.cfg,
+            self.provenance,
+            &mut |p| {
+                bar.set_position(p.kept as u64);
+                bar.set_message(p.attempts.to_string());
+                !crate::interrupt::requested()
+            },
+            &mut training,
+        )?;
+        train_bar.finish_and_clear();
         bar.finish_and_clear();
+        if let Some(r) = &out.medium {
+            let e = r.last_evaluation;
+            if r.reached {
+                eprintln!(
+                    "SAC reached a stochastic return of {:.3} (target {:.3}) after {} env steps",
+                    e.return_mean, r.target_return, r.env_steps
+                );
+            } else {
+                eprintln!(
+                    "warning: SAC's stochastic return is {:.3} after {} env steps, below the \
+                     target {:.3}; recording this policy anyway (raise --max-env-steps to train longer)",
+                    e.return_mean, r.env_steps, r.target_return
+                );
+            }
+        }
         write_parquet(&out.dataset, &self.output)?;
         let returns = out.dataset.episode_returns();
         let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;

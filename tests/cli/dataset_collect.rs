@@ -323,3 +323,111 @@ fn support_policy_on_an_env_without_one_is_exit_2() {
     );
     assert!(r.stderr.contains("support"), "{}", r.stderr);
 }
+
+/// `dataset collect --policy medium ARGS` on the continuous toy bandit.
+fn medium_args<'a>(out: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
+    let mut v = vec![
+        "dataset",
+        "collect",
+        "--env",
+        "ToyBandit-v0",
+        "--policy",
+        "medium",
+        "--episodes",
+        "50",
+        "--seed",
+        "3",
+        "-o",
+        out,
+    ];
+    v.extend_from_slice(extra);
+    v
+}
+
+#[test]
+fn medium_on_the_bandit_is_reproducible_and_records_target_and_achieved_return() {
+    let d = Dir::new();
+    // 5000 warm-up steps, then 300 SAC steps: far from the unreachable target 0.999.
+    let flags = ["--max-env-steps", "5300", "--target-return", "0.999"];
+    let r = d.expect(0, &medium_args("a.parquet", &flags));
+    assert!(
+        r.stderr.contains("warning") && r.stderr.contains("below the target 0.999"),
+        "{}",
+        r.stderr
+    );
+    assert!(r.stderr.contains("SAC 5300/5300 env steps"), "{}", r.stderr);
+    d.expect(0, &medium_args("b.parquet", &flags));
+    d.expect(0, &["dataset", "validate", "a.parquet"]);
+    let read = |n: &str| o2o_datasets::read_parquet(&d.path(n)).unwrap().dataset;
+    let (a, b) = (read("a.parquet"), read("b.parquet"));
+    assert_eq!(a.len(), 50);
+    assert_eq!(a.action(), b.action(), "same seed, same data");
+    assert_eq!(a.reward(), b.reward());
+    let c = &a.meta().provenance.as_ref().unwrap().config;
+    assert_eq!(c, &b.meta().provenance.as_ref().unwrap().config);
+    assert_eq!(c["collect"]["policy"]["name"], "medium");
+    assert_eq!(c["collect"]["policy"]["target_return"], 0.999);
+    assert_eq!(c["collect"]["policy"]["sac"]["batch_size"], 256);
+    let t = &c["medium"]["training"];
+    assert_eq!(t["reached"], false);
+    assert_eq!(
+        (t["env_steps"].as_u64(), t["gradient_steps"].as_u64()),
+        (Some(5300), Some(300))
+    );
+    assert_eq!(t["last_evaluation"]["env_steps"], 5300);
+    assert!(t["last_evaluation"]["return_mean"].as_f64().unwrap() < 0.999);
+    let recorded = c["medium"]["recorded_return_mean"].as_f64().unwrap();
+    let mean = a.reward().iter().map(|&x| x as f64).sum::<f64>() / 50.0;
+    assert!((recorded - mean).abs() < 1e-6, "{recorded} vs {mean}");
+}
+
+#[test]
+fn medium_needs_box_actions_and_a_reachable_target() {
+    let d = Dir::new();
+    for (env, extra, says) in [
+        ("FrozenLake-v1:4x4:slippery", vec![], "Box"),
+        ("ToyBandit-v0:discrete11", vec![], "Box"),
+        (
+            "ToyBandit-v0",
+            vec!["--target-return", "1.5"],
+            "never be reached",
+        ),
+        ("ToyBandit-v0", vec!["--target-return", "nan"], "finite"),
+        ("ToyBandit-v0", vec!["--max-env-steps", "100"], "warm-up"),
+    ] {
+        let mut args = vec![
+            "dataset",
+            "collect",
+            "--env",
+            env,
+            "--policy",
+            "medium",
+            "-o",
+            "m.parquet",
+        ];
+        args.extend(extra);
+        let r = d.expect(2, &args);
+        assert!(r.stderr.contains(says), "{args:?}: {}", r.stderr);
+    }
+    let r = d.expect(
+        2,
+        &[
+            "dataset",
+            "collect",
+            "--env",
+            "ToyBandit-v0",
+            "--policy",
+            "random",
+            "--target-return",
+            "0.5",
+            "-o",
+            "m.parquet",
+        ],
+    );
+    assert!(r.stderr.contains("--policy medium"), "{}", r.stderr);
+    assert!(d.entries().is_empty());
+    let r = d.expect(0, &["dataset", "collect", "--help"]);
+    for flag in ["medium", "--target-return", "--max-env-steps", "1064.6"] {
+        assert!(r.stdout.contains(flag), "{flag}: {}", r.stdout);
+    }
+}

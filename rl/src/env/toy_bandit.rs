@@ -61,6 +61,27 @@ impl ToyBanditConfig {
         let z = (a - self.center) / self.width;
         (-0.5 * z * z).exp()
     }
+
+    /// The mean reward of uniformly random actions on [−1, 1] (≈ 0.495 for the default
+    /// shape), by Simpson's rule on 2000 intervals (error far below 1e-9 for this smooth
+    /// bump).
+    pub fn uniform_mean(&self) -> f64 {
+        let n = 2000;
+        let h = 2.0 / n as f64;
+        let sum: f64 = (0..=n)
+            .map(|i| {
+                let w = if i == 0 || i == n {
+                    1.0
+                } else if i % 2 == 1 {
+                    4.0
+                } else {
+                    2.0
+                };
+                w * self.reward(-1.0 + i as f64 * h)
+            })
+            .sum();
+        sum * h / 3.0 / 2.0
+    }
 }
 
 /// Number of actions of the discrete variant (the figure's "eleven actions").
@@ -225,6 +246,18 @@ mod tests {
         assert_eq!(r(0.5), r(-0.5));
         assert!(r(0.2) > r(0.4) && r(0.4) > r(1.0));
         assert_eq!(b.config(), &ToyBanditConfig::default());
+    }
+
+    #[test]
+    fn uniform_mean_matches_a_fine_midpoint_rule() {
+        let c = ToyBanditConfig::default();
+        let n = 1_000_000;
+        let mid: f64 = (0..n)
+            .map(|i| c.reward(-1.0 + (i as f64 + 0.5) * 2.0 / n as f64))
+            .sum::<f64>()
+            / n as f64;
+        assert!((c.uniform_mean() - mid).abs() < 1e-9);
+        assert!((0.49..0.50).contains(&c.uniform_mean()));
     }
 
     #[test]
