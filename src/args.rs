@@ -242,6 +242,12 @@ pub struct CollectArgs {
     /// policy is recorded anyway with a warning [default: 1000000].
     #[arg(long)]
     pub max_env_steps: Option<u64>,
+    /// `--policy medium`: TOML file overriding any field of its settings (warmup_steps,
+    /// eval_every, eval_episodes, hidden = [256, 256], sac.batch_size and the other SAC
+    /// fields, threads, target_return, max_env_steps); unknown fields are errors, and
+    /// --target-return and --max-env-steps win over the file.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Seed of the run; every random stream is derived from it.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,

@@ -554,6 +554,22 @@ mod tests {
         assert_eq!(ok.target_return, Some(0.7));
         assert_eq!(ok.max_env_steps, 1_000_000);
         assert!(serde_json::from_str::<MediumConfig>(r#"{"target": 0.7}"#).is_err());
+        // As a policy of a collect config (bench TOML): tagged by name, fields flattened.
+        let p: PolicySpec =
+            serde_json::from_str(r#"{"name": "medium", "max_env_steps": 9000}"#).unwrap();
+        assert_eq!(
+            p,
+            PolicySpec::Medium(MediumConfig {
+                max_env_steps: 9000,
+                ..Default::default()
+            })
+        );
+        let back = serde_json::to_value(&p).unwrap();
+        assert_eq!(
+            (back["name"].as_str(), back["max_env_steps"].as_u64()),
+            (Some("medium"), Some(9000))
+        );
+        assert!(serde_json::from_str::<PolicySpec>(r#"{"name": "medium", "target": 1}"#).is_err());
         for bad in [
             MediumConfig {
                 target_return: Some(f64::NAN),

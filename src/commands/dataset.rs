@@ -43,19 +43,23 @@ impl CollectJob {
                 value_iteration,
             },
             PolicyName::Medium => {
-                let d = MediumConfig::default();
-                PolicySpec::Medium(MediumConfig {
-                    target_return: a.target_return,
-                    max_env_steps: a.max_env_steps.unwrap_or(d.max_env_steps),
-                    ..d
-                })
+                let mut m = MediumConfig::default();
+                if let Some(path) = &a.config {
+                    m = super::overlay(&m, path)?.0;
+                }
+                if a.target_return.is_some() {
+                    m.target_return = a.target_return;
+                }
+                m.max_env_steps = a.max_env_steps.unwrap_or(m.max_env_steps);
+                PolicySpec::Medium(m)
             }
         };
         if a.policy != PolicyName::Medium
-            && (a.target_return.is_some() || a.max_env_steps.is_some())
+            && (a.target_return.is_some() || a.max_env_steps.is_some() || a.config.is_some())
         {
             return Err(UsageError(
-                "--target-return and --max-env-steps apply to --policy medium only".into(),
+                "--target-return, --max-env-steps and --config apply to --policy medium only"
+                    .into(),
             )
             .into());
         }

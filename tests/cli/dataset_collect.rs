@@ -344,18 +344,30 @@ fn medium_args<'a>(out: &'a str, extra: &[&'a str]) -> Vec<&'a str> {
     v
 }
 
+/// A bandit-sized SAC for `--config`: 64-64 networks, batch 64, 500 warm-up steps.
+const SMALL_MEDIUM: &str = "hidden = [64, 64]\nwarmup_steps = 500\neval_every = 250\neval_episodes = 100\n\n[sac]\nbatch_size = 64\n";
+
 #[test]
 fn medium_on_the_bandit_is_reproducible_and_records_target_and_achieved_return() {
     let d = Dir::new();
-    // 5000 warm-up steps, then 300 SAC steps: far from the unreachable target 0.999.
-    let flags = ["--max-env-steps", "5300", "--target-return", "0.999"];
+    std::fs::write(d.path("small.toml"), SMALL_MEDIUM).unwrap();
+    // 500 warm-up steps, then 500 SAC steps: far from the unreachable target 0.999.
+    let flags = [
+        "--config",
+        "small.toml",
+        "--max-env-steps",
+        "1000",
+        "--target-return",
+        "0.999",
+    ];
     let r = d.expect(0, &medium_args("a.parquet", &flags));
     assert!(
         r.stderr.contains("warning") && r.stderr.contains("below the target 0.999"),
         "{}",
         r.stderr
     );
-    assert!(r.stderr.contains("SAC 5300/5300 env steps"), "{}", r.stderr);
+    assert!(r.stderr.contains("SAC 750/1000 env steps"), "{}", r.stderr);
+    assert!(r.stderr.contains("SAC 1000/1000 env steps"), "{}", r.stderr);
     d.expect(0, &medium_args("b.parquet", &flags));
     d.expect(0, &["dataset", "validate", "a.parquet"]);
     let read = |n: &str| o2o_datasets::read_parquet(&d.path(n)).unwrap().dataset;
@@ -365,16 +377,21 @@ fn medium_on_the_bandit_is_reproducible_and_records_target_and_achieved_return()
     assert_eq!(a.reward(), b.reward());
     let c = &a.meta().provenance.as_ref().unwrap().config;
     assert_eq!(c, &b.meta().provenance.as_ref().unwrap().config);
-    assert_eq!(c["collect"]["policy"]["name"], "medium");
-    assert_eq!(c["collect"]["policy"]["target_return"], 0.999);
-    assert_eq!(c["collect"]["policy"]["sac"]["batch_size"], 256);
+    let p = &c["collect"]["policy"];
+    assert_eq!(p["name"], "medium");
+    assert_eq!(p["target_return"], 0.999);
+    assert_eq!(p["hidden"], serde_json::json!([64, 64]));
+    assert_eq!(
+        (p["sac"]["batch_size"].as_u64(), p["sac"]["gamma"].as_f64()),
+        (Some(64), Some(0.99))
+    );
     let t = &c["medium"]["training"];
     assert_eq!(t["reached"], false);
     assert_eq!(
         (t["env_steps"].as_u64(), t["gradient_steps"].as_u64()),
-        (Some(5300), Some(300))
+        (Some(1000), Some(500))
     );
-    assert_eq!(t["last_evaluation"]["env_steps"], 5300);
+    assert_eq!(t["last_evaluation"]["env_steps"], 1000);
     assert!(t["last_evaluation"]["return_mean"].as_f64().unwrap() < 0.999);
     let recorded = c["medium"]["recorded_return_mean"].as_f64().unwrap();
     let mean = a.reward().iter().map(|&x| x as f64).sum::<f64>() / 50.0;
@@ -384,6 +401,7 @@ fn medium_on_the_bandit_is_reproducible_and_records_target_and_achieved_return()
 #[test]
 fn medium_needs_box_actions_and_a_reachable_target() {
     let d = Dir::new();
+    std::fs::write(d.path("bad.toml"), "warmup = 10\n").unwrap();
     for (env, extra, says) in [
         ("FrozenLake-v1:4x4:slippery", vec![], "Box"),
         ("ToyBandit-v0:discrete11", vec![], "Box"),
@@ -394,6 +412,11 @@ fn medium_needs_box_actions_and_a_reachable_target() {
         ),
         ("ToyBandit-v0", vec!["--target-return", "nan"], "finite"),
         ("ToyBandit-v0", vec!["--max-env-steps", "100"], "warm-up"),
+        (
+            "ToyBandit-v0",
+            vec!["--config", "bad.toml"],
+            "unknown field",
+        ),
     ] {
         let mut args = vec![
             "dataset",
@@ -425,7 +448,7 @@ fn medium_needs_box_actions_and_a_reachable_target() {
         ],
     );
     assert!(r.stderr.contains("--policy medium"), "{}", r.stderr);
-    assert!(d.entries().is_empty());
+    assert_eq!(d.entries(), ["bad.toml"]);
     let r = d.expect(0, &["dataset", "collect", "--help"]);
     for flag in ["medium", "--target-return", "--max-env-steps", "1064.6"] {
         assert!(r.stdout.contains(flag), "{flag}: {}", r.stdout);
