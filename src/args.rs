@@ -233,7 +233,7 @@ pub struct CollectArgs {
     /// `--policy medium`: stop training SAC when the mean return of its stochastic policy
     /// over 10 evaluation episodes (every 5000 steps) reaches this [default: a
     /// D4RL-normalised score of 33⅓, a third of the way from D4RL's random to its expert
-    /// reference return: Hopper-v5 1064.6, HalfCheetah-v5 3858.2, Walker2d-v5 1532.2;
+    /// reference return: Hopper-v5 1064.6, HalfCheetah-v5 3858.2, Walker2d-v5 1531.9;
     /// ToyBandit-v0 0.663, as uniform play earns 0.495 and the peak is 1].
     #[arg(long)]
     pub target_return: Option<f64>,

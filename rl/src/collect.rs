@@ -156,14 +156,6 @@ pub fn collect_observed(
         "collect": effective,
         "attempts": attempts,
     });
-    if let Some(report) = &medium {
-        let returns = episode_returns(&cols);
-        let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
-        provenance.config["medium"] = serde_json::json!({
-            "training": report,
-            "recorded_return_mean": mean,
-        });
-    }
     let meta = Metadata {
         env: env.id().to_string(),
         observation_space: obs_space,
@@ -171,25 +163,22 @@ pub fn collect_observed(
         provenance: Some(provenance),
         extra: Default::default(),
     };
+    let mut dataset = Dataset::from_columns(cols, meta)?;
+    if let Some(report) = &medium {
+        let returns = dataset.episode_returns();
+        let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
+        if let Some(p) = dataset.meta_mut().provenance.as_mut() {
+            p.config["medium"] = serde_json::json!({
+                "training": report,
+                "recorded_return_mean": mean,
+            });
+        }
+    }
     Ok(Collected {
-        dataset: Dataset::from_columns(cols, meta)?,
+        dataset,
         attempts,
         medium,
     })
-}
-
-/// The return of every episode in `c` (ids are contiguous, in order).
-fn episode_returns(c: &Columns) -> Vec<f64> {
-    let mut out: Vec<f64> = Vec::new();
-    let mut last = None;
-    for (&e, &r) in c.episode.iter().zip(&c.reward) {
-        if last != Some(e) {
-            out.push(0.0);
-            last = Some(e);
-        }
-        *out.last_mut().expect("just pushed") += r as f64;
-    }
-    out
 }
 
 fn run_episode(

@@ -127,7 +127,7 @@ pub fn reference_returns(spec: &EnvSpec) -> Option<(f64, f64)> {
 /// The default target of `spec`: a third of the way from the random to the expert
 /// reference return, i.e. a D4RL-normalised score of 33⅓ (D4RL's medium policies reach
 /// about a third of expert). Hopper-v5 ≈ 1064.6, HalfCheetah-v5 ≈ 3858.2, Walker2d-v5 ≈
-/// 1532.2 (within 5 % of a third of the expert score, as the random returns are near 0);
+/// 1531.9 (within 5 % of a third of the expert score, as the random returns are near 0);
 /// ToyBandit-v0 ≈ 0.663, where uniform play already earns half the peak.
 pub fn default_target(spec: &EnvSpec) -> Option<f64> {
     reference_returns(spec).map(|(lo, hi)| lo + (hi - lo) / 3.0)

@@ -454,3 +454,49 @@ fn medium_needs_box_actions_and_a_reachable_target() {
         assert!(r.stdout.contains(flag), "{flag}: {}", r.stdout);
     }
 }
+
+/// Every MuJoCo task goes through `--policy medium` (a tiny SAC for 300 steps: a smoke
+/// test of the plumbing, not of learning) and records its default target.
+#[test]
+fn medium_runs_on_every_mujoco_task_with_its_default_target() {
+    let d = Dir::new();
+    std::fs::write(
+        d.path("tiny.toml"),
+        "hidden = [16]\nwarmup_steps = 100\neval_every = 200\neval_episodes = 1\n\n[sac]\nbatch_size = 16\n",
+    )
+    .unwrap();
+    for (env, target) in [
+        ("Hopper-v5", 1064.6),
+        ("HalfCheetah-v5", 3858.2),
+        ("Walker2d-v5", 1531.9),
+    ] {
+        let out = format!("{env}.parquet");
+        d.expect(
+            0,
+            &[
+                "dataset",
+                "collect",
+                "--env",
+                env,
+                "--policy",
+                "medium",
+                "--config",
+                "tiny.toml",
+                "--max-env-steps",
+                "300",
+                "--episodes",
+                "1",
+                "-o",
+                &out,
+            ],
+        );
+        d.expect(0, &["dataset", "validate", &out]);
+        let ds = o2o_datasets::read_parquet(&d.path(&out)).unwrap().dataset;
+        assert_eq!((ds.meta().env.as_str(), ds.episodes().len()), (env, 1));
+        let c = &ds.meta().provenance.as_ref().unwrap().config;
+        let t = c["collect"]["policy"]["target_return"].as_f64().unwrap();
+        assert!((t - target).abs() < 0.05, "{env}: {t}");
+        let e = &c["medium"]["training"]["evaluations"];
+        assert_eq!(e.as_array().map(Vec::len), Some(2), "{env}: {e}");
+    }
+}
