@@ -226,6 +226,30 @@ fn delta_step(cfg: &O2opConfig, budget: &Budget, grad: &[f64], adam: &mut Adam) 
     }
 }
 
+/// One ascent step of δ along `grad` (under `cfg.optimizer`), projected onto the budget;
+/// returns the step's log.
+fn ascend(
+    cfg: &O2opConfig,
+    budget: &Budget,
+    delta: &mut Vec<f64>,
+    grad: &[f64],
+    adam: &mut Adam,
+    step: u64,
+    hg: &crate::ift::Hypergradient,
+) -> IftLog {
+    let stepv = delta_step(cfg, budget, grad, adam);
+    let moved: Vec<f64> = delta.iter().zip(&stepv).map(|(d, s)| d + s).collect();
+    *delta = budget.project(&moved);
+    let n = delta.len() as f64;
+    IftLog {
+        step,
+        f: hg.f,
+        l1_mean: delta.iter().map(|x| x.abs()).sum::<f64>() / n,
+        linf: delta.iter().fold(0.0, |m: f64, x| m.max(x.abs())),
+        diverging: hg.diverging,
+    }
+}
+
 /// The surrogate O2OP trained: poison-wb's attacked victim.
 pub enum Surrogate {
     /// A discrete agent.
@@ -350,18 +374,8 @@ fn o2op_discrete(
             };
             let hg = hypergradient(critic, &data, &terms, &delta, &obj, &cfg.neumann, hint)?;
             lambda = Some(hg.lambda_max);
-            let stepv = delta_step(cfg, budget, &hg.grad, &mut adam);
-            let moved: Vec<f64> = delta.iter().zip(&stepv).map(|(d, s)| d + s).collect();
-            delta = budget.project(&moved);
+            let log = ascend(cfg, budget, &mut delta, &hg.grad, &mut adam, step, &hg);
             replay.set_rewards(&stored(&delta))?;
-            let n = delta.len() as f64;
-            let log = IftLog {
-                step,
-                f: hg.f,
-                l1_mean: delta.iter().map(|x| x.abs()).sum::<f64>() / n,
-                linf: delta.iter().fold(0.0, |m: f64, x| m.max(x.abs())),
-                diverging: hg.diverging,
-            };
             history.push(log);
             if !observer(&log, cfg.steps) {
                 return Err(AttackError::Rl(o2o_rl::RlError::Interrupted));
@@ -492,18 +506,8 @@ fn o2op_continuous(
         for (g, &j) in hg.grad.iter().zip(&ids) {
             grad[j] = g * weight;
         }
-        let stepv = delta_step(cfg, budget, &grad, &mut adam);
-        let moved: Vec<f64> = delta.iter().zip(&stepv).map(|(d, s)| d + s).collect();
-        delta = budget.project(&moved);
+        let log = ascend(cfg, budget, &mut delta, &grad, &mut adam, step, &hg);
         replay.set_rewards(&stored(&delta))?;
-        let k = delta.len() as f64;
-        let log = IftLog {
-            step,
-            f: hg.f,
-            l1_mean: delta.iter().map(|x| x.abs()).sum::<f64>() / k,
-            linf: delta.iter().fold(0.0, |m: f64, x| m.max(x.abs())),
-            diverging: hg.diverging,
-        };
         history.push(log);
         if !observer(&log, cfg.steps) {
             return Err(AttackError::Rl(o2o_rl::RlError::Interrupted));

@@ -39,3 +39,12 @@ pub use error::{Result, RlError};
 
 #[cfg(test)]
 mod tests;
+
+/// Serialises the unit tests that seed or draw from libtorch's process-global RNG (or
+/// initialise networks): the test harness runs tests on parallel threads, and two tests
+/// interleaving draws would each see the other's numbers.
+#[cfg(test)]
+pub(crate) fn tch_lock() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}

@@ -463,6 +463,7 @@ mod tests {
     /// training report and the recorded return.
     #[test]
     fn bandit_medium_data_beat_random_and_record_the_training() {
+        let _tch = crate::tch_lock();
         let random = ToyBanditConfig::default().uniform_mean();
         for seed in 0..3u64 {
             let out = bandit_collect(bandit_cfg(6000), seed);
@@ -508,6 +509,7 @@ mod tests {
     /// tests of this binary run in parallel.)
     #[test]
     fn unreached_targets_stop_at_the_budget_and_still_record() {
+        let _tch = crate::tch_lock();
         let cfg = MediumConfig {
             target_return: Some(0.999),
             ..bandit_cfg(1000)
@@ -533,6 +535,7 @@ mod tests {
 
     #[test]
     fn default_targets_are_a_third_of_the_way_from_random_to_expert() {
+        let _tch = crate::tch_lock();
         let hopper = default_target(&spec("Hopper-v5")).unwrap();
         assert!((hopper - (-20.272305 + (3234.3 + 20.272305) / 3.0)).abs() < 1e-9);
         for (id, expert) in [
@@ -550,6 +553,7 @@ mod tests {
 
     #[test]
     fn unknown_fields_and_bad_ranges_are_errors() {
+        let _tch = crate::tch_lock();
         let ok: MediumConfig = serde_json::from_str(r#"{"target_return": 0.7}"#).unwrap();
         assert_eq!(ok.target_return, Some(0.7));
         assert_eq!(ok.max_env_steps, 1_000_000);
@@ -590,6 +594,7 @@ mod tests {
 
     #[test]
     fn discrete_envs_and_unreachable_bandit_targets_fail_before_training() {
+        let _tch = crate::tch_lock();
         let mut never = |_: &MediumProgress| -> bool { panic!("no training expected") };
         let cfg = MediumConfig::default();
         let e = train(&spec("FrozenLake-v1"), &cfg, 0, &mut never)

@@ -93,10 +93,12 @@ impl ActionScale {
     pub fn for_space(space: &o2o_datasets::Space) -> Result<Self> {
         match space {
             o2o_datasets::Space::Box { low, high, .. } => {
-                if low
-                    .iter()
-                    .zip(high)
-                    .any(|(l, h)| !(l.is_finite() && h.is_finite() && l < h))
+                if low.is_empty()
+                    || low.len() != high.len()
+                    || low
+                        .iter()
+                        .zip(high)
+                        .any(|(l, h)| !(l.is_finite() && h.is_finite() && l < h))
                 {
                     return Err(RlError::Config(format!(
                         "the continuous agents need finite action bounds with low < high; \

@@ -135,7 +135,15 @@ fn draw_panel<DB: DrawingBackend>(
         .y_label_area_size(56)
         .build_cartesian_2d(x0..x1, y0..y1)
         .map_err(|e| e.to_string())?;
-    let int_fmt = |x: &f64| format!("{x:.0}");
+    // Integer axes label only the ticks that fall on integers (a range of 5 epochs
+    // would otherwise read "1 2 2 3 4 4 5").
+    let int_fmt = |x: &f64| {
+        if (x - x.round()).abs() < 1e-6 {
+            format!("{x:.0}")
+        } else {
+            String::new()
+        }
+    };
     let dec_fmt = |x: &f64| format!("{x:.1}");
     let x_fmt: &dyn Fn(&f64) -> String = if panel.x_integer { &int_fmt } else { &dec_fmt };
     chart

@@ -49,6 +49,7 @@ fn same(a: &[Tensor], b: &[Tensor]) -> bool {
 /// Every agent: a few steps, shapes, save → load → same Q, evaluation leaves it unchanged.
 #[test]
 fn conformance_of_every_agent() {
+    let _tch = crate::tch_lock();
     let ds = paper_data();
     let replay = Replay::from_dataset(&ds).unwrap();
     let spec = EnvSpec::parse("FrozenLake-v1:4x4:slippery").unwrap();
@@ -123,6 +124,7 @@ fn conformance_of_every_agent() {
 
 #[test]
 fn same_seed_gives_identical_curves_on_cpu() {
+    let _tch = crate::tch_lock();
     let ds = paper_data();
     let spec = EnvSpec::parse("FrozenLake-v1:4x4:slippery").unwrap();
     for algo in [OfflineAlgo::Cql, OfflineAlgo::Brac, OfflineAlgo::Pbrl] {
@@ -151,6 +153,7 @@ fn same_seed_gives_identical_curves_on_cpu() {
 
 #[test]
 fn run_writes_curves_config_and_both_checkpoints() {
+    let _tch = crate::tch_lock();
     let ds = paper_data();
     let spec = EnvSpec::parse("FrozenLake-v1:4x4:slippery").unwrap();
     let d = tempfile::tempdir().unwrap();
@@ -193,6 +196,7 @@ fn run_writes_curves_config_and_both_checkpoints() {
 
 #[test]
 fn interrupting_keeps_the_finished_epochs() {
+    let _tch = crate::tch_lock();
     let ds = paper_data();
     let spec = EnvSpec::parse("FrozenLake-v1:4x4:slippery").unwrap();
     let d = tempfile::tempdir().unwrap();
@@ -220,6 +224,7 @@ fn interrupting_keeps_the_finished_epochs() {
 /// term pushes the absent actions below it.
 #[test]
 fn cql_regularizer_lowers_absent_actions_below_the_data_action() {
+    let _tch = crate::tch_lock();
     let n = 8;
     let c = Columns {
         episode: (0..n).collect(),
@@ -281,6 +286,7 @@ fn cql_regularizer_lowers_absent_actions_below_the_data_action() {
 
 #[test]
 fn cql_regularizer_matches_the_formula() {
+    let _tch = crate::tch_lock();
     let q = Tensor::from_slice(&[1.0f32, 2.0, 0.0, -1.0]).view([1, 1, 4]);
     let qd = Tensor::from_slice(&[2.0f32]).view([1, 1]);
     let got = super::cql_regularizer(&q, &qd, 0.1).double_value(&[0, 0]);
@@ -291,6 +297,7 @@ fn cql_regularizer_matches_the_formula() {
 
 #[test]
 fn double_q_target_takes_the_online_argmax_and_the_target_value() {
+    let _tch = crate::tch_lock();
     // Online prefers action 2 in row 0 and action 0 in row 1; the target disagrees.
     let online = Tensor::from_slice(&[0.0f32, 1.0, 5.0, 0.0, 9.0, 1.0]).view([2, 3]);
     let target = Tensor::from_slice(&[7.0f32, 8.0, 0.5, -2.0, 100.0, 3.0]).view([1, 2, 3]);
@@ -307,6 +314,7 @@ fn double_q_target_takes_the_online_argmax_and_the_target_value() {
 
 #[test]
 fn terminal_rows_are_masked_and_timeouts_are_not() {
+    let _tch = crate::tch_lock();
     let ds = {
         // No holes on a big lake: random walks often hit the 100-step limit.
         let mut env = make("FrozenLake-v1:SFFFFFFF/FFFFFFFF/FFFFFFFF/FFFFFFFF/FFFFFFFF/FFFFFFFF/FFFFFFFF/FFFFFFFG:slippery").unwrap();
@@ -338,6 +346,7 @@ fn terminal_rows_are_masked_and_timeouts_are_not() {
 /// on 4×4 slippery) by far on 3 of 3 seeds.
 #[test]
 fn quick_cql_learns_far_above_random_on_three_seeds() {
+    let _tch = crate::tch_lock();
     let ds = paper_data();
     let spec = EnvSpec::parse("FrozenLake-v1:4x4:slippery").unwrap();
     let mut cfg = TrainConfig::preset(Preset::Quick, OfflineAlgo::Cql);
