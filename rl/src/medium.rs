@@ -350,9 +350,10 @@ pub fn train(
             report(observer, env_steps, cfg, target, evaluation)?;
         }
     }
-    let last_evaluation = *evaluations
-        .last()
-        .expect("max_env_steps > warmup_steps: the budget's last step evaluates");
+    // `check` keeps max_env_steps > warmup_steps, so the budget's last step evaluated.
+    let last_evaluation = *evaluations.last().ok_or_else(|| {
+        RlError::Config("medium: the SAC budget ended before its first evaluation".into())
+    })?;
     let temperature = sac.actor_critic().temperature();
     Ok((
         MediumPolicy {
