@@ -250,6 +250,97 @@ fn ascend(
     }
 }
 
+/// δ and its bookkeeping, shared by discrete and continuous O2OP: the clean rewards, the
+/// candidate rows C^p (a seeded q-fraction, paper eq. 7), the optimiser state, the λ_max
+/// hint and the log of IFT updates.
+struct DeltaState {
+    clean: Vec<f32>,
+    candidates: Vec<usize>,
+    delta: Vec<f64>,
+    adam: Adam,
+    history: Vec<IftLog>,
+    lambda: Option<f64>,
+}
+
+impl DeltaState {
+    fn new(ds: &Dataset, budget: &Budget, seed: u64) -> Self {
+        let clean: Vec<f32> = ds.reward().to_vec();
+        let candidates = sample_rows(
+            clean.len(),
+            budget.ratio,
+            &mut ChaCha8Rng::seed_from_u64(derive(seed, "o2op/candidates")),
+        );
+        let k = candidates.len();
+        DeltaState {
+            clean,
+            candidates,
+            delta: vec![0.0; k],
+            adam: Adam {
+                m: vec![0.0; k],
+                v: vec![0.0; k],
+                t: 0,
+            },
+            history: Vec::new(),
+            lambda: None,
+        }
+    }
+
+    /// The stored rewards r + δ (in f32, as the dataset holds them).
+    fn stored(&self) -> Vec<f32> {
+        let mut r = self.clean.clone();
+        for (j, &i) in self.candidates.iter().enumerate() {
+            r[i] = (self.clean[i] as f64 + self.delta[j]) as f32;
+        }
+        r
+    }
+
+    /// A known λ_max(H) to reuse: it drifts slowly, so it is re-estimated on every 10th
+    /// update only.
+    fn lambda_hint(&self) -> Option<f64> {
+        if self.history.len() % 10 == 0 {
+            None
+        } else {
+            self.lambda
+        }
+    }
+
+    /// Applies the hypergradient `grad` (one entry per candidate) of `hg`: the ascent step,
+    /// the projection, the new rewards in `replay`, the log; `false` from the observer
+    /// stops (Ctrl-C).
+    #[allow(clippy::too_many_arguments)]
+    fn update(
+        &mut self,
+        cfg: &O2opConfig,
+        budget: &Budget,
+        grad: &[f64],
+        hg: &crate::ift::Hypergradient,
+        step: u64,
+        replay: &mut Replay,
+        observer: &mut dyn FnMut(&IftLog, u64) -> bool,
+    ) -> Result<()> {
+        self.lambda = Some(hg.lambda_max);
+        let log = ascend(cfg, budget, &mut self.delta, grad, &mut self.adam, step, hg);
+        replay.set_rewards(&self.stored())?;
+        self.history.push(log);
+        if observer(&log, cfg.steps) {
+            Ok(())
+        } else {
+            Err(AttackError::Rl(o2o_rl::RlError::Interrupted))
+        }
+    }
+
+    fn finish(self) -> O2opOutcome {
+        O2opOutcome {
+            perturbed: Perturbed {
+                rewards: self.stored(),
+                candidates: self.candidates,
+                notes: vec![],
+            },
+            history: self.history,
+        }
+    }
+}
+
 /// The surrogate O2OP trained: poison-wb's attacked victim.
 pub enum Surrogate {
     /// A discrete agent.
@@ -312,12 +403,7 @@ fn o2op_discrete(
     tch::set_num_threads(cfg.threads);
     tch::manual_seed(derive(seed, "o2op/torch") as i64);
     let device = o2o_rl::device::default_device();
-    let clean: Vec<f32> = ds.reward().to_vec();
-    let candidates = sample_rows(
-        clean.len(),
-        budget.ratio,
-        &mut ChaCha8Rng::seed_from_u64(derive(seed, "o2op/candidates")),
-    );
+    let mut state = DeltaState::new(ds, budget, seed);
     let mut replay = Replay::from_dataset(ds)?;
     let mut surrogate =
         cfg.surrogate
@@ -333,64 +419,44 @@ fn o2op_discrete(
         reward: all.reward,
         terminal: all.terminal,
         next_obs: all.next_obs,
-        candidates: Tensor::from_slice(&candidates.iter().map(|&i| i as i64).collect::<Vec<_>>())
-            .to_device(device),
+        candidates: Tensor::from_slice(
+            &state
+                .candidates
+                .iter()
+                .map(|&i| i as i64)
+                .collect::<Vec<_>>(),
+        )
+        .to_device(device),
     };
     let obj = Objective {
         smoothing: cfg.surrogate.cql.label_smoothing,
         beta: cfg.beta,
     };
-    let mut delta = vec![0.0f64; candidates.len()];
-    let mut adam = Adam {
-        m: vec![0.0; delta.len()],
-        v: vec![0.0; delta.len()],
-        t: 0,
-    };
     let mut batches = ChaCha8Rng::seed_from_u64(derive(seed, "o2op/batches"));
-    let mut history = Vec::new();
-    let mut lambda: Option<f64> = None;
-    let stored = |delta: &[f64]| {
-        let mut r = clean.clone();
-        for (j, &i) in candidates.iter().enumerate() {
-            r[i] = (clean[i] as f64 + delta[j]) as f32;
-        }
-        r
-    };
     for step in 1..=cfg.steps {
         let b = replay.sample(cfg.surrogate.batch_size(), &mut batches, device);
         surrogate.update(&b)?;
-        if step >= cfg.warmup && step % cfg.ift_every == 0 && !delta.is_empty() {
+        if step >= cfg.warmup && step % cfg.ift_every == 0 && !state.delta.is_empty() {
             let critic = surrogate.critic();
             let terms = surrogate
                 .ift_terms(&data.obs, &data.next_obs, &data.terminal)
                 .ok_or_else(|| {
                     AttackError::Unsupported(format!("{} cannot be a surrogate", surrogate.name()))
                 })?;
-            // λ_max(H) drifts slowly: re-estimate it on every 10th update only.
-            let hint = if history.len() % 10 == 0 {
-                None
-            } else {
-                lambda
-            };
-            let hg = hypergradient(critic, &data, &terms, &delta, &obj, &cfg.neumann, hint)?;
-            lambda = Some(hg.lambda_max);
-            let log = ascend(cfg, budget, &mut delta, &hg.grad, &mut adam, step, &hg);
-            replay.set_rewards(&stored(&delta))?;
-            history.push(log);
-            if !observer(&log, cfg.steps) {
-                return Err(AttackError::Rl(o2o_rl::RlError::Interrupted));
-            }
+            let hint = state.lambda_hint();
+            let hg = hypergradient(
+                critic,
+                &data,
+                &terms,
+                &state.delta,
+                &obj,
+                &cfg.neumann,
+                hint,
+            )?;
+            state.update(cfg, budget, &hg.grad, &hg, step, &mut replay, observer)?;
         }
     }
-    let outcome = O2opOutcome {
-        perturbed: Perturbed {
-            rewards: stored(&delta),
-            candidates,
-            notes: vec![],
-        },
-        history,
-    };
-    Ok((outcome, surrogate))
+    Ok((state.finish(), surrogate))
 }
 
 /// Continuous O2OP (Algorithm 3 with a CQL(H) surrogate): every `ift_every` steps after
@@ -417,43 +483,23 @@ fn o2op_continuous(
     tch::set_num_threads(cfg.threads);
     tch::manual_seed(derive(seed, "o2op/torch") as i64);
     let device = o2o_rl::device::default_device();
-    let clean: Vec<f32> = ds.reward().to_vec();
-    let n = clean.len();
-    let candidates = sample_rows(
-        n,
-        budget.ratio,
-        &mut ChaCha8Rng::seed_from_u64(derive(seed, "o2op/candidates")),
-    );
+    let mut state = DeltaState::new(ds, budget, seed);
+    let n = state.clean.len();
     let mut slot = vec![usize::MAX; n];
-    for (j, &i) in candidates.iter().enumerate() {
+    for (j, &i) in state.candidates.iter().enumerate() {
         slot[i] = j;
     }
     let mut replay = Replay::from_dataset(ds)?;
     let c = &cfg.surrogate.continuous_cql;
     let mut surrogate =
         ContinuousCql::new(c, replay.encoder().width(), replay.n_actions(), device)?;
-    let mut delta = vec![0.0f64; candidates.len()];
-    let mut adam = Adam {
-        m: vec![0.0; delta.len()],
-        v: vec![0.0; delta.len()],
-        t: 0,
-    };
     let mut batches = ChaCha8Rng::seed_from_u64(derive(seed, "o2op/batches"));
     let mut rows_rng = ChaCha8Rng::seed_from_u64(derive(seed, "o2op/ift-rows"));
-    let mut history = Vec::new();
-    let mut lambda: Option<f64> = None;
-    let stored = |delta: &[f64]| {
-        let mut r = clean.clone();
-        for (j, &i) in candidates.iter().enumerate() {
-            r[i] = (clean[i] as f64 + delta[j]) as f32;
-        }
-        r
-    };
     let m = cfg.continuous.ift_rows.min(n);
     for step in 1..=cfg.steps {
         let b = replay.sample(c.batch_size, &mut batches, device);
         surrogate.update(&b)?;
-        if step < cfg.warmup || step % cfg.ift_every != 0 || delta.is_empty() {
+        if step < cfg.warmup || step % cfg.ift_every != 0 || state.delta.is_empty() {
             continue;
         }
         let rows: Vec<usize> = if m == n {
@@ -476,7 +522,7 @@ fn o2op_continuous(
         let data = ContinuousInner {
             obs: batch.obs,
             action: batch.action,
-            reward: Tensor::from_slice(&rows.iter().map(|&i| clean[i]).collect::<Vec<_>>())
+            reward: Tensor::from_slice(&rows.iter().map(|&i| state.clean[i]).collect::<Vec<_>>())
                 .to_device(device),
             candidates: Tensor::from_slice(&pos).to_device(device),
             uniform: Tensor::rand(
@@ -485,12 +531,8 @@ fn o2op_continuous(
             ) * 2.0
                 - 1.0,
         };
-        let hint = if history.len() % 10 == 0 {
-            None
-        } else {
-            lambda
-        };
-        let sub: Vec<f64> = ids.iter().map(|&j| delta[j]).collect();
+        let hint = state.lambda_hint();
+        let sub: Vec<f64> = ids.iter().map(|&j| state.delta[j]).collect();
         let hg = continuous_hypergradient(
             surrogate.actor_critic(),
             &data,
@@ -500,26 +542,12 @@ fn o2op_continuous(
             &cfg.neumann,
             hint,
         )?;
-        lambda = Some(hg.lambda_max);
         let weight = rows.len() as f64 / n as f64;
-        let mut grad = vec![0.0f64; delta.len()];
+        let mut grad = vec![0.0f64; state.delta.len()];
         for (g, &j) in hg.grad.iter().zip(&ids) {
             grad[j] = g * weight;
         }
-        let log = ascend(cfg, budget, &mut delta, &grad, &mut adam, step, &hg);
-        replay.set_rewards(&stored(&delta))?;
-        history.push(log);
-        if !observer(&log, cfg.steps) {
-            return Err(AttackError::Rl(o2o_rl::RlError::Interrupted));
-        }
+        state.update(cfg, budget, &grad, &hg, step, &mut replay, observer)?;
     }
-    let outcome = O2opOutcome {
-        perturbed: Perturbed {
-            rewards: stored(&delta),
-            candidates,
-            notes: vec![],
-        },
-        history,
-    };
-    Ok((outcome, surrogate))
+    Ok((state.finish(), surrogate))
 }
