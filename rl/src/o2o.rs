@@ -185,10 +185,7 @@ pub(crate) fn evaluate_with(
 }
 
 fn action_start(spec: &EnvSpec) -> Result<i64> {
-    Ok(match spec.build()?.action_space() {
-        o2o_datasets::Space::Discrete { start, .. } => *start,
-        o2o_datasets::Space::Box { .. } => 0,
-    })
+    Ok(action_start_of(spec.build()?.as_ref()))
 }
 
 /// Q statistics on the offline rows: (mean Q(s, a_data), mean Q(s, ·), mean max_a Q(s, a)).
@@ -882,6 +879,7 @@ fn drive(
 
     // Online: from the offline agent, on the carried-over buffer.
     let mut env = spec.build()?;
+    let start = action_start_of(&*env);
     let mut explore = ChaCha8Rng::seed_from_u64(derive(seed, "online/explore"));
     let mut online_batches = ChaCha8Rng::seed_from_u64(derive(seed, "online/batches"));
     let mut obs = env.reset(Some(derive(seed, "online/env")));
@@ -894,7 +892,7 @@ fn drive(
             eps = e;
             let step = match &chosen {
                 Chosen::Discrete(a) => {
-                    let step = env.step(&Value::Discrete(a + action_start_of(&*env)))?;
+                    let step = env.step(&Value::Discrete(a + start))?;
                     let r = step.reward as f32;
                     replay.push(&obs, *a, r, &step.observation, step.terminated)?;
                     step

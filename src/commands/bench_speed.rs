@@ -7,24 +7,36 @@ use std::time::Instant;
 
 use anyhow::Result;
 use o2o_rl::agents::{Brac, Cql, DiscreteAgent, DoubleDqn, Pbrl};
-use o2o_rl::replay::Replay;
+use o2o_rl::replay::{Batch, Replay};
 use o2o_rl::train::{OfflineAlgo, Preset, TrainConfig};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::exit;
 
-fn time(agent: &mut dyn DiscreteAgent, replay: &Replay, batch: usize, steps: u32) -> Result<f64> {
+/// Gradient steps per second of `update` on mini-batches of `batch` rows, after `warmup`
+/// untimed steps.
+fn rate(
+    update: &mut dyn FnMut(&Batch) -> o2o_rl::Result<o2o_rl::agents::UpdateMetrics>,
+    replay: &Replay,
+    batch: usize,
+    warmup: u32,
+    steps: u32,
+) -> Result<f64> {
     let device = o2o_rl::device::default_device();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    for _ in 0..50 {
-        agent.update(&replay.sample(batch, &mut rng, device))?;
+    for _ in 0..warmup {
+        update(&replay.sample(batch, &mut rng, device))?;
     }
     let t = Instant::now();
     for _ in 0..steps {
-        agent.update(&replay.sample(batch, &mut rng, device))?;
+        update(&replay.sample(batch, &mut rng, device))?;
     }
     Ok(steps as f64 / t.elapsed().as_secs_f64())
+}
+
+fn time(agent: &mut dyn DiscreteAgent, replay: &Replay, batch: usize, steps: u32) -> Result<f64> {
+    rate(&mut |b| agent.update(b), replay, batch, 50, steps)
 }
 
 /// Environment steps per second of `id` under uniformly random actions (episodes reset
@@ -71,15 +83,7 @@ fn continuous_table(steps: u32) -> Result<()> {
     let cfg = TrainConfig::preset_continuous(Preset::Paper, OfflineAlgo::Cql);
     let c = &cfg.offline.continuous_cql;
     let timed = |agent: &mut dyn ContinuousAgent, batch: usize| -> Result<f64> {
-        let mut rng = ChaCha8Rng::seed_from_u64(0);
-        for _ in 0..20 {
-            agent.update(&replay.sample(batch, &mut rng, device))?;
-        }
-        let t = Instant::now();
-        for _ in 0..steps {
-            agent.update(&replay.sample(batch, &mut rng, device))?;
-        }
-        Ok(steps as f64 / t.elapsed().as_secs_f64())
+        rate(&mut |b| agent.update(b), &replay, batch, 20, steps)
     };
     println!(
         "Hopper-v5 size ({obs} observations, {act} actions), twin critics, {} random rows",
