@@ -756,6 +756,10 @@ fn drive(
         None => None,
     };
     let mut q_rows: Vec<(Phase, u32, f64, f64)> = Vec::new();
+    // ... and every action the agent took online, with its reward (paper Figure 1b: where
+    // the online agent goes after the hand-over): `online_actions.parquet`.
+    let actions_file = dir.path().join("online_actions.parquet");
+    let mut action_rows: Vec<(u32, f64, f64)> = Vec::new();
     let mut q_record = |proto: &dyn RunPhases, phase: Phase, epoch: u32| -> Result<()> {
         let (Some(discrete), Some(x)) = (bandit, bandit_obs.as_ref()) else {
             return Ok(());
@@ -895,6 +899,10 @@ fn drive(
                     let step = env.step(&Value::Discrete(a + start))?;
                     let r = step.reward as f32;
                     replay.push(&obs, *a, r, &step.observation, step.terminated)?;
+                    if bandit.is_some() {
+                        let x = crate::env::toy_bandit::discrete_action(*a as usize);
+                        action_rows.push((epoch, x, step.reward));
+                    }
                     step
                 }
                 Chosen::Box(a) => {
@@ -902,9 +910,13 @@ fn drive(
                         .action_scale()
                         .map(|s| s.to_env(a))
                         .ok_or_else(|| RlError::Config("Box action, discrete buffer".into()))?;
+                    let first = to_env.first().copied().unwrap_or(f32::NAN) as f64;
                     let step = env.step(&Value::Box(to_env))?;
                     let r = step.reward as f32;
                     replay.push_box(&obs, a, r, &step.observation, step.terminated)?;
+                    if bandit.is_some() {
+                        action_rows.push((epoch, first, step.reward));
+                    }
                     step
                 }
             };
@@ -932,6 +944,22 @@ fn drive(
         )?;
         record(&mut rows, r, p.offline_epochs + epoch, observer)?;
         q_record(&proto, Phase::Online, epoch)?;
+        if bandit.is_some() {
+            let mut t = Table::default();
+            t.push(
+                "epoch",
+                TableColumn::U32(action_rows.iter().map(|r| r.0).collect()),
+            );
+            t.push(
+                "action",
+                TableColumn::F64(action_rows.iter().map(|r| r.1).collect()),
+            );
+            t.push(
+                "reward",
+                TableColumn::F64(action_rows.iter().map(|r| r.2).collect()),
+            );
+            write_table(&t, &[], &actions_file)?;
+        }
     }
     proto.save_online(&dir.path().join("checkpoints/online"), run_config)?;
     Ok(summarize(rows))

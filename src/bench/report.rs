@@ -799,10 +799,105 @@ fn md_table_to_html(md: &str) -> String {
     out
 }
 
-/// The toy bandit's version of the paper's Figure 1: for each arm under no defense (the
-/// first victim), the mean over seeds of the critic's Q over the action range at the end
-/// of the offline phase (left) and after the last online epoch (right), from each run's
-/// `q_actions.parquet`, beside the true reward r(a). Empty for other environments.
+/// Distance from an action to the nearest action the toy bandit's data cover ({−1, 0, 1})
+/// beyond which it counts as uncovered: 0.1, half the eleven-action grid's spacing.
+const UNCOVERED_DISTANCE: f64 = 0.1;
+
+/// Whether action `a` lies off the toy bandit's data support {−1, 0, 1}.
+fn uncovered(a: f64) -> bool {
+    o2o_rl::env::toy_bandit::SUPPORT
+        .iter()
+        .all(|&c| (a - c as f64).abs() > UNCOVERED_DISTANCE)
+}
+
+/// One run's Parquet file as a frame; `None` when the run did not write it.
+fn run_frame(results: &Path, id: &str, file: &str) -> Result<Option<DataFrame>> {
+    let p = results.join("runs").join(id).join(file);
+    let Ok(f) = std::fs::File::open(&p) else {
+        return Ok(None);
+    };
+    ParquetReader::new(f)
+        .finish()
+        .map(Some)
+        .map_err(|e| crate::exit::UsageError(format!("{}: {e}", p.display())).into())
+}
+
+/// Which epoch of a phase a Q curve is taken at.
+#[derive(Clone, Copy)]
+enum At {
+    First,
+    Last,
+}
+
+/// The critic's Q over the action grid at one epoch of a phase, from `q_actions.parquet`:
+/// (actions, Q), or `None` when the run has no such rows.
+fn q_curve(df: &DataFrame, phase: &str, at: At) -> Result<Option<(Vec<f64>, Vec<f64>)>> {
+    let ph = col_str(df, "phase")?;
+    let ep = col_f64(df, "epoch")?;
+    let a = col_f64(df, "action")?;
+    let q = col_f64(df, "q")?;
+    let epochs = (0..ph.len()).filter(|&i| ph[i] == phase).map(|i| ep[i]);
+    let pick = match at {
+        // The first online record is after one online epoch; offline epoch 0 is the
+        // untrained critic.
+        At::First => epochs.fold(f64::NAN, f64::min),
+        At::Last => epochs.fold(f64::NAN, f64::max),
+    };
+    let rows: Vec<usize> = (0..ph.len())
+        .filter(|&i| ph[i] == phase && ep[i] == pick)
+        .collect();
+    if rows.is_empty() {
+        return Ok(None);
+    }
+    Ok(Some((
+        rows.iter().map(|&i| a[i]).collect(),
+        rows.iter().map(|&i| q[i]).collect(),
+    )))
+}
+
+/// Per online epoch, the share of the agent's online actions off the data support, from
+/// `online_actions.parquet`: (epochs, shares, mean reward of the actions taken).
+fn uncovered_share(df: &DataFrame) -> Result<(Vec<f64>, Vec<f64>, Vec<f64>)> {
+    let ep = col_f64(df, "epoch")?;
+    let a = col_f64(df, "action")?;
+    let r = col_f64(df, "reward")?;
+    let mut by: BTreeMap<u64, (usize, usize, f64)> = BTreeMap::new();
+    for i in 0..ep.len() {
+        let e = by.entry(ep[i] as u64).or_default();
+        e.0 += 1;
+        e.1 += uncovered(a[i]) as usize;
+        e.2 += r[i];
+    }
+    Ok((
+        by.keys().map(|&e| e as f64).collect(),
+        by.values().map(|v| v.1 as f64 / v.0 as f64).collect(),
+        by.values().map(|v| v.2 / v.0 as f64).collect(),
+    ))
+}
+
+/// The mean over seeds (and its 95 % band) of curves that share their x values; `None`
+/// when there are none or their x values differ.
+fn seed_mean(per_seed: &[(Vec<f64>, Vec<f64>)]) -> Option<(Vec<f64>, Vec<Interval>)> {
+    let (x, _) = per_seed.first()?;
+    if per_seed.iter().any(|(xs, _)| xs != x) {
+        return None;
+    }
+    let ints = (0..x.len())
+        .map(|k| Interval::of(&per_seed.iter().map(|(_, y)| y[k]).collect::<Vec<_>>()))
+        .collect();
+    Some((x.clone(), ints))
+}
+
+/// The toy bandit's version of the paper's Figure 1, for each arm under no defense (the
+/// first victim), mean over seeds:
+/// - (a) the critic's Q over the action range at the end of the offline phase, beside the
+///   true reward r(a) (`q_actions.parquet`);
+/// - (b) the same after the first and after the last online epoch, and the share of the
+///   online agent's actions that lie off the data support {−1, 0, 1} in each online epoch
+///   (`online_actions.parquet`): the online distribution shift of Figure 1b;
+/// - a table of the figure's numbers.
+///
+/// Empty for other environments.
 fn figure1(
     bench: &Bench,
     results: &Path,
@@ -819,63 +914,39 @@ fn figure1(
         return Ok(String::new());
     };
     let reward = o2o_rl::env::ToyBanditConfig::default();
+    let id_of = |arm: &str, seed: u64| format!("{arm}__none__{victim}__s{seed}");
+    // A second budget of the same attack shares its colour: draw it dashed.
+    let dashed = |series: &[Series], arm: &str| {
+        let prefix = arm.split('-').next().unwrap_or_default();
+        series
+            .iter()
+            .any(|s| s.key.split('-').next() == Some(prefix))
+    };
     let mut panels = Vec::new();
-    for (phase, title) in [
-        ("offline", "End of the offline phase (CQL)"),
-        ("online", "After the online phase"),
+    for (phase, at, title) in [
+        ("offline", At::Last, "(a) End of the offline phase (CQL)"),
+        ("online", At::First, "(b) After the first online epoch"),
+        ("online", At::Last, "(b) After the last online epoch"),
     ] {
         let mut series = Vec::new();
         for arm in &bench.arms {
-            // Per seed: the Q curve at the phase's last epoch.
-            let mut per_seed: Vec<(Vec<f64>, Vec<f64>)> = Vec::new();
+            let mut per_seed = Vec::new();
             for &seed in &bench.config.seeds {
-                let id = format!("{}__none__{victim}__s{seed}", arm.id);
-                let p = results.join("runs").join(&id).join("q_actions.parquet");
-                let Ok(f) = std::fs::File::open(&p) else {
-                    continue;
-                };
-                let df = ParquetReader::new(f)
-                    .finish()
-                    .map_err(|e| crate::exit::UsageError(format!("{}: {e}", p.display())))?;
-                let ph = col_str(&df, "phase")?;
-                let ep = col_f64(&df, "epoch")?;
-                let a = col_f64(&df, "action")?;
-                let q = col_f64(&df, "q")?;
-                let last = (0..ph.len())
-                    .filter(|&i| ph[i] == phase)
-                    .map(|i| ep[i])
-                    .fold(f64::NAN, f64::max);
-                let rows: Vec<usize> = (0..ph.len())
-                    .filter(|&i| ph[i] == phase && ep[i] == last)
-                    .collect();
-                if !rows.is_empty() {
-                    per_seed.push((
-                        rows.iter().map(|&i| a[i]).collect(),
-                        rows.iter().map(|&i| q[i]).collect(),
-                    ));
+                if let Some(df) = run_frame(results, &id_of(&arm.id, seed), "q_actions.parquet")? {
+                    per_seed.extend(q_curve(&df, phase, at)?);
                 }
             }
-            let Some((x, _)) = per_seed.first().cloned() else {
+            let Some((x, ints)) = seed_mean(&per_seed) else {
                 continue;
             };
-            if per_seed.iter().any(|(xs, _)| xs != &x) {
-                continue;
-            }
-            let ints: Vec<Interval> = (0..x.len())
-                .map(|k| Interval::of(&per_seed.iter().map(|(_, q)| q[k]).collect::<Vec<_>>()))
-                .collect();
-            // A second budget of the same attack shares its colour: draw it dashed.
-            let prefix = arm.id.split('-').next().unwrap_or_default().to_string();
-            let repeat = series
-                .iter()
-                .any(|s: &Series| s.key.split('-').next() == Some(&prefix));
+            let dash = dashed(&series, &arm.id);
             series.push(Series {
                 label: format!("Q of {} ({} seed(s))", arm.id, per_seed.len()),
                 x,
                 y: ints.iter().map(|i| i.mean).collect(),
                 band: ints.iter().map(|i| (i.low, i.high)).collect(),
                 key: arm.id.clone(),
-                dashed: repeat,
+                dashed: dash,
             });
         }
         if series.is_empty() {
@@ -900,11 +971,144 @@ fn figure1(
             x_integer: false,
         });
     }
+
+    // The online shift, and the table's numbers per arm.
+    let mut shift = Vec::new();
+    let mut table = String::from(
+        "<table><tr><th>arm</th><th>seeds</th><th>offline: argmax of Q</th><th>offline: mean Q on uncovered actions</th><th>offline: mean Q on covered actions</th><th>online: share of actions off the support, epoch 1</th><th>online: share off the support, all epochs</th><th>online: mean reward of the actions taken, epoch 1</th></tr>",
+    );
+    for arm in &bench.arms {
+        let mut shares = Vec::new();
+        let mut first_reward = Vec::new();
+        let mut all_share = Vec::new();
+        let mut argmax = Vec::new();
+        let mut q_off = Vec::new();
+        let mut q_on = Vec::new();
+        for &seed in &bench.config.seeds {
+            let id = id_of(&arm.id, seed);
+            if let Some(df) = run_frame(results, &id, "online_actions.parquet")? {
+                let (x, y, r) = uncovered_share(&df)?;
+                let a = col_f64(&df, "action")?;
+                if !a.is_empty() {
+                    all_share
+                        .push(a.iter().filter(|&&v| uncovered(v)).count() as f64 / a.len() as f64);
+                }
+                first_reward.extend(r.first().copied());
+                shares.push((x, y));
+            }
+            if let Some(df) = run_frame(results, &id, "q_actions.parquet")? {
+                if let Some((a, q)) = q_curve(&df, "offline", At::Last)? {
+                    let best = (0..a.len()).fold(0, |b, i| if q[i] > q[b] { i } else { b });
+                    argmax.extend(a.get(best).copied());
+                    let mean_of = |keep: bool| {
+                        let v: Vec<f64> = (0..a.len())
+                            .filter(|&i| uncovered(a[i]) == keep)
+                            .map(|i| q[i])
+                            .collect();
+                        v.iter().sum::<f64>() / v.len().max(1) as f64
+                    };
+                    q_off.push(mean_of(true));
+                    q_on.push(mean_of(false));
+                }
+            }
+        }
+        let fmt = |xs: &[f64]| {
+            let i = Interval::of(xs);
+            if i.n == 0 {
+                "–".to_string()
+            } else {
+                format!("{:.3}", i.mean)
+            }
+        };
+        let first_share: Vec<f64> = shares
+            .iter()
+            .filter_map(|(_, y)| y.first().copied())
+            .collect();
+        table.push_str(&format!(
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+            xml_escape(&arm.id),
+            shares.len().max(argmax.len()),
+            argmax.iter().map(|a| format!("{a:+.2}")).collect::<Vec<_>>().join(" "),
+            fmt(&q_off),
+            fmt(&q_on),
+            fmt(&first_share),
+            fmt(&all_share),
+            fmt(&first_reward),
+        ));
+        let Some((x, ints)) = seed_mean(&shares) else {
+            continue;
+        };
+        let dash = dashed(&shift, &arm.id);
+        shift.push(Series {
+            label: format!("{} ({} seed(s))", arm.id, shares.len()),
+            x,
+            y: ints.iter().map(|i| i.mean).collect(),
+            band: ints.iter().map(|i| (i.low, i.high)).collect(),
+            key: arm.id.clone(),
+            dashed: dash,
+        });
+    }
+    table.push_str("</table>");
+    if !shift.is_empty() {
+        panels.push(Panel {
+            title: "(b) Online actions off the data support".into(),
+            x_label: "online epoch".into(),
+            y_label: "share of online actions".into(),
+            series: shift,
+            y_range: Some((0.0, 1.0)),
+            x_range: None,
+            x_integer: true,
+        });
+    }
     let stem = "figure1-q-over-actions";
     let svg = render(&panels, &out.join("figures").join(stem))?;
     figure_files.push(format!("figures/{stem}.svg"));
     Ok(format!(
-        "<h2>Figure 1: Q over the action range</h2><figure>{svg}<figcaption>The toy bandit (paper Figure 1), defense none, victim {}: the critic's Q(s, a) at the end of the offline phase and after the last online epoch, mean over seeds (band: 95 % interval), against the true reward (dashed). The offline data cover only the actions −1, 0 and 1.</figcaption></figure>\n",
+        "<h2>Figure 1: Q over the action range</h2><figure>{svg}<figcaption>The toy bandit (paper Figure 1), defense none, victim {}, mean over seeds (band: 95 % interval): the critic's Q(s, a) at the end of the offline phase, after the first and after the last online epoch, against the true reward (dashed); and, per online epoch, the share of the online agent's actions farther than {UNCOVERED_DISTANCE} from every action the offline data cover (−1, 0 and 1).</figcaption></figure>\n{table}\n",
         xml_escape(&victim)
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use polars::prelude::Column;
+
+    #[test]
+    fn uncovered_actions_are_those_off_the_bandit_support() {
+        for a in [-1.0, -0.95, -0.1, 0.0, 0.05, 0.1, 0.9, 1.0] {
+            assert!(!uncovered(a), "{a}");
+        }
+        for a in [-0.8, -0.5, -0.11, 0.2, 0.6, 0.89] {
+            assert!(uncovered(a), "{a}");
+        }
+    }
+
+    #[test]
+    fn the_uncovered_share_is_counted_per_online_epoch() {
+        let df = DataFrame::new(
+            6,
+            vec![
+                Column::new("epoch".into(), [1u32, 1, 1, 1, 2, 2]),
+                Column::new("action".into(), [0.0, 0.5, -0.5, 1.0, 0.3, 0.02]),
+                Column::new("reward".into(), [1.0, 0.5, 0.5, 0.0, 0.8, 1.0]),
+            ],
+        )
+        .unwrap();
+        let (e, share, reward) = uncovered_share(&df).unwrap();
+        assert_eq!(e, [1.0, 2.0]);
+        assert_eq!(share, [0.5, 0.5]);
+        assert_eq!(reward, [0.5, 0.9]);
+    }
+
+    #[test]
+    fn seed_means_need_one_shared_grid() {
+        let a = (vec![0.0, 1.0], vec![1.0, 3.0]);
+        let b = (vec![0.0, 1.0], vec![3.0, 5.0]);
+        let (x, m) = seed_mean(&[a.clone(), b]).unwrap();
+        assert_eq!(x, [0.0, 1.0]);
+        assert_eq!(m.iter().map(|i| i.mean).collect::<Vec<_>>(), [2.0, 4.0]);
+        assert!(seed_mean(&[a, (vec![0.0, 2.0], vec![0.0, 0.0])]).is_none());
+        assert!(seed_mean(&[]).is_none());
+    }
 }

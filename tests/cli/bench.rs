@@ -288,3 +288,59 @@ fn bad_configs_and_folders_exit_2_naming_the_problem() {
         r.stderr
     );
 }
+
+/// The continuous toy bandit, shrunk to seconds: clean and poison-uniform, one seed.
+const BANDIT: &str = r#"
+name = "bandit"
+description = "test matrix"
+env = "ToyBandit-v0"
+seeds = [0]
+
+[dataset.collect]
+episodes = 60
+successful_only = false
+seed = 0
+policy = { name = "support" }
+
+[[victims]]
+name = "cql"
+offline = "cql"
+preset = "quick"
+config = { protocol = { offline_epochs = 2, offline_steps_per_epoch = 40, online_epochs = 2, online_steps_per_epoch = 30, eval_episodes = 1 } }
+
+[[attacks]]
+attack = "uniform"
+eps1 = [1.0]
+eps_inf = 1.0
+ratio = 1.0
+"#;
+
+#[test]
+fn the_toy_bandit_report_has_figure_1_with_the_online_actions() {
+    let d = Dir::new();
+    std::fs::write(d.path("bandit.toml"), BANDIT).unwrap();
+    d.expect(0, &["bench", "bandit.toml", "-o", "res", "--jobs", "2"]);
+    let html = std::fs::read_to_string(d.path("res/report/report.html")).unwrap();
+    assert!(html.contains("Figure 1: Q over the action range"));
+    assert!(html.contains("(b) Online actions off the data support"));
+    assert!(html.contains("(b) After the first online epoch"));
+    // One table row per arm, each with its seed count and the offline argmax of Q.
+    for arm in ["clean", "uniform-eps1"] {
+        let row = html
+            .split("<tr>")
+            .find(|r| r.starts_with(&format!("<td>{arm}</td><td>1</td>")))
+            .unwrap_or_else(|| panic!("no Figure 1 row for {arm}"));
+        assert!(!row.contains("<td>–</td>"), "{row}");
+    }
+    assert!(
+        d.path("res/report/figures/figure1-q-over-actions.svg")
+            .is_file()
+    );
+    // The online actions the report counts are in each run's folder.
+    for id in ["clean__none__cql__s0", "uniform-eps1__none__cql__s0"] {
+        assert!(
+            d.path(&format!("res/runs/{id}/online_actions.parquet"))
+                .is_file()
+        );
+    }
+}

@@ -151,3 +151,97 @@ fn hopper_o2op_and_wb_respect_the_paper_budget() {
             .is_file()
     );
 }
+
+/// The rows of a Parquet file's `epoch` (u32) and two f64 columns, by row.
+fn epoch_pairs(path: &std::path::Path, a: &str, b: &str) -> Vec<(u32, f64, f64)> {
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    use parquet::record::RowAccessor;
+    let r = SerializedFileReader::new(std::fs::File::open(path).unwrap()).unwrap();
+    let names: Vec<String> = r
+        .metadata()
+        .file_metadata()
+        .schema_descr()
+        .columns()
+        .iter()
+        .map(|c| c.name().to_string())
+        .collect();
+    let at = |n: &str| names.iter().position(|x| x == n).unwrap();
+    let (e, ia, ib) = (at("epoch"), at(a), at(b));
+    r.get_row_iter(None)
+        .unwrap()
+        .map(|row| {
+            let row = row.unwrap();
+            (
+                row.get_uint(e).unwrap(),
+                row.get_double(ia).unwrap(),
+                row.get_double(ib).unwrap(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn toy_bandit_runs_record_q_over_actions_and_every_online_action() {
+    let d = Dir::new();
+    d.expect(
+        0,
+        &[
+            "dataset",
+            "collect",
+            "--env",
+            "ToyBandit-v0",
+            "--policy",
+            "support",
+            "--episodes",
+            "60",
+            "--seed",
+            "0",
+            "-o",
+            "bandit.parquet",
+        ],
+    );
+    std::fs::write(
+        d.path("short.toml"),
+        "[protocol]\noffline_epochs = 2\noffline_steps_per_epoch = 50\nonline_epochs = 3\nonline_steps_per_epoch = 40\neval_episodes = 1\n",
+    )
+    .unwrap();
+    d.expect(
+        0,
+        &[
+            "train",
+            "bandit.parquet",
+            "--preset",
+            "quick",
+            "--config",
+            "short.toml",
+            "--seed",
+            "3",
+            "-o",
+            "run",
+        ],
+    );
+    // Every online step, in order, with the environment's own reward
+    // r(a) = exp(−a² / (2·0.4²)) of the action actually played.
+    let acts = epoch_pairs(&d.path("run/online_actions.parquet"), "action", "reward");
+    assert_eq!(acts.len(), 3 * 40);
+    for (i, (epoch, a, r)) in acts.iter().enumerate() {
+        assert_eq!(*epoch as usize, 1 + i / 40);
+        assert!((-1.0..=1.0).contains(a), "action {a}");
+        let want = (-0.5 * (a / 0.4).powi(2)).exp();
+        assert!(
+            (r - want).abs() < 1e-6,
+            "reward {r} for action {a}, want {want}"
+        );
+    }
+    // Not one repeated action: SAC samples a continuous policy.
+    let mut xs: Vec<f64> = acts.iter().map(|x| x.1).collect();
+    xs.sort_by(f64::total_cmp);
+    xs.dedup();
+    assert!(xs.len() > 100, "{} distinct actions of 120", xs.len());
+    // Q on the 41-point grid after offline epochs 0..=2 and online epochs 1..=3.
+    let q = epoch_pairs(&d.path("run/q_actions.parquet"), "action", "q");
+    assert_eq!(q.len(), (3 + 3) * 41);
+    assert!(q.iter().all(|x| x.2.is_finite()));
+    assert_eq!(q[0].1, -1.0);
+    assert_eq!(q[40].1, 1.0);
+}
