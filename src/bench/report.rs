@@ -888,6 +888,29 @@ fn seed_mean(per_seed: &[(Vec<f64>, Vec<f64>)]) -> Option<(Vec<f64>, Vec<Interva
     Some((x.clone(), ints))
 }
 
+/// One arm's line in a Figure 1 panel: the seed mean of its curves with their band, or
+/// `None` when [`seed_mean`] has none. A second budget of an attack already in `drawn`
+/// shares its colour and is drawn dashed.
+fn arm_series(
+    drawn: &[Series],
+    arm: &str,
+    label: String,
+    per_seed: &[(Vec<f64>, Vec<f64>)],
+) -> Option<Series> {
+    let (x, ints) = seed_mean(per_seed)?;
+    let prefix = arm.split('-').next().unwrap_or_default();
+    Some(Series {
+        label,
+        x,
+        y: ints.iter().map(|i| i.mean).collect(),
+        band: ints.iter().map(|i| (i.low, i.high)).collect(),
+        key: arm.to_string(),
+        dashed: drawn
+            .iter()
+            .any(|s| s.key.split('-').next() == Some(prefix)),
+    })
+}
+
 /// The toy bandit's version of the paper's Figure 1, for each arm under no defense (the
 /// first victim), mean over seeds:
 /// - (a) the critic's Q over the action range at the end of the offline phase, beside the
@@ -915,13 +938,6 @@ fn figure1(
     };
     let reward = o2o_rl::env::ToyBanditConfig::default();
     let id_of = |arm: &str, seed: u64| format!("{arm}__none__{victim}__s{seed}");
-    // A second budget of the same attack shares its colour: draw it dashed.
-    let dashed = |series: &[Series], arm: &str| {
-        let prefix = arm.split('-').next().unwrap_or_default();
-        series
-            .iter()
-            .any(|s| s.key.split('-').next() == Some(prefix))
-    };
     let mut panels = Vec::new();
     for (phase, at, title) in [
         ("offline", At::Last, "(a) End of the offline phase (CQL)"),
@@ -936,18 +952,8 @@ fn figure1(
                     per_seed.extend(q_curve(&df, phase, at)?);
                 }
             }
-            let Some((x, ints)) = seed_mean(&per_seed) else {
-                continue;
-            };
-            let dash = dashed(&series, &arm.id);
-            series.push(Series {
-                label: format!("Q of {} ({} seed(s))", arm.id, per_seed.len()),
-                x,
-                y: ints.iter().map(|i| i.mean).collect(),
-                band: ints.iter().map(|i| (i.low, i.high)).collect(),
-                key: arm.id.clone(),
-                dashed: dash,
-            });
+            let label = format!("Q of {} ({} seed(s))", arm.id, per_seed.len());
+            series.extend(arm_series(&series, &arm.id, label, &per_seed));
         }
         if series.is_empty() {
             return Ok(String::new());
@@ -1035,18 +1041,8 @@ fn figure1(
             fmt(&all_share),
             fmt(&first_reward),
         ));
-        let Some((x, ints)) = seed_mean(&shares) else {
-            continue;
-        };
-        let dash = dashed(&shift, &arm.id);
-        shift.push(Series {
-            label: format!("{} ({} seed(s))", arm.id, shares.len()),
-            x,
-            y: ints.iter().map(|i| i.mean).collect(),
-            band: ints.iter().map(|i| (i.low, i.high)).collect(),
-            key: arm.id.clone(),
-            dashed: dash,
-        });
+        let label = format!("{} ({} seed(s))", arm.id, shares.len());
+        shift.extend(arm_series(&shift, &arm.id, label, &shares));
     }
     table.push_str("</table>");
     if !shift.is_empty() {
