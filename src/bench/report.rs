@@ -1002,20 +1002,20 @@ fn figure1(
                 first_reward.extend(r.first().copied());
                 shares.push((x, y));
             }
-            if let Some(df) = run_frame(results, &id, "q_actions.parquet")? {
-                if let Some((a, q)) = q_curve(&df, "offline", At::Last)? {
-                    let best = (0..a.len()).fold(0, |b, i| if q[i] > q[b] { i } else { b });
-                    argmax.extend(a.get(best).copied());
-                    let mean_of = |keep: bool| {
-                        let v: Vec<f64> = (0..a.len())
-                            .filter(|&i| uncovered(a[i]) == keep)
-                            .map(|i| q[i])
-                            .collect();
-                        v.iter().sum::<f64>() / v.len().max(1) as f64
-                    };
-                    q_off.push(mean_of(true));
-                    q_on.push(mean_of(false));
-                }
+            if let Some(df) = run_frame(results, &id, "q_actions.parquet")?
+                && let Some((a, q)) = q_curve(&df, "offline", At::Last)?
+            {
+                let best = (0..a.len()).fold(0, |b, i| if q[i] > q[b] { i } else { b });
+                argmax.extend(a.get(best).copied());
+                let mean_of = |keep: bool| {
+                    let v: Vec<f64> = (0..a.len())
+                        .filter(|&i| uncovered(a[i]) == keep)
+                        .map(|i| q[i])
+                        .collect();
+                    v.iter().sum::<f64>() / v.len().max(1) as f64
+                };
+                q_off.push(mean_of(true));
+                q_on.push(mean_of(false));
             }
         }
         let fmt = |xs: &[f64]| {
