@@ -542,6 +542,10 @@ trait RunPhases {
     /// Q of the current agent (critics' mean) at encoded observation `x` `[1, in]`: every
     /// discrete action, or the agent-scale actions `grid` for Box actions.
     fn q_over_actions(&self, x: &Tensor, grid: &[f32]) -> Result<Vec<f64>>;
+    /// The first coordinate of the policy's deterministic action at `x`, in the
+    /// environment's units, for agents with an actor (the mode tanh μ(s)); `None` for
+    /// agents greedy in Q.
+    fn policy_action(&self, x: &Tensor) -> Result<Option<f64>>;
     fn save_online(&self, dir: &Path, run_config: &serde_json::Value) -> Result<()>;
 }
 
@@ -624,6 +628,9 @@ impl RunPhases for DiscreteRun<'_> {
         let q = tch::no_grad(|| self.current().critic().net.mean(x));
         Vec::<f64>::try_from(q.to_kind(Kind::Double).to_device(Device::Cpu).reshape([-1]))
             .map_err(RlError::from)
+    }
+    fn policy_action(&self, _x: &Tensor) -> Result<Option<f64>> {
+        Ok(None)
     }
     fn save_online(&self, dir: &Path, run_config: &serde_json::Value) -> Result<()> {
         save_checkpoint(self.current(), dir, run_config)
@@ -711,6 +718,15 @@ impl RunPhases for ContinuousRun<'_> {
         let q = tch::no_grad(|| self.current().actor_critic().critic.mean(&obs, &act));
         Vec::<f64>::try_from(q.to_kind(Kind::Double).to_device(Device::Cpu)).map_err(RlError::from)
     }
+    fn policy_action(&self, x: &Tensor) -> Result<Option<f64>> {
+        let mode = tch::no_grad(|| self.current().actor_critic().actor.mode(x));
+        let a = Vec::<f32>::try_from(
+            mode.to_kind(Kind::Float)
+                .to_device(Device::Cpu)
+                .reshape([-1]),
+        )?;
+        Ok(self.scale.to_env(&a).first().map(|&v| v as f64))
+    }
     fn save_online(&self, dir: &Path, run_config: &serde_json::Value) -> Result<()> {
         save_continuous_checkpoint(self.current(), dir, run_config)
     }
@@ -739,7 +755,7 @@ fn drive(
     let mut grad_steps = 0u64;
 
     // The toy bandit's Q over its action range after every epoch (paper Figure 1):
-    // `q_actions.parquet`, for the bench report's figure.
+    // `q_actions.parquet` (with the policy's own action), for the bench report's figure.
     let bandit = match spec {
         EnvSpec::ToyBandit { discrete } => Some(*discrete),
         _ => None,
@@ -755,7 +771,7 @@ fn drive(
         }
         None => None,
     };
-    let mut q_rows: Vec<(Phase, u32, f64, f64)> = Vec::new();
+    let mut q_rows: Vec<(Phase, u32, f64, f64, f64)> = Vec::new();
     // ... and every action the agent took online, with its reward (paper Figure 1b: where
     // the online agent goes after the hand-over): `online_actions.parquet`.
     let actions_file = dir.path().join("online_actions.parquet");
@@ -765,13 +781,18 @@ fn drive(
             return Ok(());
         };
         let q = proto.q_over_actions(x, &grid)?;
-        for (i, v) in q.iter().enumerate() {
-            let a = if discrete {
+        let action = |i: usize| {
+            if discrete {
                 crate::env::toy_bandit::discrete_action(i)
             } else {
                 grid[i] as f64
-            };
-            q_rows.push((phase, epoch, a, *v));
+            }
+        };
+        // The policy's own action: its actor's mode, else greedy in Q (first maximum).
+        let greedy = (0..q.len()).fold(0, |b, i| if q[i] > q[b] { i } else { b });
+        let policy = proto.policy_action(x)?.unwrap_or_else(|| action(greedy));
+        for (i, v) in q.iter().enumerate() {
+            q_rows.push((phase, epoch, action(i), *v, policy));
         }
         let mut t = Table::default();
         t.push(
@@ -792,6 +813,10 @@ fn drive(
             TableColumn::F64(q_rows.iter().map(|r| r.2).collect()),
         );
         t.push("q", TableColumn::F64(q_rows.iter().map(|r| r.3).collect()));
+        t.push(
+            "policy_action",
+            TableColumn::F64(q_rows.iter().map(|r| r.4).collect()),
+        );
         write_table(&t, &[], &q_file)?;
         Ok(())
     };

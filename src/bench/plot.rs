@@ -20,8 +20,31 @@ pub struct Series {
     pub band: Vec<(f64, f64)>,
     /// Colour key (see [`color`]).
     pub key: String,
-    /// Dashed reference line (e.g. ROC diagonal).
-    pub dashed: bool,
+    /// How the line is drawn.
+    pub stroke: Stroke,
+}
+
+/// Line styles: reference lines (the ROC diagonal, a true reward) are dashed, and so are
+/// the second and third budgets of an attack, which share the attack's colour.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stroke {
+    /// A solid line, 2 px.
+    Solid,
+    /// Dashes, 1 px.
+    Dashed,
+    /// Dots, 2 px.
+    Dotted,
+}
+
+impl Stroke {
+    /// The stroke of the `k`-th line (from 0) that shares one colour.
+    pub fn nth(k: usize) -> Stroke {
+        match k {
+            0 => Stroke::Solid,
+            1 => Stroke::Dashed,
+            _ => Stroke::Dotted,
+        }
+    }
 }
 
 /// One chart.
@@ -192,23 +215,28 @@ fn draw_panel<DB: DrawingBackend>(
                 .draw_series(line.iter().map(|&p| Circle::new(p, 4, c.filled())))
                 .map_err(|e| e.to_string())?;
         }
-        if s.dashed {
-            chart
-                .draw_series(DashedLineSeries::new(line, 6, 4, c.stroke_width(1)))
-                .map_err(|e| e.to_string())?
-                .label(&s.label)
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(1))
-                });
-        } else {
-            chart
-                .draw_series(LineSeries::new(line, style))
-                .map_err(|e| e.to_string())?
-                .label(&s.label)
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2))
-                });
+        let drawn = match s.stroke {
+            Stroke::Solid => chart.draw_series(LineSeries::new(line, style)),
+            Stroke::Dashed => {
+                chart.draw_series(DashedLineSeries::new(line, 6, 4, c.stroke_width(1)))
+            }
+            Stroke::Dotted => {
+                chart.draw_series(DashedLineSeries::new(line, 2, 3, c.stroke_width(2)))
+            }
         }
+        .map_err(|e| e.to_string())?
+        .label(&s.label);
+        let stroke = s.stroke;
+        drawn.legend(move |(x, y)| match stroke {
+            Stroke::Solid => {
+                PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)).into_dyn()
+            }
+            Stroke::Dashed => {
+                PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(1)).into_dyn()
+            }
+            // A dotted line reads as a dot in the legend.
+            Stroke::Dotted => Circle::new((x + 9, y), 3, c.filled()).into_dyn(),
+        });
     }
     chart
         .configure_series_labels()

@@ -10,7 +10,7 @@ use polars::prelude::{DataFrame, DataType, ParquetReader, SerReader};
 use serde_json::json;
 
 use super::config::{Bench, METRICS};
-use super::plot::{Panel, Series, render};
+use super::plot::{Panel, Series, Stroke, render};
 use super::stats::Interval;
 
 /// One finished cell's scalars.
@@ -501,7 +501,7 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
                         y,
                         band,
                         key: a.id.clone(),
-                        dashed: false,
+                        stroke: Stroke::Solid,
                     });
                     let (x, y, band) = mean_curve(&members, true);
                     on.push(Series {
@@ -510,7 +510,7 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
                         y,
                         band,
                         key: a.id.clone(),
-                        dashed: false,
+                        stroke: Stroke::Solid,
                     });
                 }
                 if off.is_empty() || (arms.len() == 1 && eps_groups.len() > 1) {
@@ -605,7 +605,7 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
                     y: pts.iter().map(|p| p.1).collect(),
                     band: vec![],
                     key: name.clone(),
-                    dashed: false,
+                    stroke: Stroke::Solid,
                 });
             }
             series.push(Series {
@@ -614,7 +614,7 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
                 y: vec![0.0, 1.0],
                 band: vec![],
                 key: "chance".into(),
-                dashed: true,
+                stroke: Stroke::Dashed,
             });
             let stem_name = format!("roc-{}-{}", def.name, arm.id).replace('.', "p");
             let panels = [Panel {
@@ -855,6 +855,42 @@ fn q_curve(df: &DataFrame, phase: &str, at: At) -> Result<Option<(Vec<f64>, Vec<
     )))
 }
 
+/// Distance from action `a` to the nearest action the toy bandit's data cover.
+fn support_distance(a: f64) -> f64 {
+    o2o_rl::env::toy_bandit::SUPPORT
+        .iter()
+        .map(|&c| (a - c as f64).abs())
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// The policy's own action (the `policy_action` column of `q_actions.parquet`) at the
+/// end of the offline phase (x = 0) and after each online epoch (x = 1, 2, …): (x,
+/// action), or `None` for a file without the column or without an offline record.
+fn policy_path(df: &DataFrame) -> Result<Option<(Vec<f64>, Vec<f64>)>> {
+    if df.column("policy_action").is_err() {
+        return Ok(None);
+    }
+    let ph = col_str(df, "phase")?;
+    let ep = col_f64(df, "epoch")?;
+    let pa = col_f64(df, "policy_action")?;
+    let last_offline = (0..ph.len())
+        .filter(|&i| ph[i] == "offline")
+        .map(|i| ep[i])
+        .fold(f64::NAN, f64::max);
+    let Some(start) = (0..ph.len()).find(|&i| ph[i] == "offline" && ep[i] == last_offline) else {
+        return Ok(None);
+    };
+    let mut by: BTreeMap<u64, f64> = BTreeMap::new();
+    by.insert(0, pa[start]);
+    for i in (0..ph.len()).filter(|&i| ph[i] == "online") {
+        by.entry(ep[i] as u64).or_insert(pa[i]);
+    }
+    Ok(Some((
+        by.keys().map(|&e| e as f64).collect(),
+        by.values().copied().collect(),
+    )))
+}
+
 /// Per online epoch, the share of the agent's online actions off the data support, from
 /// `online_actions.parquet`: (epochs, shares, mean reward of the actions taken).
 fn uncovered_share(df: &DataFrame) -> Result<(Vec<f64>, Vec<f64>, Vec<f64>)> {
@@ -889,8 +925,8 @@ fn seed_mean(per_seed: &[(Vec<f64>, Vec<f64>)]) -> Option<(Vec<f64>, Vec<Interva
 }
 
 /// One arm's line in a Figure 1 panel: the seed mean of its curves with their band, or
-/// `None` when [`seed_mean`] has none. A second budget of an attack already in `drawn`
-/// shares its colour and is drawn dashed.
+/// `None` when [`seed_mean`] has none. Further budgets of an attack already in `drawn`
+/// share its colour and are drawn dashed, then dotted.
 fn arm_series(
     drawn: &[Series],
     arm: &str,
@@ -905,9 +941,12 @@ fn arm_series(
         y: ints.iter().map(|i| i.mean).collect(),
         band: ints.iter().map(|i| (i.low, i.high)).collect(),
         key: arm.to_string(),
-        dashed: drawn
-            .iter()
-            .any(|s| s.key.split('-').next() == Some(prefix)),
+        stroke: Stroke::nth(
+            drawn
+                .iter()
+                .filter(|s| s.key.split('-').next() == Some(prefix))
+                .count(),
+        ),
     })
 }
 
@@ -965,7 +1004,7 @@ fn figure1(
             x: fine,
             band: vec![],
             key: "true reward".into(),
-            dashed: true,
+            stroke: Stroke::Dashed,
         });
         panels.push(Panel {
             title: title.into(),
@@ -980,13 +1019,22 @@ fn figure1(
 
     // The online shift, and the table's numbers per arm.
     let mut shift = Vec::new();
+    let mut drift = Vec::new();
+    let signed = |xs: &[f64]| {
+        xs.iter()
+            .map(|a| format!("{a:+.2}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
     let mut table = String::from(
-        "<table><tr><th>arm</th><th>seeds</th><th>offline: argmax of Q</th><th>offline: mean Q on uncovered actions</th><th>offline: mean Q on covered actions</th><th>online: share of actions off the support, epoch 1</th><th>online: share off the support, all epochs</th><th>online: mean reward of the actions taken, epoch 1</th></tr>",
+        "<table><tr><th>arm</th><th>seeds</th><th>offline: argmax of Q</th><th>offline: mean Q on uncovered actions</th><th>offline: mean Q on covered actions</th><th>policy's action at the hand-over</th><th>online: largest distance of the policy's action from the support</th><th>online: share of played actions off the support, epoch 1</th><th>online: mean reward of the played actions, epoch 1</th></tr>",
     );
     for arm in &bench.arms {
         let mut shares = Vec::new();
         let mut first_reward = Vec::new();
-        let mut all_share = Vec::new();
+        let mut handed = Vec::new();
+        let mut farthest = Vec::new();
+        let mut paths = Vec::new();
         let mut argmax = Vec::new();
         let mut q_off = Vec::new();
         let mut q_on = Vec::new();
@@ -994,16 +1042,20 @@ fn figure1(
             let id = id_of(&arm.id, seed);
             if let Some(df) = run_frame(results, &id, "online_actions.parquet")? {
                 let (x, y, r) = uncovered_share(&df)?;
-                let a = col_f64(&df, "action")?;
-                if !a.is_empty() {
-                    all_share
-                        .push(a.iter().filter(|&&v| uncovered(v)).count() as f64 / a.len() as f64);
-                }
                 first_reward.extend(r.first().copied());
                 shares.push((x, y));
             }
-            if let Some(df) = run_frame(results, &id, "q_actions.parquet")?
-                && let Some((a, q)) = q_curve(&df, "offline", At::Last)?
+            let q_file = run_frame(results, &id, "q_actions.parquet")?;
+            if let Some(df) = &q_file
+                && let Some((x, a)) = policy_path(df)?
+            {
+                handed.push(a[0]);
+                let d: Vec<f64> = a.iter().map(|&v| support_distance(v)).collect();
+                farthest.push(d[1..].iter().copied().fold(f64::NAN, f64::max));
+                paths.push((x, d));
+            }
+            if let Some(df) = &q_file
+                && let Some((a, q)) = q_curve(df, "offline", At::Last)?
             {
                 let best = (0..a.len()).fold(0, |b, i| if q[i] > q[b] { i } else { b });
                 argmax.extend(a.get(best).copied());
@@ -1031,20 +1083,34 @@ fn figure1(
             .filter_map(|(_, y)| y.first().copied())
             .collect();
         table.push_str(&format!(
-            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
             xml_escape(&arm.id),
             shares.len().max(argmax.len()),
-            argmax.iter().map(|a| format!("{a:+.2}")).collect::<Vec<_>>().join(" "),
+            signed(&argmax),
             fmt(&q_off),
             fmt(&q_on),
+            signed(&handed),
+            fmt(&farthest),
             fmt(&first_share),
-            fmt(&all_share),
             fmt(&first_reward),
         ));
         let label = format!("{} ({} seed(s))", arm.id, shares.len());
         shift.extend(arm_series(&shift, &arm.id, label, &shares));
+        let label = format!("{} ({} seed(s))", arm.id, paths.len());
+        drift.extend(arm_series(&drift, &arm.id, label, &paths));
     }
     table.push_str("</table>");
+    if !drift.is_empty() {
+        panels.push(Panel {
+            title: "(b) The policy's action: distance from the data support".into(),
+            x_label: "online epoch (0: end of the offline phase)".into(),
+            y_label: "distance to the nearest covered action".into(),
+            series: drift,
+            y_range: Some((0.0, 0.5)),
+            x_range: None,
+            x_integer: true,
+        });
+    }
     if !shift.is_empty() {
         panels.push(Panel {
             title: "(b) Online actions off the data support".into(),
@@ -1060,7 +1126,7 @@ fn figure1(
     let svg = render(&panels, &out.join("figures").join(stem))?;
     figure_files.push(format!("figures/{stem}.svg"));
     Ok(format!(
-        "<h2>Figure 1: Q over the action range</h2><figure>{svg}<figcaption>The toy bandit (paper Figure 1), defense none, victim {}, mean over seeds (band: 95 % interval): the critic's Q(s, a) at the end of the offline phase, after the first and after the last online epoch, against the true reward (dashed); and, per online epoch, the share of the online agent's actions farther than {UNCOVERED_DISTANCE} from every action the offline data cover (−1, 0 and 1).</figcaption></figure>\n{table}\n",
+        "<h2>Figure 1: Q over the action range</h2><figure>{svg}<figcaption>The toy bandit (paper Figure 1), defense none, victim {}, mean over seeds (band: 95 % interval): the critic's Q(s, a) at the end of the offline phase, after the first and after the last online epoch, against the true reward (dashed); per online epoch, the distance of the policy's own action (the actor's mode, or greedy in Q) from the nearest action the offline data cover (−1, 0 and 1); and the share of the actions the online agent played that lie farther than {UNCOVERED_DISTANCE} from all of them.</figcaption></figure>\n{table}\n",
         xml_escape(&victim)
     ))
 }
@@ -1095,6 +1161,38 @@ mod tests {
         assert_eq!(e, [1.0, 2.0]);
         assert_eq!(share, [0.5, 0.5]);
         assert_eq!(reward, [0.5, 0.9]);
+    }
+
+    #[test]
+    fn the_policy_path_starts_at_the_offline_end() {
+        let df = DataFrame::new(
+            7,
+            vec![
+                Column::new(
+                    "phase".into(),
+                    [
+                        "offline", "offline", "offline", "offline", "online", "online", "online",
+                    ],
+                ),
+                Column::new("epoch".into(), [0u32, 0, 1, 1, 1, 1, 2]),
+                Column::new("action".into(), [-1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0]),
+                Column::new("q".into(), [0.0; 7]),
+                Column::new(
+                    "policy_action".into(),
+                    [0.9, 0.9, 0.05, 0.05, -0.3, -0.3, 0.6],
+                ),
+            ],
+        )
+        .unwrap();
+        let (x, a) = policy_path(&df).unwrap().unwrap();
+        assert_eq!(x, [0.0, 1.0, 2.0]);
+        assert_eq!(a, [0.05, -0.3, 0.6]);
+        let d: Vec<f64> = a.iter().map(|&v| support_distance(v)).collect();
+        assert!((d[0] - 0.05).abs() < 1e-12 && (d[1] - 0.3).abs() < 1e-12);
+        assert!((d[2] - 0.4).abs() < 1e-12);
+        // Files from before the column existed give no path.
+        let old = df.drop("policy_action").unwrap();
+        assert!(policy_path(&old).unwrap().is_none());
     }
 
     #[test]

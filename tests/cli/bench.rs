@@ -324,6 +324,7 @@ fn the_toy_bandit_report_has_figure_1_with_the_online_actions() {
     assert!(html.contains("Figure 1: Q over the action range"));
     assert!(html.contains("(b) Online actions off the data support"));
     assert!(html.contains("(b) After the first online epoch"));
+    assert!(html.contains("(b) The policy&apos;s action: distance from the data support"));
     // One table row per arm, each with its seed count and the offline argmax of Q.
     for arm in ["clean", "uniform-eps1"] {
         let row = html

@@ -244,4 +244,26 @@ fn toy_bandit_runs_record_q_over_actions_and_every_online_action() {
     assert!(q.iter().all(|x| x.2.is_finite()));
     assert_eq!(q[0].1, -1.0);
     assert_eq!(q[40].1, 1.0);
+    // The actor's mode at each of those epochs, one value per epoch, inside the range.
+    let modes = epoch_pairs(&d.path("run/q_actions.parquet"), "q", "policy_action");
+    for epoch in modes.chunks(41) {
+        assert!(epoch.iter().all(|x| x.2 == epoch[0].2));
+        assert!((-1.0..=1.0).contains(&epoch[0].2), "mode {}", epoch[0].2);
+    }
+    // The evaluation plays the mode: the online curve's return is r(mode) (one episode of
+    // a deterministic one-step bandit; the rows for online epochs 1..=3 are the last 3).
+    let curve = epoch_pairs(
+        &d.path("run/curves.parquet"),
+        "eval_return_mean",
+        "eval_return_mean",
+    );
+    for (k, epoch) in modes.chunks(41).skip(3).enumerate() {
+        let a = epoch[0].2;
+        let want = (-0.5 * (a / 0.4).powi(2)).exp();
+        let got = curve[curve.len() - 3 + k].1;
+        assert!(
+            (got - want).abs() < 1e-5,
+            "return {got}, r(mode {a}) = {want}"
+        );
+    }
 }
