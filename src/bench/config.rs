@@ -674,3 +674,30 @@ pub fn parse_remedy(name: &str) -> Result<RemedyName, String> {
     <RemedyName as clap::ValueEnum>::from_str(name, true)
         .map_err(|_| format!("unknown remedy {name:?} (drop, shift or model)"))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every bench the repository ships parses and passes the config checks, with the
+    /// arms its file names (a typo in a shipped file would otherwise surface only when a
+    /// user runs it, possibly hours into `make reproduce`).
+    #[test]
+    fn every_shipped_bench_loads() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("benches");
+        let mut names = Vec::new();
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().and_then(|e| e.to_str()) != Some("toml") {
+                continue;
+            }
+            let bench = Bench::load(&path).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+            assert!(!bench.arms.is_empty(), "{}", path.display());
+            assert_eq!(bench.arms[0].id, "clean", "{}", path.display());
+            names.push(bench.config.name.clone());
+        }
+        names.sort();
+        assert!(names.len() >= 9, "{names:?}");
+        assert!(names.contains(&"toy-bandit-continuous".to_string()));
+    }
+}
