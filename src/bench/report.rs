@@ -805,9 +805,7 @@ const UNCOVERED_DISTANCE: f64 = 0.1;
 
 /// Whether action `a` lies off the toy bandit's data support {−1, 0, 1}.
 fn uncovered(a: f64) -> bool {
-    o2o_rl::env::toy_bandit::SUPPORT
-        .iter()
-        .all(|&c| (a - c as f64).abs() > UNCOVERED_DISTANCE)
+    support_distance(a) > UNCOVERED_DISTANCE
 }
 
 /// One run's Parquet file as a frame; `None` when the run did not write it.
@@ -954,8 +952,10 @@ fn arm_series(
 /// first victim), mean over seeds:
 /// - (a) the critic's Q over the action range at the end of the offline phase, beside the
 ///   true reward r(a) (`q_actions.parquet`);
-/// - (b) the same after the first and after the last online epoch, and the share of the
-///   online agent's actions that lie off the data support {−1, 0, 1} in each online epoch
+/// - (b) the same after the first and after the last online epoch; the distance of the
+///   policy's own action from the data support {−1, 0, 1} at the hand-over and after each
+///   online epoch (`q_actions.parquet`'s `policy_action`); and the share of the actions
+///   played online that lie off the support in each online epoch
 ///   (`online_actions.parquet`): the online distribution shift of Figure 1b;
 /// - a table of the figure's numbers.
 ///
