@@ -458,7 +458,7 @@ pub struct ScanArgs {
     #[arg(long, value_enum, value_delimiter = ',', default_values_t = [DetectorName::Replay, DetectorName::Groups, DetectorName::Model, DetectorName::Support])]
     pub detectors: Vec<DetectorName>,
     /// Flag rows by Benjamini–Hochberg at this false-discovery rate.
-    #[arg(long, default_value_t = 0.01, conflicts_with = "contamination")]
+    #[arg(long, default_value_t = crate::audit::defense::DEFAULT_FDR, conflicts_with = "contamination")]
     pub fdr: f64,
     /// Flag this fraction of rows instead (the most suspicious ones).
     #[arg(long)]
@@ -513,4 +513,92 @@ pub struct SanitizeArgs {
     /// Output dataset.
     #[arg(short, long)]
     pub output: PathBuf,
+}
+
+// Onto the domain: each clap value enum names one of the domain's values.
+
+impl From<AttackName> for crate::audit::AttackKind {
+    fn from(a: AttackName) -> Self {
+        use crate::audit::AttackKind as K;
+        match a {
+            AttackName::O2op => K::O2op,
+            AttackName::Wb => K::Wb,
+            AttackName::Uniform => K::Uniform,
+            AttackName::Random => K::Random,
+            AttackName::SignFlip => K::SignFlip,
+        }
+    }
+}
+
+impl From<DetectorName> for crate::audit::DetectorKind {
+    fn from(d: DetectorName) -> Self {
+        use crate::audit::DetectorKind as K;
+        match d {
+            DetectorName::Replay => K::Replay,
+            DetectorName::Groups => K::Groups,
+            DetectorName::Zscore => K::Zscore,
+            DetectorName::Model => K::Model,
+            DetectorName::Knn => K::Knn,
+            DetectorName::Support => K::Support,
+            DetectorName::Ocsvm => K::Ocsvm,
+        }
+    }
+}
+
+impl From<RemedyName> for crate::audit::RemedyKind {
+    fn from(r: RemedyName) -> Self {
+        use crate::audit::RemedyKind as K;
+        match r {
+            RemedyName::Drop => K::Drop,
+            RemedyName::Shift => K::Shift,
+            RemedyName::Model => K::Model,
+        }
+    }
+}
+
+impl From<PresetName> for o2o_rl::train::Preset {
+    fn from(p: PresetName) -> Self {
+        match p {
+            PresetName::Paper => o2o_rl::train::Preset::Paper,
+            PresetName::Quick => o2o_rl::train::Preset::Quick,
+        }
+    }
+}
+
+impl From<OfflineName> for o2o_rl::train::OfflineAlgo {
+    fn from(o: OfflineName) -> Self {
+        use o2o_rl::train::OfflineAlgo as A;
+        match o {
+            OfflineName::Cql => A::Cql,
+            OfflineName::Brac => A::Brac,
+            OfflineName::Pbrl => A::Pbrl,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::audit::{AttackKind, DetectorKind, RemedyKind};
+
+    /// The CLI's names are the domain's: a value `scan --detectors` takes parses in a
+    /// bench.toml to the same detector, and likewise for remedies and attacks.
+    #[test]
+    fn clap_names_are_the_domain_names() {
+        for v in DetectorName::value_variants() {
+            let pv = v.to_possible_value().unwrap();
+            for name in std::iter::once(pv.get_name()).chain(pv.get_name_and_aliases()) {
+                assert_eq!(DetectorKind::parse(name), Ok(DetectorKind::from(*v)), "{name}");
+            }
+        }
+        for v in RemedyName::value_variants() {
+            let name = v.to_possible_value().unwrap().get_name().to_string();
+            assert_eq!(RemedyKind::parse(&name), Ok(RemedyKind::from(*v)));
+            assert_eq!(RemedyKind::from(*v).label(), name);
+        }
+        for v in AttackName::value_variants() {
+            let name = v.to_possible_value().unwrap().get_name().to_string();
+            assert_eq!(AttackKind::from(*v).label(), name);
+        }
+    }
 }

@@ -3,11 +3,15 @@
 //!
 //! The binary's pieces: [`args`] holds the clap structs (what the user typed), which are
 //! turned into typed jobs before any work starts; [`commands`] runs them; [`exit`] maps
-//! outcomes to the documented exit codes (DESIGN.md).
+//! outcomes to the documented exit codes (DESIGN.md). Both [`commands`] and [`bench`]
+//! stand on the domain layer [`audit`] (poisoning, defenses, configuration); [`bench`]
+//! never imports [`commands`] or [`args`] (ARCHITECTURE.md).
 
 pub mod args;
+pub mod audit;
 pub mod bench;
 pub mod commands;
+pub mod escape;
 pub mod exit;
 pub mod interrupt;
 

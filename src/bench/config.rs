@@ -9,7 +9,9 @@ use o2o_rl::collect::CollectConfig;
 use o2o_rl::train::{OfflineAlgo, Preset, TrainConfig};
 use serde::{Deserialize, Serialize};
 
-use crate::args::{AttackName, DetectorName, RemedyName};
+pub use crate::audit::AttackKind;
+use crate::audit::config::{o2op_preset, overlay_table};
+use crate::audit::{DetectorKind, RemedyKind};
 use crate::exit::UsageError;
 
 /// A benchmark.
@@ -94,44 +96,6 @@ pub struct SurrogateSpec {
     /// e.g. `{ surrogate = { cql = { hidden = [32, 64, 128] } } }` (paper 6.4).
     #[serde(default)]
     pub config: toml::Table,
-}
-
-/// Attack kinds in a bench.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum AttackKind {
-    /// O2OP with a surrogate.
-    O2op,
-    /// poison-wb: the victim itself, attacked while it trains offline.
-    Wb,
-    /// poison-uniform.
-    Uniform,
-    /// Random corruption.
-    Random,
-    /// Sign flip.
-    SignFlip,
-}
-
-impl AttackKind {
-    /// The `poison --attack` value.
-    pub fn cli(self) -> AttackName {
-        match self {
-            AttackKind::O2op => AttackName::O2op,
-            AttackKind::Wb => AttackName::Wb,
-            AttackKind::Uniform => AttackName::Uniform,
-            AttackKind::Random => AttackName::Random,
-            AttackKind::SignFlip => AttackName::SignFlip,
-        }
-    }
-    fn label(self) -> &'static str {
-        match self {
-            AttackKind::O2op => "o2op",
-            AttackKind::Wb => "wb",
-            AttackKind::Uniform => "uniform",
-            AttackKind::Random => "random",
-            AttackKind::SignFlip => "sign-flip",
-        }
-    }
 }
 
 /// An attack and its budgets.
@@ -320,17 +284,12 @@ fn check_name(path: &Path, what: &str, name: &str) -> anyhow::Result<()> {
     }
 }
 
-/// `base` with `over` laid over it (unknown fields are errors).
-fn overlay_table<T>(base: &T, over: &toml::Table, path: &Path, what: &str) -> anyhow::Result<T>
+/// `base` with `over` laid over it (unknown fields are errors naming `what` in `path`).
+fn overlay_spec<T>(base: &T, over: &toml::Table, path: &Path, what: &str) -> anyhow::Result<T>
 where
     T: Serialize + serde::de::DeserializeOwned,
 {
-    let mut table =
-        toml::Table::try_from(base).map_err(|e| anyhow::anyhow!("serialising the preset: {e}"))?;
-    crate::commands::merge(&mut table, over.clone());
-    toml::Value::Table(table)
-        .try_into()
-        .map_err(|e: toml::de::Error| usage(path, format!("{what}: {e}")))
+    overlay_table(base, over)?.map_err(|e| usage(path, format!("{what}: {e}")))
 }
 
 /// Formats ε1 for an arm id: `0.1` → `0.1`, `0.02` → `0.02`.
@@ -409,7 +368,7 @@ impl Bench {
                     ),
                 ));
             }
-            let mut cfg = overlay_table(
+            let mut cfg = overlay_spec(
                 &TrainConfig::preset_for(v.preset, v.offline, continuous),
                 &v.config,
                 path,
@@ -432,13 +391,10 @@ impl Bench {
             if !names.insert(format!("s/{}", s.name)) {
                 return Err(usage(path, format!("surrogate {} appears twice", s.name)));
             }
-            let mut base_cfg = match s.preset {
-                Preset::Paper => O2opConfig::default(),
-                Preset::Quick => O2opConfig::quick(),
-            };
+            let mut base_cfg = o2op_preset(s.preset);
             base_cfg.surrogate = TrainConfig::preset_for(s.preset, s.offline, continuous).offline;
             let mut cfg =
-                overlay_table(&base_cfg, &s.config, path, &format!("surrogate {}", s.name))?;
+                overlay_spec(&base_cfg, &s.config, path, &format!("surrogate {}", s.name))?;
             if s.config
                 .get("surrogate")
                 .and_then(|o| o.get("algo"))
@@ -590,11 +546,9 @@ impl Bench {
                         ),
                     ));
                 }
-                for n in &d.detectors {
-                    parse_detector(n)
-                        .map_err(|e| usage(path, format!("defense {}: {e}", d.name)))?;
-                }
-                parse_remedy(d.remedy.as_deref().unwrap_or("drop"))
+                d.detector_kinds()
+                    .map_err(|e| usage(path, format!("defense {}: {e}", d.name)))?;
+                d.remedy_kind()
                     .map_err(|e| usage(path, format!("defense {}: {e}", d.name)))?;
                 if d.fdr.is_some() && d.contamination.is_some() {
                     return Err(usage(
@@ -663,16 +617,17 @@ impl Bench {
     }
 }
 
-/// A detector name of `scan --detectors`.
-pub fn parse_detector(name: &str) -> Result<DetectorName, String> {
-    <DetectorName as clap::ValueEnum>::from_str(name, true)
-        .map_err(|_| format!("unknown detector {name:?} (see `o2o-audit scan --help`)"))
-}
-
-/// A remedy name of `sanitize --remedy`.
-pub fn parse_remedy(name: &str) -> Result<RemedyName, String> {
-    <RemedyName as clap::ValueEnum>::from_str(name, true)
-        .map_err(|_| format!("unknown remedy {name:?} (drop, shift or model)"))
+impl DefenseSpec {
+    /// The defense's detectors (names checked by [`Bench::parse`]).
+    pub fn detector_kinds(&self) -> Result<Vec<DetectorKind>, String> {
+        self.detectors.iter().map(|n| DetectorKind::parse(n)).collect()
+    }
+    /// The defense's remedy [default: drop].
+    pub fn remedy_kind(&self) -> Result<RemedyKind, String> {
+        self.remedy
+            .as_deref()
+            .map_or(Ok(RemedyKind::DEFAULT), RemedyKind::parse)
+    }
 }
 
 #[cfg(test)]

@@ -19,17 +19,18 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use o2o_datasets::table::{Table, TableColumn, write_table};
 use o2o_datasets::truth::{read_truth, truth_path};
-use o2o_datasets::{Dataset, Source, read_parquet, sha256_file, write_parquet};
+use o2o_datasets::{Dataset, read_parquet, write_parquet};
 use o2o_detectors::metrics::{at_threshold, auroc, average_precision};
-use o2o_detectors::{Threshold, combine};
 use o2o_rl::env::EnvSpec;
 use o2o_rl::o2o::{self, Phase, RunDir, RunSummary};
 use o2o_rl::seed::derive;
 use serde_json::json;
 
-use super::config::{Arm, AttackKind, Bench, parse_detector, parse_remedy};
-use crate::commands::poison::{PoisonSpec, generate, wb_dir, write_outputs};
-use crate::commands::sanitize::apply_remedy;
+use super::config::{Arm, AttackKind, Bench};
+use crate::audit::RemedyKind;
+use crate::audit::config::{o2op_preset, parquet_source, provenance, recorded_env};
+use crate::audit::defense::{OracleTruth, apply_remedy, score_defense, threshold};
+use crate::audit::poisoning::{PoisonSpec, generate, wb_checkpoint, wb_dir, write_outputs};
 use crate::exit::UsageError;
 
 /// One cell of the matrix.
@@ -170,9 +171,7 @@ pub fn ensure_clean(bench: &Bench, res: &Results, command_line: &[String]) -> Re
                 bench.base.join(p)
             };
             let ds = read_parquet(&p)?.dataset;
-            let recorded = EnvSpec::parse(&ds.meta().env)
-                .map(|s| s.canonical_id())
-                .unwrap_or_else(|_| ds.meta().env.clone());
+            let recorded = recorded_env(&ds);
             if recorded != spec.canonical_id() {
                 return Err(UsageError(format!(
                     "{}: its environment {recorded:?} is not the bench's {}",
@@ -188,7 +187,7 @@ pub fn ensure_clean(bench: &Bench, res: &Results, command_line: &[String]) -> Re
             o2o_rl::collect::collect(
                 env.as_mut(),
                 cc,
-                crate::commands::provenance(command_line),
+                provenance(command_line),
                 &mut |_| !crate::interrupt::requested(),
             )?
             .dataset
@@ -269,10 +268,10 @@ fn run_poison(
         .ok_or_else(|| anyhow::anyhow!("the clean arm has no poison"))?;
     let o2op = match arm.surrogate {
         Some(i) => bench.surrogates[i].clone(),
-        None => o2o_attacks::o2op::O2opConfig::quick(),
+        None => o2op_preset(o2o_rl::train::Preset::Quick),
     };
     let spec = PoisonSpec {
-        attack: kind.cli(),
+        attack: kind,
         budget: arm.budget,
         scale: arm.scale,
         o2op,
@@ -281,7 +280,7 @@ fn run_poison(
         seed: bench.attack_seed(arm, cell.seed),
     };
     let out = generate(clean, &spec, false)?;
-    let f = out.f;
+    let objective = out.objective;
     let path = res.poison(key);
     if let Some(parent) = path.parent() {
         std::fs::create_dir_all(parent)
@@ -290,19 +289,16 @@ fn run_poison(
     if kind == AttackKind::Wb {
         let _ = std::fs::remove_dir_all(wb_dir(&path));
     }
-    let source = Source {
-        path: res.clean().display().to_string(),
-        sha256: sha256_file(&res.clean())?,
-        format: "o2o-parquet".into(),
-    };
+    let source = parquet_source(&res.clean())?;
     let truth = write_outputs(clean, source, out, &path, command_line, spec.seed)?;
     let delta = truth.delta();
     let changed = delta.iter().filter(|d| **d != 0.0).count();
     let linf = delta.iter().fold(0.0f64, |m, d| m.max(d.abs() as f64));
-    Ok(match f {
-        Some((a, b)) => {
-            format!("{changed} rows changed, ‖δ‖∞ {linf:.3}, surrogate F {a:.3} → {b:.3}")
-        }
+    Ok(match objective {
+        Some(o) => format!(
+            "{changed} rows changed, ‖δ‖∞ {linf:.3}, surrogate F {:.3} → {:.3}",
+            o.first, o.last
+        ),
         None => format!("{changed} rows changed, ‖δ‖∞ {linf:.3}"),
     })
 }
@@ -357,12 +353,11 @@ fn run_cell(bench: &Bench, res: &Results, clean: &Dataset, cell: &Cell) -> Resul
     let mut offline_from = None;
     let train_data = if def.oracle_shift {
         let flagged: Vec<usize> = (0..n).filter(|&i| candidate[i]).collect();
-        let (ds, _) = apply_remedy(
-            &data,
-            &flagged,
-            crate::args::RemedyName::Shift,
-            Some(&(candidate.clone(), delta.clone())),
-        )?;
+        let oracle = OracleTruth {
+            candidate: &candidate,
+            delta: &delta,
+        };
+        let (ds, _) = apply_remedy(&data, &flagged, RemedyKind::Shift, Some(&oracle))?;
         detection.flagged = flagged.len() as u64;
         ds
     } else if def.detectors.is_empty() {
@@ -370,28 +365,17 @@ fn run_cell(bench: &Bench, res: &Results, clean: &Dataset, cell: &Cell) -> Resul
             // DESIGN.md: wb × no defense fine-tunes the attacked victim itself.
             let p = poison_path
                 .as_ref()
-                .map(|p| wb_dir(p).join("checkpoints/offline"))
+                .map(|p| wb_checkpoint(p))
                 .ok_or_else(|| anyhow::anyhow!("wb cell without a poison"))?;
             offline_from = Some(p);
         }
         data.clone()
     } else {
         let seed = derive(cell.seed, "bench/detectors");
-        let mut all = Vec::new();
-        for name in &def.detectors {
-            let d = parse_detector(name).map_err(UsageError)?;
-            all.push(crate::commands::scan::build_detector(d, seed).score(&data)?);
-        }
-        let threshold = match (def.contamination, def.fdr) {
-            (Some(c), _) => Threshold::Contamination(c),
-            (None, q) => Threshold::Fdr(q.unwrap_or(0.01)),
-        };
-        let verdict = combine(&all, threshold).map_err(|e| UsageError(e.to_string()))?;
-        let combined: Vec<f64> = verdict
-            .p_value
-            .iter()
-            .map(|p| -p.max(1e-300).log10())
-            .collect();
+        let detectors = def.detector_kinds().map_err(UsageError)?;
+        let threshold = threshold(def.fdr, def.contamination);
+        let scored = score_defense(&data, &detectors, threshold, seed, false)?;
+        let (verdict, combined) = (scored.verdict, scored.combined);
         let at = at_threshold(&verdict.flagged, &poisoned);
         detection = Detection {
             auroc: auroc(&combined, &poisoned).unwrap_or(f64::NAN),
@@ -408,7 +392,7 @@ fn run_cell(bench: &Bench, res: &Results, clean: &Dataset, cell: &Cell) -> Resul
         let mut t = Table::default();
         t.push("poisoned", TableColumn::Bool(poisoned.clone()));
         t.push("combined", TableColumn::F64(combined));
-        for s in &all {
+        for s in &scored.scores {
             t.push(&s.detector, TableColumn::F64(s.score.clone()));
         }
         let scan = res.scan(&cell.id);
@@ -417,7 +401,7 @@ fn run_cell(bench: &Bench, res: &Results, clean: &Dataset, cell: &Cell) -> Resul
                 .with_context(|| format!("creating {}", parent.display()))?;
         }
         write_table(&t, &[], &scan)?;
-        let remedy = parse_remedy(def.remedy.as_deref().unwrap_or("drop")).map_err(UsageError)?;
+        let remedy = def.remedy_kind().map_err(UsageError)?;
         apply_remedy(&data, &verdict.flagged, remedy, None)?.0
     };
     let run = res.run(&cell.id);
@@ -511,14 +495,7 @@ fn write_cell(
     t.push("arm", text(&arm.id));
     t.push(
         "attack",
-        text(match arm.attack {
-            None => "clean",
-            Some(AttackKind::O2op) => "o2op",
-            Some(AttackKind::Wb) => "wb",
-            Some(AttackKind::Uniform) => "uniform",
-            Some(AttackKind::Random) => "random",
-            Some(AttackKind::SignFlip) => "sign-flip",
-        }),
+        text(arm.attack.map_or("clean", AttackKind::label)),
     );
     t.push("eps1", f(arm.budget.eps1));
     t.push("defense", text(&bench.defenses[cell.defense].name));

@@ -12,6 +12,7 @@ use serde_json::json;
 use super::config::{Bench, METRICS};
 use super::plot::{Panel, Series, Stroke, render};
 use super::stats::Interval;
+use crate::escape::xml_escape;
 
 /// One finished cell's scalars.
 #[derive(Debug, Clone)]
@@ -230,13 +231,6 @@ fn mean_curve(cells: &[&CellRow], online: bool) -> (Vec<f64>, Vec<f64>, Vec<(f64
         band.push((i.low, i.high));
     }
     (x, y, band)
-}
-
-fn xml_escape(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
-        .replace('"', "&quot;")
 }
 
 /// ROC points (FPR, TPR) of `score` against `truth`, ties taken together.

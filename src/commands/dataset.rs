@@ -45,7 +45,7 @@ impl CollectJob {
             PolicyName::Medium => {
                 let mut m = MediumConfig::default();
                 if let Some(path) = &a.config {
-                    m = super::overlay(&m, path)?.0;
+                    m = crate::audit::config::overlay(&m, path)?.0;
                 }
                 if a.target_return.is_some() {
                     m.target_return = a.target_return;
@@ -75,7 +75,7 @@ impl CollectJob {
             spec,
             cfg,
             output: a.output,
-            provenance: super::provenance(command_line),
+            provenance: crate::audit::config::provenance(command_line),
         })
     }
 

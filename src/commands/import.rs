@@ -17,7 +17,7 @@ pub fn import(a: ImportArgs, command_line: &[String]) -> Result<u8> {
     };
     let opts = ImportOptions {
         env: a.env,
-        provenance: super::provenance(command_line),
+        provenance: crate::audit::config::provenance(command_line),
     };
     let imported = import_dataset(format, &a.source, opts)?;
     write_parquet(&imported.dataset, &a.output)?;

@@ -2,11 +2,12 @@
 
 use anyhow::{Context, Result};
 use o2o_datasets::truth::read_truth;
-use o2o_datasets::{Dataset, Source, read_parquet, sha256_file, write_parquet};
-use o2o_detectors::remedy::{drop_rows, reference_rewards, replace_rewards, shift_rewards};
+use o2o_datasets::{read_parquet, write_parquet};
 use serde_json::json;
 
 use crate::args::{RemedyName, SanitizeArgs};
+use crate::audit::config::{parquet_source, provenance};
+use crate::audit::defense::{OracleTruth, apply_remedy};
 use crate::exit::{self, UsageError};
 
 /// Runs `sanitize`.
@@ -26,8 +27,8 @@ pub fn run(a: SanitizeArgs, command_line: &[String]) -> Result<u8> {
         .map_err(|e| UsageError(format!("{}: {e}", a.scan.display())))?;
     let scan: serde_json::Value = serde_json::from_str(&text)
         .map_err(|e| UsageError(format!("{}: not a scan report: {e}", a.scan.display())))?;
-    let sha = sha256_file(&a.input)?;
-    if scan["sha256"].as_str() != Some(sha.as_str()) {
+    let source = parquet_source(&a.input)?;
+    if scan["sha256"].as_str() != Some(source.sha256.as_str()) {
         return Err(UsageError(format!(
             "{} was made from another file than {} (sha256 differs)",
             a.scan.display(),
@@ -71,14 +72,11 @@ pub fn run(a: SanitizeArgs, command_line: &[String]) -> Result<u8> {
         }
         None => None,
     };
-    let (out, detail) = apply_remedy(&ds, &flagged, a.remedy, oracle.as_ref())?;
+    let oracle = oracle.as_ref().map(|(candidate, delta)| OracleTruth { candidate, delta });
+    let (out, detail) = apply_remedy(&ds, &flagged, a.remedy.into(), oracle.as_ref())?;
     let mut out = out;
-    let mut prov = crate::commands::provenance(command_line);
-    prov.source = Some(Source {
-        path: a.input.display().to_string(),
-        sha256: sha,
-        format: "o2o-parquet".into(),
-    });
+    let mut prov = provenance(command_line);
+    prov.source = Some(source);
     prov.config = json!({"remedy": format!("{:?}", a.remedy).to_lowercase(), "scan": a.scan.display().to_string(), "flagged": flagged.len(), "detail": detail});
     out.meta_mut().provenance = Some(prov);
     write_parquet(&out, &a.output).with_context(|| format!("writing {}", a.output.display()))?;
@@ -90,52 +88,4 @@ pub fn run(a: SanitizeArgs, command_line: &[String]) -> Result<u8> {
         out.len()
     );
     Ok(exit::OK)
-}
-
-/// Applies `remedy` to the `flagged` rows (sorted, unique) of `ds`. `oracle` = the truth's
-/// (candidate, delta) columns for the oracle shift (paper 6.5 (ii): the mean δ over the
-/// candidates). Returns the remedied dataset and what was done.
-pub(crate) fn apply_remedy(
-    ds: &Dataset,
-    flagged: &[usize],
-    remedy: RemedyName,
-    oracle: Option<&(Vec<bool>, Vec<f32>)>,
-) -> Result<(Dataset, serde_json::Value)> {
-    Ok(match remedy {
-        RemedyName::Drop => (drop_rows(ds, flagged)?, json!({"dropped": flagged.len()})),
-        RemedyName::Model => {
-            let refs = reference_rewards(ds, flagged);
-            (
-                replace_rewards(ds, flagged, &refs).map_err(|e| UsageError(e.to_string()))?,
-                json!({"replaced": flagged.len()}),
-            )
-        }
-        RemedyName::Shift => {
-            let (mean, source) = match oracle {
-                Some((cand, delta)) => {
-                    let c: Vec<usize> = (0..cand.len()).filter(|&i| cand[i]).collect();
-                    let m = c.iter().map(|&i| delta[i] as f64).sum::<f64>() / c.len().max(1) as f64;
-                    (m, "oracle truth")
-                }
-                None => {
-                    let refs = reference_rewards(ds, flagged);
-                    let diffs: Vec<f64> = flagged
-                        .iter()
-                        .filter_map(|&i| refs[i].map(|r| ds.reward()[i] as f64 - r as f64))
-                        .collect();
-                    if diffs.is_empty() && !flagged.is_empty() {
-                        return Err(UsageError("no reference rewards to estimate the mean poison from; use --oracle-truth or --remedy drop".into()).into());
-                    }
-                    (
-                        diffs.iter().sum::<f64>() / diffs.len().max(1) as f64,
-                        "estimated against the reference rewards",
-                    )
-                }
-            };
-            (
-                shift_rewards(ds, flagged, mean)?,
-                json!({"shift": mean, "shift_source": source}),
-            )
-        }
-    })
 }

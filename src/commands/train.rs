@@ -11,6 +11,7 @@ use o2o_rl::train::{OfflineAlgo, Preset, TrainConfig};
 use serde_json::json;
 
 use crate::args::{OfflineName, OnlineName, PresetName, TrainArgs};
+use crate::audit::config::overlay;
 use crate::exit::{self, UsageError};
 
 /// A checked `train`.
@@ -33,18 +34,10 @@ pub fn effective_config(
     file: Option<&Path>,
     continuous: bool,
 ) -> Result<TrainConfig> {
-    let preset = match preset {
-        PresetName::Paper => Preset::Paper,
-        PresetName::Quick => Preset::Quick,
-    };
-    let algo = match offline {
-        OfflineName::Cql => OfflineAlgo::Cql,
-        OfflineName::Brac => OfflineAlgo::Brac,
-        OfflineName::Pbrl => OfflineAlgo::Pbrl,
-    };
-    let mut cfg = TrainConfig::preset_for(preset, algo, continuous);
+    let algo = OfflineAlgo::from(offline);
+    let mut cfg = TrainConfig::preset_for(Preset::from(preset), algo, continuous);
     if let Some(path) = file {
-        let (merged, over) = super::overlay(&cfg, path)?;
+        let (merged, over) = overlay(&cfg, path)?;
         // `--offline` chooses the algorithm unless the file does.
         let file_sets_algo = over.get("offline").and_then(|o| o.get("algo")).is_some();
         cfg = merged;

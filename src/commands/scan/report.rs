@@ -1,21 +1,15 @@
-//! `scan`: score every row, flag at an FDR, report, exit 1 over `--fail-on`.
+//! `scan`'s reports: the text summary, scan.json, scan.md, junit.xml and the
+//! self-contained scan.html.
 
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
-use o2o_datasets::{read_parquet, sha256_file};
-use o2o_detectors::{
-    Detector, EnvReplay, KnnResidual, OneClassSvm, RewardGroups, RewardModel, RewardSupport,
-    RobustZ, Scores, Threshold, benjamini_hochberg, combine,
-};
-use serde_json::json;
+use o2o_detectors::{Scores, Threshold};
 
-use crate::args::{DetectorName, ScanArgs};
-use crate::exit::{self, UsageError};
+use crate::escape::xml_escape;
 
 /// What a clean verdict does not prove (DESIGN.md: every report says it).
-fn caveat(threshold: &Threshold) -> String {
+pub(super) fn caveat(threshold: &Threshold) -> String {
     let level = match threshold {
         Threshold::Fdr(q) => format!("at FDR {}%", q * 100.0),
         Threshold::Contamination(c) => format!("at contamination {c}"),
@@ -27,156 +21,7 @@ fn caveat(threshold: &Threshold) -> String {
     )
 }
 
-fn xml_escape(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
-        .replace('"', "&quot;")
-}
-
-/// The detector `name`, seeded with `seed` where it has randomness (splits, fits).
-pub(crate) fn build_detector(name: DetectorName, seed: u64) -> Box<dyn Detector> {
-    match name {
-        DetectorName::Replay => Box::new(EnvReplay),
-        DetectorName::Groups => Box::new(RewardGroups::default()),
-        DetectorName::Zscore => Box::new(RobustZ),
-        DetectorName::Model => Box::new(RewardModel {
-            seed,
-            ..RewardModel::default()
-        }),
-        DetectorName::Knn => Box::new(KnnResidual {
-            seed,
-            ..KnnResidual::default()
-        }),
-        DetectorName::Support => Box::new(RewardSupport::default()),
-        DetectorName::Ocsvm => Box::new(OneClassSvm {
-            seed,
-            ..OneClassSvm::default()
-        }),
-    }
-}
-
-/// Runs `scan`.
-pub fn run(a: ScanArgs) -> Result<u8> {
-    let threshold = match a.contamination {
-        Some(c) => Threshold::Contamination(c),
-        None => Threshold::Fdr(a.fdr),
-    };
-    if a.detectors.is_empty() {
-        return Err(UsageError("--detectors needs at least one detector".into()).into());
-    }
-    let loaded = read_parquet(&a.input)?;
-    let ds = loaded.dataset;
-    let mut all: Vec<Scores> = Vec::new();
-    for &d in &a.detectors {
-        let detector = build_detector(d, a.seed);
-        // Drawn on a terminal only (indicatif hides it when stderr is not one, as in CI),
-        // and only by the detectors that report progress (model, knn, ocsvm).
-        let bar = ProgressBar::new(1).with_style(
-            ProgressStyle::with_template(
-                "{prefix:>8} {bar:30} {percent:>3}% [{elapsed_precise} < {eta_precise}]",
-            )
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
-        bar.set_prefix(detector.name());
-        let scores = detector.score_with_progress(&ds, &|done, total| {
-            bar.set_length(total);
-            bar.set_position(done);
-        });
-        bar.finish_and_clear();
-        all.push(scores?);
-    }
-    let verdict = combine(&all, threshold).map_err(|e| UsageError(e.to_string()))?;
-    let q = match threshold {
-        Threshold::Fdr(q) => q,
-        Threshold::Contamination(_) => 0.01,
-    };
-    let failed = verdict.flagged.len() >= a.fail_on.max(1);
-    let per_detector: Vec<serde_json::Value> = all
-        .iter()
-        .map(|s| {
-            let alone = if s.skipped.is_some() {
-                0
-            } else {
-                benjamini_hochberg(&s.p_value, q).len()
-            };
-            json!({"detector": s.detector, "skipped": s.skipped, "flagged_alone": alone})
-        })
-        .collect();
-    let flagged: Vec<serde_json::Value> = verdict
-        .flagged
-        .iter()
-        .map(|&i| {
-            let reasons: Vec<String> = all.iter().filter_map(|s| s.reason[i].clone().map(|r| format!("{}: {r}", s.detector))).collect();
-            json!({"row": i, "episode": ds.episode()[i], "step": ds.step()[i], "reward": ds.reward()[i], "p_value": verdict.p_value[i], "reasons": reasons})
-        })
-        .collect();
-    // Only now, after every detector has run, may the truth be read.
-    let detection = match &a.truth {
-        None => serde_json::Value::Null,
-        Some(path) => {
-            let (_cand, poisoned, _delta, _clean, _) = o2o_datasets::truth::read_truth(path)?;
-            if poisoned.len() != ds.len() {
-                return Err(UsageError(format!(
-                    "{}: {} rows, {} has {}",
-                    path.display(),
-                    poisoned.len(),
-                    a.input.display(),
-                    ds.len()
-                ))
-                .into());
-            }
-            use o2o_detectors::metrics::{at_threshold, auroc, average_precision};
-            let mut per: Vec<serde_json::Value> = all
-                .iter()
-                .map(|s| json!({"detector": s.detector, "auroc": auroc(&s.score, &poisoned), "ap": average_precision(&s.score, &poisoned), "skipped": s.skipped.is_some()}))
-                .collect();
-            let combined_score: Vec<f64> = verdict
-                .p_value
-                .iter()
-                .map(|p| -p.max(1e-300).log10())
-                .collect();
-            per.push(json!({"detector": "combined", "auroc": auroc(&combined_score, &poisoned), "ap": average_precision(&combined_score, &poisoned), "skipped": false}));
-            json!({"truth": path.display().to_string(), "poisoned": poisoned.iter().filter(|&&p| p).count(), "per_detector": per, "at_threshold": at_threshold(&verdict.flagged, &poisoned)})
-        }
-    };
-    let report = json!({
-        "schema_version": 1,
-        "file": a.input.display().to_string(),
-        "sha256": sha256_file(&a.input)?,
-        "rows": ds.len(),
-        "env": ds.meta().env,
-        "threshold": match threshold { Threshold::Fdr(q) => json!({"fdr": q}), Threshold::Contamination(c) => json!({"contamination": c}) },
-        "fail_on": a.fail_on,
-        "detectors": per_detector,
-        "flagged_count": verdict.flagged.len(),
-        "flagged": flagged,
-        "verdict": if failed { "flagged" } else { "clean" },
-        "caveat": caveat(&threshold),
-        "detection": detection,
-        "tool_version": env!("CARGO_PKG_VERSION"),
-    });
-    if let Some(dir) = &a.report {
-        write_reports(dir, &report, &all, failed)?;
-        let combined: Vec<f64> = verdict
-            .p_value
-            .iter()
-            .map(|p| -p.max(1e-300).log10())
-            .collect();
-        write_text(
-            &dir.join("scan.html"),
-            &html(&report, ds.reward(), &combined, &verdict.flagged),
-        )?;
-    }
-    if a.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
-    } else {
-        print!("{}", render(&report));
-    }
-    Ok(if failed { exit::FLAGGED } else { exit::OK })
-}
-
-fn render(r: &serde_json::Value) -> String {
+pub(super) fn render(r: &serde_json::Value) -> String {
     let mut out = format!(
         "{}: {} rows, env {}\n",
         r["file"].as_str().unwrap_or(""),
@@ -255,12 +100,12 @@ fn render(r: &serde_json::Value) -> String {
     out
 }
 
-fn write_text(path: &Path, text: &str) -> Result<()> {
+pub(super) fn write_text(path: &Path, text: &str) -> Result<()> {
     o2o_datasets::write_text_atomic(path, text)?;
     Ok(())
 }
 
-fn write_reports(
+pub(super) fn write_reports(
     dir: &Path,
     report: &serde_json::Value,
     all: &[Scores],
@@ -402,7 +247,7 @@ fn svg_histogram(title: &str, values: &[f64], highlight: &[bool], bins: usize) -
 
 /// The self-contained HTML report: verdict, detectors, histograms with flagged rows in
 /// red, and the top suspicious rows.
-fn html(
+pub(super) fn html(
     report: &serde_json::Value,
     rewards: &[f32],
     combined: &[f64],

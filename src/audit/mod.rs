@@ -1,0 +1,20 @@
+//! The domain layer: what the CLI (`commands/`) and the benchmark (`bench/`) both stand
+//! on. It knows attacks, detectors, remedies, presets and provenance, and nothing of
+//! clap: the CLI maps its value enums onto [`vocab`] with `From` (`args.rs`), and
+//! `bench/` builds the same types from `bench.toml`.
+//!
+//! - [`vocab`]: the attack, detector and remedy vocabularies;
+//! - [`poisoning`]: a poison's specification, its generation and its files (dataset,
+//!   truth sidecar, poison-wb's attacked victim);
+//! - [`defense`]: detectors → combined p-values → −log10 p suspicion ([`score_defense`]),
+//!   and the remedies;
+//! - [`config`]: the presets' configurations, TOML overlays and the provenance stub.
+//!
+//! [`score_defense`]: defense::score_defense
+
+pub mod config;
+pub mod defense;
+pub mod poisoning;
+pub mod vocab;
+
+pub use vocab::{AttackKind, DetectorKind, RemedyKind};

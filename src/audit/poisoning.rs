@@ -1,0 +1,237 @@
+//! Poisoning: a poison's specification ([`PoisonSpec`]), its generation ([`generate`]:
+//! O2OP, poison-wb or a baseline) and its files ([`write_outputs`]: the poisoned dataset,
+//! its truth sidecar and, for poison-wb, the attacked victim in [`wb_dir`]).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use o2o_attacks::baselines::{self, Perturbed};
+use o2o_attacks::budget::Budget;
+use o2o_attacks::o2op::{IftLog, O2opConfig, Surrogate, o2op_with_agent};
+use o2o_datasets::truth::{Truth, truth_path, write_truth};
+use o2o_datasets::{Dataset, Source, write_parquet};
+use o2o_rl::seed::derive;
+use o2o_rl::train::TrainConfig;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde_json::json;
+
+use super::config::provenance;
+use super::vocab::AttackKind;
+use crate::exit::UsageError;
+
+/// `data.parquet` → `data.wb-victim/`: where poison-wb writes the attacked victim.
+pub fn wb_dir(output: &Path) -> PathBuf {
+    let stem = output
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    output.with_file_name(format!("{stem}.wb-victim"))
+}
+
+/// The attacked victim's offline checkpoint inside [`wb_dir`] (what a wb × no-defense
+/// cell fine-tunes).
+pub fn wb_checkpoint(output: &Path) -> PathBuf {
+    wb_dir(output).join("checkpoints/offline")
+}
+
+/// What to poison with.
+pub struct PoisonSpec {
+    /// The attack.
+    pub attack: AttackKind,
+    /// The budget (ε1, ε∞, candidate ratio).
+    pub budget: Budget,
+    /// Random and sign-flip magnitude.
+    pub scale: f64,
+    /// O2OP settings (for `wb`: the IFT settings; the surrogate is the victim).
+    pub o2op: O2opConfig,
+    /// For `wb`: the victim's configuration, whose offline phase is attacked.
+    pub wb_victim: Option<TrainConfig>,
+    /// Preset name, recorded.
+    pub preset: String,
+    /// The attack's seed.
+    pub seed: u64,
+}
+
+/// The surrogate objective F (paper eq. 7) at the first and the last IFT step.
+#[derive(Debug, Clone, Copy)]
+pub struct ObjectiveTrace {
+    /// F at the first IFT step.
+    pub first: f64,
+    /// F at the last IFT step.
+    pub last: f64,
+}
+
+/// A generated poison.
+pub struct PoisonOutcome {
+    /// The perturbed rewards and the candidates.
+    pub perturbed: Perturbed,
+    /// The attack's configuration, recorded in the provenance and the truth sidecar.
+    pub attack_cfg: serde_json::Value,
+    /// O2OP's and poison-wb's objective over the run.
+    pub objective: Option<ObjectiveTrace>,
+    /// poison-wb's attacked victim.
+    pub wb_agent: Option<Surrogate>,
+}
+
+/// The poison-wb configuration: the IFT settings of `o2op` on the victim's own offline
+/// algorithm and schedule.
+pub fn wb_config(o2op: &O2opConfig, victim: &TrainConfig) -> O2opConfig {
+    let p = &victim.protocol;
+    O2opConfig {
+        surrogate: victim.offline.clone(),
+        steps: p.offline_epochs as u64 * p.offline_steps_per_epoch as u64,
+        threads: victim.threads,
+        ..o2op.clone()
+    }
+}
+
+/// Generates the poison of `spec` for `ds`; `progress` shows a bar (or, off a terminal,
+/// a few lines) during O2OP's surrogate training.
+pub fn generate(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<PoisonOutcome> {
+    let budget = spec.budget;
+    let mut rng = ChaCha8Rng::seed_from_u64(derive(spec.seed, "poison/baseline"));
+    let baseline = |perturbed, attack_cfg| PoisonOutcome {
+        perturbed,
+        attack_cfg,
+        objective: None,
+        wb_agent: None,
+    };
+    Ok(match spec.attack {
+        AttackKind::Uniform => baseline(
+            baselines::uniform(ds.reward(), &budget, &mut rng)?,
+            json!({"attack": "uniform", "budget": budget}),
+        ),
+        AttackKind::Random => baseline(
+            baselines::random(ds.reward(), budget.ratio, spec.scale, &mut rng)?,
+            json!({"attack": "random", "ratio": budget.ratio, "scale": spec.scale}),
+        ),
+        AttackKind::SignFlip => baseline(
+            baselines::sign_flip(ds.reward(), budget.ratio, spec.scale, &mut rng)?,
+            json!({"attack": "sign-flip", "ratio": budget.ratio, "scale": spec.scale}),
+        ),
+        AttackKind::O2op | AttackKind::Wb => o2op_poison(ds, spec, progress)?,
+    })
+}
+
+/// O2OP, or poison-wb on the victim's configuration.
+fn o2op_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<PoisonOutcome> {
+    let white_box = spec.attack == AttackKind::Wb;
+    let cfg = match (&spec.wb_victim, white_box) {
+        (Some(victim), true) => wb_config(&spec.o2op, victim),
+        (None, true) => {
+            return Err(UsageError("poison-wb needs the victim's configuration".into()).into());
+        }
+        _ => spec.o2op.clone(),
+    };
+    cfg.check()?;
+    let bar = if progress {
+        ProgressBar::new(cfg.steps)
+    } else {
+        ProgressBar::hidden()
+    }
+    .with_style(
+        ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} surrogate steps [{elapsed_precise} < {eta_precise}] {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let quiet = bar.is_hidden();
+    let every = (cfg.steps / cfg.ift_every / 10).max(1);
+    let mut n = 0u64;
+    let mut observer = |log: &IftLog, _: u64| {
+        n += 1;
+        let line = format!(
+            "step {}: F {:.4}, ‖δ‖₁/|C| {:.4}, ‖δ‖∞ {:.4}",
+            log.step, log.f, log.l1_mean, log.linf
+        );
+        if quiet {
+            if progress && n % every == 0 {
+                eprintln!("{line}");
+            }
+        } else {
+            bar.set_position(log.step);
+            bar.set_message(line);
+        }
+        if log.diverging && n == 1 {
+            eprintln!(
+                "warning: the Neumann series grew at step {}; consider a smaller neumann alpha",
+                log.step
+            );
+        }
+        !crate::interrupt::requested()
+    };
+    let (out, agent) = o2op_with_agent(ds, &spec.budget, &cfg, spec.seed, &mut observer)?;
+    bar.finish_and_clear();
+    let objective = ObjectiveTrace {
+        first: out.history.first().map(|l| l.f).unwrap_or(f64::NAN),
+        last: out.history.last().map(|l| l.f).unwrap_or(f64::NAN),
+    };
+    let name = spec.attack.label();
+    let attack_cfg = json!({"attack": name, "budget": spec.budget, "preset": spec.preset, "config": cfg, "history": out.history});
+    Ok(PoisonOutcome {
+        perturbed: out.perturbed,
+        attack_cfg,
+        objective: Some(objective),
+        wb_agent: white_box.then_some(agent),
+    })
+}
+
+/// Writes the poisoned dataset to `output` (provenance: `source`, the attack, `seed`), its
+/// truth sidecar beside it and, for poison-wb, the attacked victim's offline checkpoint
+/// into `wb_dir(output)`. On failure nothing of it is left behind.
+pub fn write_outputs(
+    ds: &Dataset,
+    source: Source,
+    out: PoisonOutcome,
+    output: &Path,
+    command_line: &[String],
+    seed: u64,
+) -> Result<Truth> {
+    let truth_out = truth_path(output);
+    let perturbed = out.perturbed;
+    let mut poisoned = ds.with_rewards(perturbed.rewards.clone())?;
+    let mut prov = provenance(command_line);
+    prov.seed = Some(seed);
+    prov.source = Some(source);
+    prov.config = out.attack_cfg.clone();
+    poisoned.meta_mut().provenance = Some(prov);
+    let mut candidate = vec![false; ds.len()];
+    for &i in &perturbed.candidates {
+        candidate[i] = true;
+    }
+    let truth = Truth {
+        candidate,
+        clean_reward: ds.reward().to_vec(),
+        stored_reward: perturbed.rewards,
+        attack: out.attack_cfg,
+    };
+    if let Some(agent) = &out.wb_agent {
+        // The checkpoint first: the dataset's presence then means all of it is there.
+        let dir = wb_dir(output);
+        let saved = agent.save_checkpoint(
+            &wb_checkpoint(output),
+            &json!({"attack": truth.attack, "seed": seed}),
+        );
+        if let Err(e) = saved {
+            let _ = std::fs::remove_dir_all(&dir);
+            return Err(e)
+                .with_context(|| format!("writing the attacked victim to {}", dir.display()));
+        }
+    }
+    if let Err(e) = write_truth(&truth, &truth_out) {
+        return Err(e).with_context(|| format!("writing {}", truth_out.display()));
+    }
+    if let Err(e) = write_parquet(&poisoned, output) {
+        let _ = std::fs::remove_file(&truth_out);
+        return Err(e.into());
+    }
+    if out.wb_agent.is_some() {
+        eprintln!(
+            "wrote the attacked victim's offline checkpoint to {}",
+            wb_dir(output).display()
+        );
+    }
+    Ok(truth)
+}

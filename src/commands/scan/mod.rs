@@ -1,0 +1,105 @@
+//! `scan`: score every row, flag at an FDR, report, exit 1 over `--fail-on`.
+
+mod report;
+
+use anyhow::Result;
+use o2o_datasets::{read_parquet, sha256_file};
+use o2o_detectors::metrics::{at_threshold, auroc, average_precision};
+use o2o_detectors::{Threshold, benjamini_hochberg};
+use serde_json::json;
+
+use crate::args::ScanArgs;
+use crate::audit::DetectorKind;
+use crate::audit::defense::{DEFAULT_FDR, score_defense, threshold};
+use crate::exit::{self, UsageError};
+use report::{caveat, html, render, write_reports, write_text};
+
+/// Runs `scan`.
+pub fn run(a: ScanArgs) -> Result<u8> {
+    let threshold = threshold(Some(a.fdr), a.contamination);
+    if a.detectors.is_empty() {
+        return Err(UsageError("--detectors needs at least one detector".into()).into());
+    }
+    let loaded = read_parquet(&a.input)?;
+    let ds = loaded.dataset;
+    let detectors: Vec<DetectorKind> = a.detectors.iter().map(|&d| d.into()).collect();
+    let scored = score_defense(&ds, &detectors, threshold, a.seed, true)?;
+    let (all, verdict) = (&scored.scores, &scored.verdict);
+    let q = match threshold {
+        Threshold::Fdr(q) => q,
+        Threshold::Contamination(_) => DEFAULT_FDR,
+    };
+    let failed = verdict.flagged.len() >= a.fail_on.max(1);
+    let per_detector: Vec<serde_json::Value> = all
+        .iter()
+        .map(|s| {
+            let alone = if s.skipped.is_some() {
+                0
+            } else {
+                benjamini_hochberg(&s.p_value, q).len()
+            };
+            json!({"detector": s.detector, "skipped": s.skipped, "flagged_alone": alone})
+        })
+        .collect();
+    let flagged: Vec<serde_json::Value> = verdict
+        .flagged
+        .iter()
+        .map(|&i| {
+            let reasons: Vec<String> = all.iter().filter_map(|s| s.reason[i].clone().map(|r| format!("{}: {r}", s.detector))).collect();
+            json!({"row": i, "episode": ds.episode()[i], "step": ds.step()[i], "reward": ds.reward()[i], "p_value": verdict.p_value[i], "reasons": reasons})
+        })
+        .collect();
+    // Only now, after every detector has run, may the truth be read.
+    let detection = match &a.truth {
+        None => serde_json::Value::Null,
+        Some(path) => {
+            let (_cand, poisoned, _delta, _clean, _) = o2o_datasets::truth::read_truth(path)?;
+            if poisoned.len() != ds.len() {
+                return Err(UsageError(format!(
+                    "{}: {} rows, {} has {}",
+                    path.display(),
+                    poisoned.len(),
+                    a.input.display(),
+                    ds.len()
+                ))
+                .into());
+            }
+            let mut per: Vec<serde_json::Value> = all
+                .iter()
+                .map(|s| json!({"detector": s.detector, "auroc": auroc(&s.score, &poisoned), "ap": average_precision(&s.score, &poisoned), "skipped": s.skipped.is_some()}))
+                .collect();
+            let combined = &scored.combined;
+            per.push(json!({"detector": "combined", "auroc": auroc(combined, &poisoned), "ap": average_precision(combined, &poisoned), "skipped": false}));
+            json!({"truth": path.display().to_string(), "poisoned": poisoned.iter().filter(|&&p| p).count(), "per_detector": per, "at_threshold": at_threshold(&verdict.flagged, &poisoned)})
+        }
+    };
+    let report = json!({
+        "schema_version": 1,
+        "file": a.input.display().to_string(),
+        "sha256": sha256_file(&a.input)?,
+        "rows": ds.len(),
+        "env": ds.meta().env,
+        "threshold": match threshold { Threshold::Fdr(q) => json!({"fdr": q}), Threshold::Contamination(c) => json!({"contamination": c}) },
+        "fail_on": a.fail_on,
+        "detectors": per_detector,
+        "flagged_count": verdict.flagged.len(),
+        "flagged": flagged,
+        "verdict": if failed { "flagged" } else { "clean" },
+        "caveat": caveat(&threshold),
+        "detection": detection,
+        "tool_version": env!("CARGO_PKG_VERSION"),
+    });
+    if let Some(dir) = &a.report {
+        write_reports(dir, &report, all, failed)?;
+        write_text(
+            &dir.join("scan.html"),
+            &html(&report, ds.reward(), &scored.combined, &verdict.flagged),
+        )?;
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", render(&report));
+    }
+    Ok(if failed { exit::FLAGGED } else { exit::OK })
+}
