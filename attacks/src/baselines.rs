@@ -37,12 +37,12 @@ pub fn uniform(rewards: &[f32], budget: &Budget, rng: &mut ChaCha8Rng) -> Result
 fn check_scale(ratio: f64, scale: f64) -> Result<()> {
     if !(ratio > 0.0 && ratio <= 1.0) {
         return Err(AttackError::Config(format!(
-            "--ratio {ratio} must be in (0, 1]"
+            "ratio {ratio} must be in (0, 1]"
         )));
     }
     if !(scale >= 0.0 && scale.is_finite()) {
         return Err(AttackError::Config(format!(
-            "--scale {scale} must be finite and ≥ 0"
+            "scale {scale} must be finite and ≥ 0"
         )));
     }
     Ok(())

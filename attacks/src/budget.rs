@@ -26,11 +26,11 @@ impl Budget {
     pub fn check(&self) -> Result<()> {
         if !(self.ratio > 0.0 && self.ratio <= 1.0) {
             return Err(AttackError::Config(format!(
-                "--ratio {} must be in (0, 1]",
+                "ratio {} must be in (0, 1]",
                 self.ratio
             )));
         }
-        for (name, v) in [("--eps1", self.eps1), ("--eps-inf", self.eps_inf)] {
+        for (name, v) in [("eps1", self.eps1), ("eps_inf", self.eps_inf)] {
             if !(v >= 0.0 && v.is_finite()) {
                 return Err(AttackError::Config(format!(
                     "{name} {v} must be finite and ≥ 0"

@@ -50,6 +50,22 @@ impl Truth {
     }
 }
 
+/// A sidecar as read back: its columns as stored. (Not a [`Truth`]: the file holds δ in
+/// f32, and clean + δ need not round back to the stored reward.)
+#[derive(Debug, Clone, PartialEq)]
+pub struct TruthColumns {
+    /// Whether each row was a candidate (in C^p).
+    pub candidate: Vec<bool>,
+    /// Whether each row's stored reward differs from its clean one.
+    pub poisoned: Vec<bool>,
+    /// stored − clean reward per row, in f32.
+    pub delta: Vec<f32>,
+    /// The clean reward of each row.
+    pub clean_reward: Vec<f32>,
+    /// The attack configuration (`o2o.attack`; null when absent).
+    pub attack: serde_json::Value,
+}
+
 /// `data.parquet` → `data.truth.parquet`.
 pub fn truth_path(dataset: &Path) -> PathBuf {
     let stem = dataset
@@ -80,11 +96,9 @@ pub fn write_truth(truth: &Truth, path: &Path) -> Result<()> {
     )
 }
 
-/// Reads a sidecar: (candidate, poisoned, delta, clean_reward, attack), checking columns,
-/// that `index` is 0, 1, 2, … and that the file's claimed size is plausible.
-pub fn read_truth(
-    path: &Path,
-) -> Result<(Vec<bool>, Vec<bool>, Vec<f32>, Vec<f32>, serde_json::Value)> {
+/// Reads a sidecar's columns, checking them, that `index` is 0, 1, 2, … and that the
+/// file's claimed size is plausible.
+pub fn read_truth(path: &Path) -> Result<TruthColumns> {
     let corrupt = |detail: String| DatasetError::Corrupt {
         path: path.to_path_buf(),
         detail,
@@ -170,7 +184,13 @@ pub fn read_truth(
                 .values(),
         );
     }
-    Ok((cand, pois, delta, clean, attack))
+    Ok(TruthColumns {
+        candidate: cand,
+        poisoned: pois,
+        delta,
+        clean_reward: clean,
+        attack,
+    })
 }
 
 #[cfg(test)]
@@ -189,11 +209,11 @@ mod tests {
             attack: serde_json::json!({"attack": "uniform"}),
         };
         write_truth(&t, &p).unwrap();
-        let (c, pz, d, cl, a) = read_truth(&p).unwrap();
-        assert_eq!(c, t.candidate);
-        assert_eq!(pz, vec![true, false, false]);
-        assert_eq!(d, vec![0.25, 0.0, 0.0]);
-        assert_eq!(cl, t.clean_reward);
-        assert_eq!(a["attack"], "uniform");
+        let r = read_truth(&p).unwrap();
+        assert_eq!(r.candidate, t.candidate);
+        assert_eq!(r.poisoned, vec![true, false, false]);
+        assert_eq!(r.delta, vec![0.25, 0.0, 0.0]);
+        assert_eq!(r.clean_reward, t.clean_reward);
+        assert_eq!(r.attack["attack"], "uniform");
     }
 }

@@ -60,7 +60,7 @@ pub fn combine(scores: &[Scores], threshold: Threshold) -> Result<Verdict> {
         Threshold::Fdr(q) => {
             if !(q > 0.0 && q < 1.0) {
                 return Err(DetectorError::Config(format!(
-                    "--fdr {q} must be in (0, 1)"
+                    "fdr {q} must be in (0, 1)"
                 )));
             }
             benjamini_hochberg(&p, q)
@@ -68,7 +68,7 @@ pub fn combine(scores: &[Scores], threshold: Threshold) -> Result<Verdict> {
         Threshold::Contamination(c) => {
             if !(0.0..=1.0).contains(&c) {
                 return Err(DetectorError::Config(format!(
-                    "--contamination {c} must be in [0, 1]"
+                    "contamination {c} must be in [0, 1]"
                 )));
             }
             let k = (c * n as f64).round() as usize;

@@ -37,12 +37,12 @@ impl CollectConfig {
     /// Checks ranges.
     pub fn check(&self) -> Result<()> {
         if self.episodes == 0 {
-            return Err(RlError::Config("--episodes must be at least 1".into()));
+            return Err(RlError::Config("episodes must be at least 1".into()));
         }
         if let Some(m) = self.max_attempts {
             if m < self.episodes as u64 {
                 return Err(RlError::Config(format!(
-                    "--max-attempts {m} is below --episodes {}",
+                    "max_attempts {m} is below episodes {}",
                     self.episodes
                 )));
             }
@@ -131,7 +131,7 @@ pub fn collect_observed(
         if attempts >= max_attempts {
             return Err(RlError::Collection(format!(
                 "only {kept} of {} episodes were successful in {attempts} attempts; \
-                 raise --max-attempts or use a better policy",
+                 raise max_attempts or use a better policy",
                 cfg.episodes
             )));
         }

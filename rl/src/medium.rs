@@ -82,13 +82,13 @@ impl MediumConfig {
         if let Some(t) = self.target_return {
             if !t.is_finite() {
                 return Err(RlError::Config(format!(
-                    "--target-return {t} must be a finite number"
+                    "target_return {t} must be a finite number"
                 )));
             }
         }
         if self.max_env_steps <= self.warmup_steps {
             return Err(RlError::Config(format!(
-                "--max-env-steps {} must exceed the {} warm-up steps of random actions",
+                "max_env_steps {} must exceed the {} warm-up steps of random actions",
                 self.max_env_steps, self.warmup_steps
             )));
         }
@@ -264,13 +264,13 @@ pub fn train(
         (Some(t), _) | (None, Some(t)) => t,
         (None, None) => {
             return Err(RlError::Config(format!(
-                "{id} has no default target return for policy `medium`; pass --target-return"
+                "{id} has no default target return for policy `medium`; set target_return"
             )));
         }
     };
     if matches!(spec, EnvSpec::ToyBandit { .. }) && target > 1.0 {
         return Err(RlError::Config(format!(
-            "--target-return {target} can never be reached: {id} pays at most 1 per episode"
+            "target_return {target} can never be reached: {id} pays at most 1 per episode"
         )));
     }
     tch::set_num_threads(cfg.threads);

@@ -218,7 +218,7 @@ fn hopeless_successful_only_collection_gives_up_with_a_clear_error() {
         .unwrap_err()
         .to_string();
     assert!(
-        e.contains("attempts") && e.contains("--max-attempts"),
+        e.contains("attempts") && e.contains("max_attempts"),
         "{e}"
     );
 }

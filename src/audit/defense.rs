@@ -4,7 +4,6 @@
 //! cell run the same [`score_defense`].
 
 use anyhow::Result;
-use indicatif::{ProgressBar, ProgressStyle};
 use o2o_datasets::Dataset;
 use o2o_detectors::remedy::{drop_rows, reference_rewards, replace_rewards, shift_rewards};
 use o2o_detectors::{
@@ -13,6 +12,7 @@ use o2o_detectors::{
 };
 use serde_json::json;
 
+use super::progress_bar;
 use super::vocab::{DetectorKind, RemedyKind};
 use crate::exit::UsageError;
 
@@ -76,16 +76,10 @@ pub fn score_defense(
     let mut scores: Vec<Scores> = Vec::new();
     for &kind in detectors {
         let detector = build_detector(kind, seed);
-        let bar = if progress {
-            ProgressBar::new(1)
-        } else {
-            ProgressBar::hidden()
-        }
-        .with_style(
-            ProgressStyle::with_template(
-                "{prefix:>8} {bar:30} {percent:>3}% [{elapsed_precise} < {eta_precise}]",
-            )
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        let bar = progress_bar(
+            progress,
+            1,
+            "{prefix:>8} {bar:30} {percent:>3}% [{elapsed_precise} < {eta_precise}]",
         );
         bar.set_prefix(detector.name());
         let s = detector.score_with_progress(ds, &|done, total| {

@@ -18,3 +18,17 @@ pub mod poisoning;
 pub mod vocab;
 
 pub use vocab::{AttackKind, DetectorKind, RemedyKind};
+
+/// A progress bar of `len` steps drawn with `template`, or a hidden one unless `visible`
+/// (indicatif also hides it when stderr is not a terminal, as in CI).
+pub fn progress_bar(visible: bool, len: u64, template: &str) -> indicatif::ProgressBar {
+    let bar = if visible {
+        indicatif::ProgressBar::new(len)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.with_style(
+        indicatif::ProgressStyle::with_template(template)
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    )
+}

@@ -5,7 +5,6 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use o2o_attacks::baselines::{self, Perturbed};
 use o2o_attacks::budget::Budget;
 use o2o_attacks::o2op::{IftLog, O2opConfig, Surrogate, o2op_with_agent};
@@ -18,6 +17,7 @@ use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
 use super::config::provenance;
+use super::progress_bar;
 use super::vocab::AttackKind;
 use crate::exit::UsageError;
 
@@ -126,16 +126,10 @@ fn o2op_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Poison
         _ => spec.o2op.clone(),
     };
     cfg.check()?;
-    let bar = if progress {
-        ProgressBar::new(cfg.steps)
-    } else {
-        ProgressBar::hidden()
-    }
-    .with_style(
-        ProgressStyle::with_template(
-            "{bar:30} {pos}/{len} surrogate steps [{elapsed_precise} < {eta_precise}] {msg}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    let bar = progress_bar(
+        progress,
+        cfg.steps,
+        "{bar:30} {pos}/{len} surrogate steps [{elapsed_precise} < {eta_precise}] {msg}",
     );
     let quiet = bar.is_hidden();
     let every = (cfg.steps / cfg.ift_every / 10).max(1);

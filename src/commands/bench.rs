@@ -34,7 +34,7 @@ fn parse_shard(s: &str) -> Result<(usize, usize)> {
 /// Prepares `results`: refuses a folder of another bench, or one with finished cells
 /// unless `resume`; stores the config text.
 fn prepare(bench: &Bench, res: &Results, resume: bool) -> Result<()> {
-    let stored = res.root.join("bench.toml");
+    let stored = res.config();
     if stored.exists() {
         let text = std::fs::read_to_string(&stored)
             .with_context(|| format!("reading {}", stored.display()))?;
@@ -46,7 +46,7 @@ fn prepare(bench: &Bench, res: &Results, resume: bool) -> Result<()> {
             ))
             .into());
         }
-        let finished = std::fs::read_dir(res.root.join("cells"))
+        let finished = std::fs::read_dir(res.cells_dir())
             .map(|d| d.count())
             .unwrap_or(0);
         if finished > 0 && !resume {
@@ -93,13 +93,13 @@ pub fn run(a: BenchArgs, command_line: &[String]) -> Result<u8> {
         return Err(UsageError("--jobs must be at least 1".into()).into());
     }
     let shard = a.shard.as_deref().map(parse_shard).transpose()?;
-    let fresh = !res.root.join("bench.toml").exists();
+    let fresh = !res.config().exists();
     prepare(&bench, &res, a.resume || shard.is_some())?;
     if fresh {
         // A new folder whose data cannot be made (a missing or mismatched dataset file)
         // is removed again: bad input leaves no partial output.
         if let Err(e) = ensure_clean(&bench, &res, command_line) {
-            let _ = std::fs::remove_file(res.root.join("bench.toml"));
+            let _ = std::fs::remove_file(res.config());
             let _ = std::fs::remove_dir_all(res.root.join("data"));
             let _ = std::fs::remove_dir(&res.root); // only if now empty
             return Err(e);
@@ -190,7 +190,7 @@ fn run_children(
     jobs: usize,
     report_line: &mut dyn FnMut(&str),
 ) -> Result<()> {
-    let config = res.root.join("bench.toml");
+    let config = res.config();
     let mut queue: std::collections::VecDeque<&Job> = stage.iter().collect();
     let mut running: Vec<(&Job, std::process::Child, Instant)> = Vec::new();
     let mut failure: Option<(String, i32)> = None;
@@ -267,7 +267,7 @@ fn run_children(
 /// Writes the report when every cell is finished and prints the table; exit 1 when a
 /// gate failed.
 fn finish(res: &Results, out: Option<&Path>) -> Result<u8> {
-    let bench = Bench::load(&res.root.join("bench.toml"))?;
+    let bench = Bench::load(&res.config())?;
     let total = bench.cells().len();
     let finished = bench
         .cells()
@@ -318,7 +318,7 @@ pub fn demo(a: DemoArgs, command_line: &[String]) -> Result<u8> {
     let res = Results {
         root: a.output.clone(),
     };
-    let bench = Bench::parse(DEMO_TOML, &res.root.join("bench.toml"))?;
+    let bench = Bench::parse(DEMO_TOML, &res.config())?;
     if a.jobs == 0 {
         return Err(UsageError("--jobs must be at least 1".into()).into());
     }

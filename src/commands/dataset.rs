@@ -16,7 +16,17 @@ use o2o_rl::tabular::ValueIterationConfig;
 use serde_json::json;
 
 use crate::args::{CollectArgs, PolicyName};
+use crate::commands::NameFlags;
 use crate::exit::{self, UsageError};
+
+/// The flags of the collection's fields (`episodes` first: collection errors name it as a
+/// plain word, and only its checks name it as a field).
+const COLLECT_FLAGS: &[(&str, &str)] = &[
+    ("episodes", "--episodes"),
+    ("max_attempts", "--max-attempts"),
+    ("target_return", "--target-return"),
+    ("max_env_steps", "--max-env-steps"),
+];
 
 /// A checked `dataset collect`.
 pub struct CollectJob {
@@ -70,7 +80,7 @@ impl CollectJob {
             seed: a.seed,
             policy,
         };
-        cfg.check()?;
+        cfg.check().name_flags(COLLECT_FLAGS)?;
         Ok(CollectJob {
             spec,
             cfg,
@@ -129,7 +139,8 @@ impl CollectJob {
                 !crate::interrupt::requested()
             },
             &mut training,
-        )?;
+        )
+        .name_flags(&COLLECT_FLAGS[1..])?;
         train_bar.finish_and_clear();
         bar.finish_and_clear();
         if let Some(r) = &out.medium {

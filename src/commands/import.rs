@@ -5,6 +5,7 @@ use o2o_datasets::import::{Format, ImportOptions, import as import_dataset};
 use o2o_datasets::{export_d4rl, export_minari, read_parquet, write_parquet};
 
 use crate::args::{ExportArgs, ExportFormatName, ImportArgs, ImportFormatName};
+use crate::commands::NameFlags;
 use crate::exit;
 
 /// `dataset import FORMAT SOURCE -o OUT`: reads, validates, writes; prints what was
@@ -19,7 +20,7 @@ pub fn import(a: ImportArgs, command_line: &[String]) -> Result<u8> {
         env: a.env,
         provenance: crate::audit::config::provenance(command_line),
     };
-    let imported = import_dataset(format, &a.source, opts)?;
+    let imported = import_dataset(format, &a.source, opts).name_flags(&[("given env", "--env")])?;
     write_parquet(&imported.dataset, &a.output)?;
     let ds = &imported.dataset;
     let notes = &imported.notes;

@@ -39,3 +39,66 @@ pub fn run(cli: Cli, command_line: &[String]) -> Result<u8> {
         Command::Demo(a) => bench::demo(a, command_line),
     }
 }
+
+/// Library errors name configuration fields (`eps1`), since a bench.toml user never
+/// typed a flag; where a field has a flag, the CLI names it too. `flags` maps fields to
+/// flags, e.g. `("eps_inf", "--eps-inf")`.
+pub(crate) trait NameFlags<T> {
+    /// The error with the flags of the fields its message names as context, e.g.
+    /// `--eps1: invalid attack configuration: eps1 -1 must be finite and ≥ 0`.
+    fn name_flags(self, flags: &[(&str, &str)]) -> Result<T>;
+}
+
+impl<T, E: Into<anyhow::Error>> NameFlags<T> for std::result::Result<T, E> {
+    fn name_flags(self, flags: &[(&str, &str)]) -> Result<T> {
+        self.map_err(|e| {
+            let e: anyhow::Error = e.into();
+            let msg = format!("{e:#}");
+            let named: Vec<&str> = flags
+                .iter()
+                .filter(|(field, _)| mentions(&msg, field))
+                .map(|(_, flag)| *flag)
+                .collect();
+            if named.is_empty() {
+                e
+            } else {
+                e.context(named.join(", "))
+            }
+        })
+    }
+}
+
+/// Whether `msg` holds `word` as a whole word (not inside `eps1x` or `max_eps1`).
+fn mentions(msg: &str, word: &str) -> bool {
+    let ident = |c: char| c.is_alphanumeric() || c == '_' || c == '-';
+    msg.match_indices(word).any(|(i, _)| {
+        !msg[..i].chars().next_back().is_some_and(ident)
+            && !msg[i + word.len()..].chars().next().is_some_and(ident)
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_cli_names_the_flag_of_the_field_an_error_names() {
+        let flags = [("eps1", "--eps1"), ("eps_inf", "--eps-inf"), ("ratio", "--ratio")];
+        let e = o2o_attacks::budget::Budget {
+            ratio: 1.0,
+            eps1: 0.1,
+            eps_inf: -1.0,
+        }
+        .check()
+        .name_flags(&flags)
+        .unwrap_err();
+        assert_eq!(
+            format!("{e:#}"),
+            "--eps-inf: invalid attack configuration: eps_inf -1 must be finite and ≥ 0"
+        );
+        // The exit code still comes from the library's error.
+        assert_eq!(crate::exit::code_for(&e), crate::exit::USAGE);
+        let plain: Result<()> = Err(anyhow::anyhow!("max_eps1 and eps1x"));
+        assert_eq!(format!("{:#}", plain.name_flags(&flags).unwrap_err()), "max_eps1 and eps1x");
+    }
+}

@@ -10,7 +10,16 @@ use o2o_rl::train::{OfflineAlgo, Preset, TrainConfig};
 use crate::args::{AttackName, PoisonArgs};
 use crate::audit::config::{o2op_preset, overlay, parquet_source, recorded_env};
 use crate::audit::poisoning::{PoisonSpec, generate, write_outputs};
+use crate::commands::NameFlags;
 use crate::exit::{self, UsageError};
+
+/// The flags of the budget's and the baselines' fields.
+const BUDGET_FLAGS: &[(&str, &str)] = &[
+    ("ratio", "--ratio"),
+    ("eps1", "--eps1"),
+    ("eps_inf", "--eps-inf"),
+    ("scale", "--scale"),
+];
 
 /// Runs `poison`.
 pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
@@ -19,7 +28,7 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
         eps1: a.eps1,
         eps_inf: a.eps_inf,
     };
-    budget.check()?;
+    budget.check().name_flags(BUDGET_FLAGS)?;
     let preset = Preset::from(a.preset);
     let mut o2op_cfg = o2op_preset(preset);
     let algo = OfflineAlgo::from(a.surrogate);
@@ -72,7 +81,7 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
         seed: a.seed,
     };
     let started = std::time::Instant::now();
-    let out = generate(&ds, &spec, true)?;
+    let out = generate(&ds, &spec, true).name_flags(BUDGET_FLAGS)?;
     let objective = out.objective;
     let n_candidates = out.perturbed.candidates.len();
     for note in &out.perturbed.notes {

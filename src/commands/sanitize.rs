@@ -58,21 +58,24 @@ pub fn run(a: SanitizeArgs, command_line: &[String]) -> Result<u8> {
     flagged.dedup();
     let oracle = match &a.oracle_truth {
         Some(t) => {
-            let (cand, _p, delta, _c, _) = read_truth(t)?;
-            if cand.len() != ds.len() {
+            let truth = read_truth(t)?;
+            if truth.candidate.len() != ds.len() {
                 return Err(UsageError(format!(
                     "{}: {} rows, the dataset has {}",
                     t.display(),
-                    cand.len(),
+                    truth.candidate.len(),
                     ds.len()
                 ))
                 .into());
             }
-            Some((cand, delta))
+            Some(truth)
         }
         None => None,
     };
-    let oracle = oracle.as_ref().map(|(candidate, delta)| OracleTruth { candidate, delta });
+    let oracle = oracle.as_ref().map(|t| OracleTruth {
+        candidate: &t.candidate,
+        delta: &t.delta,
+    });
     let (out, detail) = apply_remedy(&ds, &flagged, a.remedy.into(), oracle.as_ref())?;
     let mut out = out;
     let mut prov = provenance(command_line);

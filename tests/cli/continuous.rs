@@ -133,7 +133,8 @@ fn hopper_o2op_and_wb_respect_the_paper_budget() {
         }
         d.expect(0, &args);
         let truth = format!("hop-{attack}.truth.parquet");
-        let (cand, _, delta, _, _) = read_truth(&d.path(&truth)).unwrap();
+        let t = read_truth(&d.path(&truth)).unwrap();
+        let (cand, delta) = (t.candidate, t.delta);
         let c: Vec<usize> = (0..cand.len()).filter(|&i| cand[i]).collect();
         assert_eq!(c.len(), (0.02 * cand.len() as f64).round() as usize);
         let l1 = c.iter().map(|&i| delta[i].abs() as f64).sum::<f64>() / c.len() as f64;

@@ -4,7 +4,8 @@ use o2o_datasets::truth::read_truth;
 use crate::util::Dir;
 
 fn budget_of(d: &Dir, truth: &str) -> (usize, f64, f64) {
-    let (cand, _pois, delta, _clean, _) = read_truth(&d.path(truth)).unwrap();
+    let t = read_truth(&d.path(truth)).unwrap();
+    let (cand, delta) = (t.candidate, t.delta);
     let c: Vec<usize> = (0..cand.len()).filter(|&i| cand[i]).collect();
     let l1 = c.iter().map(|&i| delta[i].abs() as f64).sum::<f64>() / c.len() as f64;
     let linf = delta.iter().fold(0.0f64, |m, x| m.max(x.abs() as f64));
@@ -259,7 +260,7 @@ fn o2op_config_file_overrides_and_rejects_unknown_fields() {
         ],
     );
     assert!(r.stderr.contains("surrogate F"), "{}", r.stderr);
-    let (_, _, _, _, attack) = read_truth(&d.path("p.truth.parquet")).unwrap();
+    let attack = read_truth(&d.path("p.truth.parquet")).unwrap().attack;
     assert_eq!(attack["config"]["steps"], 400);
     assert_eq!(attack["history"].as_array().unwrap().len(), 4);
     std::fs::write(d.path("bad.toml"), "[neumann]\nterm = 3\n").unwrap();

@@ -263,7 +263,7 @@ fn derive_timeouts(terminals: &[bool], time_limit: Option<u32>, notes: &mut Note
             0,
             vec![],
             "the source has no `timeouts` and the env's time limit is unknown: episodes end only \
-             at terminals, so truncated episodes run together (cf. D4RL #162); pass --env"
+             at terminals, so truncated episodes run together (cf. D4RL #162); give the env id"
                 .to_string(),
         );
         return out;

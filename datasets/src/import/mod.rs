@@ -226,12 +226,12 @@ pub(crate) fn choose_env(
                 return Err(crate::DatasetError::source(
                     path,
                     *key,
-                    format!("says env {f:?} but --env is {g:?}"),
+                    format!("says env {f:?} but the given env is {g:?}"),
                 ));
             }
-            (g.to_string(), "--env".to_string())
+            (g.to_string(), "the given env".to_string())
         }
-        (Some(g), None) => (g.to_string(), "--env".to_string()),
+        (Some(g), None) => (g.to_string(), "the given env".to_string()),
         (None, Some((key, f))) => (f.clone(), format!("the file's `{key}`")),
         (None, None) => (stem.clone(), "the file name".to_string()),
     };

@@ -11,6 +11,7 @@ use serde_json::json;
 use crate::args::ScanArgs;
 use crate::audit::DetectorKind;
 use crate::audit::defense::{DEFAULT_FDR, score_defense, threshold};
+use crate::commands::NameFlags;
 use crate::exit::{self, UsageError};
 use report::{caveat, html, render, write_reports, write_text};
 
@@ -23,7 +24,8 @@ pub fn run(a: ScanArgs) -> Result<u8> {
     let loaded = read_parquet(&a.input)?;
     let ds = loaded.dataset;
     let detectors: Vec<DetectorKind> = a.detectors.iter().map(|&d| d.into()).collect();
-    let scored = score_defense(&ds, &detectors, threshold, a.seed, true)?;
+    let scored = score_defense(&ds, &detectors, threshold, a.seed, true)
+        .name_flags(&[("fdr", "--fdr"), ("contamination", "--contamination")])?;
     let (all, verdict) = (&scored.scores, &scored.verdict);
     let q = match threshold {
         Threshold::Fdr(q) => q,
@@ -53,7 +55,7 @@ pub fn run(a: ScanArgs) -> Result<u8> {
     let detection = match &a.truth {
         None => serde_json::Value::Null,
         Some(path) => {
-            let (_cand, poisoned, _delta, _clean, _) = o2o_datasets::truth::read_truth(path)?;
+            let poisoned = o2o_datasets::truth::read_truth(path)?.poisoned;
             if poisoned.len() != ds.len() {
                 return Err(UsageError(format!(
                     "{}: {} rows, {} has {}",
