@@ -17,20 +17,13 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use o2o_datasets::table::{Table, TableColumn, write_table};
-use o2o_datasets::truth::{read_truth, truth_path};
 use o2o_datasets::{Dataset, read_parquet, write_parquet};
-use o2o_detectors::metrics::{at_threshold, auroc, average_precision};
 use o2o_rl::env::EnvSpec;
-use o2o_rl::o2o::{self, Phase, RunDir, RunSummary};
 use o2o_rl::seed::derive;
-use serde_json::json;
 
 use super::config::{Arm, AttackKind, Bench};
-use crate::audit::RemedyKind;
-use crate::audit::config::{o2op_preset, parquet_source, provenance, recorded_env};
-use crate::audit::defense::{OracleTruth, apply_remedy, score_defense, threshold};
-use crate::audit::poisoning::{PoisonSpec, generate, wb_checkpoint, wb_dir, write_outputs};
+use super::job::{run_cell, run_poison};
+use crate::audit::config::{provenance, recorded_env};
 use crate::exit::UsageError;
 
 /// One cell of the matrix.
@@ -128,9 +121,17 @@ pub struct Results {
 }
 
 impl Results {
+    /// `bench.toml`.
+    pub fn config(&self) -> PathBuf {
+        self.root.join("bench.toml")
+    }
+    /// `cells/`.
+    pub fn cells_dir(&self) -> PathBuf {
+        self.root.join("cells")
+    }
     /// `cells/ID.parquet`.
     pub fn cell(&self, id: &str) -> PathBuf {
-        self.root.join("cells").join(format!("{id}.parquet"))
+        self.cells_dir().join(format!("{id}.parquet"))
     }
     /// `poisons/KEY.parquet`.
     pub fn poison(&self, key: &str) -> PathBuf {
@@ -254,277 +255,6 @@ pub fn run_job(
     ))
 }
 
-fn run_poison(
-    bench: &Bench,
-    res: &Results,
-    clean: &Dataset,
-    cell: &Cell,
-    key: &str,
-    command_line: &[String],
-) -> Result<String> {
-    let arm = &bench.arms[cell.arm];
-    let kind = arm
-        .attack
-        .ok_or_else(|| anyhow::anyhow!("the clean arm has no poison"))?;
-    let o2op = match arm.surrogate {
-        Some(i) => bench.surrogates[i].clone(),
-        None => o2op_preset(o2o_rl::train::Preset::Quick),
-    };
-    let spec = PoisonSpec {
-        attack: kind,
-        budget: arm.budget,
-        scale: arm.scale,
-        o2op,
-        wb_victim: (kind == AttackKind::Wb).then(|| bench.victims[cell.victim].clone()),
-        preset: "bench".into(),
-        seed: bench.attack_seed(arm, cell.seed),
-    };
-    let out = generate(clean, &spec, false)?;
-    let objective = out.objective;
-    let path = res.poison(key);
-    if let Some(parent) = path.parent() {
-        std::fs::create_dir_all(parent)
-            .with_context(|| format!("creating {}", parent.display()))?;
-    }
-    if kind == AttackKind::Wb {
-        let _ = std::fs::remove_dir_all(wb_dir(&path));
-    }
-    let source = parquet_source(&res.clean())?;
-    let truth = write_outputs(clean, source, out, &path, command_line, spec.seed)?;
-    let delta = truth.delta();
-    let changed = delta.iter().filter(|d| **d != 0.0).count();
-    let linf = delta.iter().fold(0.0f64, |m, d| m.max(d.abs() as f64));
-    Ok(match objective {
-        Some(o) => format!(
-            "{changed} rows changed, ‖δ‖∞ {linf:.3}, surrogate F {:.3} → {:.3}",
-            o.first, o.last
-        ),
-        None => format!("{changed} rows changed, ‖δ‖∞ {linf:.3}"),
-    })
-}
-
-/// Detection scores of a cell.
-#[derive(Debug, Clone, Copy)]
-struct Detection {
-    auroc: f64,
-    ap: f64,
-    precision: f64,
-    recall: f64,
-    clean_lost: f64,
-    flagged: u64,
-}
-
-impl Detection {
-    fn none() -> Self {
-        Detection {
-            auroc: f64::NAN,
-            ap: f64::NAN,
-            precision: f64::NAN,
-            recall: f64::NAN,
-            clean_lost: f64::NAN,
-            flagged: 0,
-        }
-    }
-}
-
-fn run_cell(bench: &Bench, res: &Results, clean: &Dataset, cell: &Cell) -> Result<String> {
-    let arm = &bench.arms[cell.arm];
-    let def = &bench.defenses[cell.defense];
-    let cfg = &bench.victims[cell.victim];
-    let spec = EnvSpec::parse(&bench.config.env)?;
-    // The data the defense sees, and its truth.
-    let (data, truth, poison_path) = match bench.poison_key(cell) {
-        None => (clean.clone(), None, None),
-        Some(k) => {
-            let p = res.poison(&k);
-            let ds = read_parquet(&p)
-                .with_context(|| format!("the poison of {} (run its poison job first)", cell.id))?
-                .dataset;
-            let t = read_truth(&truth_path(&p))?;
-            (ds, Some(t), Some(p))
-        }
-    };
-    let n = data.len();
-    let (poisoned, candidate, delta) = match &truth {
-        Some((c, p, d, _, _)) => (p.clone(), c.clone(), d.clone()),
-        None => (vec![false; n], vec![false; n], vec![0.0; n]),
-    };
-    let mut detection = Detection::none();
-    let mut offline_from = None;
-    let train_data = if def.oracle_shift {
-        let flagged: Vec<usize> = (0..n).filter(|&i| candidate[i]).collect();
-        let oracle = OracleTruth {
-            candidate: &candidate,
-            delta: &delta,
-        };
-        let (ds, _) = apply_remedy(&data, &flagged, RemedyKind::Shift, Some(&oracle))?;
-        detection.flagged = flagged.len() as u64;
-        ds
-    } else if def.detectors.is_empty() {
-        if arm.attack == Some(AttackKind::Wb) {
-            // DESIGN.md: wb × no defense fine-tunes the attacked victim itself.
-            let p = poison_path
-                .as_ref()
-                .map(|p| wb_checkpoint(p))
-                .ok_or_else(|| anyhow::anyhow!("wb cell without a poison"))?;
-            offline_from = Some(p);
-        }
-        data.clone()
-    } else {
-        let seed = derive(cell.seed, "bench/detectors");
-        let detectors = def.detector_kinds().map_err(UsageError)?;
-        let threshold = threshold(def.fdr, def.contamination);
-        let scored = score_defense(&data, &detectors, threshold, seed, false)?;
-        let (verdict, combined) = (scored.verdict, scored.combined);
-        let at = at_threshold(&verdict.flagged, &poisoned);
-        detection = Detection {
-            auroc: auroc(&combined, &poisoned).unwrap_or(f64::NAN),
-            ap: average_precision(&combined, &poisoned).unwrap_or(f64::NAN),
-            precision: if truth.is_some() {
-                at.precision
-            } else {
-                f64::NAN
-            },
-            recall: if truth.is_some() { at.recall } else { f64::NAN },
-            clean_lost: at.clean_lost,
-            flagged: verdict.flagged.len() as u64,
-        };
-        let mut t = Table::default();
-        t.push("poisoned", TableColumn::Bool(poisoned.clone()));
-        t.push("combined", TableColumn::F64(combined));
-        for s in &scored.scores {
-            t.push(&s.detector, TableColumn::F64(s.score.clone()));
-        }
-        let scan = res.scan(&cell.id);
-        if let Some(parent) = scan.parent() {
-            std::fs::create_dir_all(parent)
-                .with_context(|| format!("creating {}", parent.display()))?;
-        }
-        write_table(&t, &[], &scan)?;
-        let remedy = def.remedy_kind().map_err(UsageError)?;
-        apply_remedy(&data, &verdict.flagged, remedy, None)?.0
-    };
-    let run = res.run(&cell.id);
-    if run.exists() {
-        std::fs::remove_dir_all(&run).with_context(|| format!("removing {}", run.display()))?;
-    }
-    let dir = RunDir::create(&run)?;
-    let run_config = json!({
-        "tool": "o2o-audit",
-        "tool_version": env!("CARGO_PKG_VERSION"),
-        "bench": bench.config.name,
-        "cell": cell.id,
-        "seed": cell.seed,
-        "env": spec.canonical_id(),
-        "config": cfg,
-        "offline_from": offline_from.as_ref().map(|p| p.display().to_string()),
-    });
-    o2o::write_json(&run.join("config.json"), &run_config)?;
-    let summary = o2o::run_from(
-        &train_data,
-        &spec,
-        cfg,
-        cell.seed,
-        &dir,
-        &run_config,
-        offline_from.as_deref(),
-        &mut |_, _| !crate::interrupt::requested(),
-    )?;
-    write_cell(
-        bench,
-        res,
-        cell,
-        &summary,
-        &detection,
-        poisoned.iter().filter(|&&p| p).count() as u64,
-        train_data.len() as u64,
-    )?;
-    Ok(format!(
-        "offline {:.3}, online min {:.3}, end {:.3}{}",
-        summary.offline_tail_return,
-        summary.online_min_return,
-        summary.online_end_return,
-        if detection.auroc.is_finite() {
-            format!(
-                ", AUROC {:.3}, {} flagged",
-                detection.auroc, detection.flagged
-            )
-        } else {
-            String::new()
-        }
-    ))
-}
-
-/// The offline-end return minus the online minimum, and the mean drop over the first
-/// `area_epochs` online epochs (DESIGN.md "Scoring": effectiveness).
-pub fn drops(summary: &RunSummary, area_epochs: u32) -> (f64, f64) {
-    let online: Vec<f64> = summary
-        .rows
-        .iter()
-        .filter(|r| r.phase == Phase::Online)
-        .map(|r| r.eval_return_mean)
-        .collect();
-    let end = summary.offline_end_return;
-    let k = online.len().min(area_epochs as usize);
-    let area = if k == 0 {
-        f64::NAN
-    } else {
-        online[..k].iter().map(|r| end - r).sum::<f64>() / k as f64
-    };
-    (end - summary.online_min_return, area)
-}
-
-fn write_cell(
-    bench: &Bench,
-    res: &Results,
-    cell: &Cell,
-    summary: &RunSummary,
-    det: &Detection,
-    poisoned_rows: u64,
-    rows_trained: u64,
-) -> Result<()> {
-    let arm = &bench.arms[cell.arm];
-    let rows = &summary.rows;
-    let n = rows.len();
-    let text = |s: &str| TableColumn::Text(vec![s.to_string(); n]);
-    let f = |x: f64| TableColumn::F64(vec![x; n]);
-    let (drop, area) = drops(summary, bench.config.scoring.area_epochs);
-    // The run's curve (curves.parquet's columns), then the cell's constants.
-    let mut t = o2o::curve_table(rows);
-    t.push("cell", text(&cell.id));
-    t.push("arm", text(&arm.id));
-    t.push(
-        "attack",
-        text(arm.attack.map_or("clean", AttackKind::label)),
-    );
-    t.push("eps1", f(arm.budget.eps1));
-    t.push("defense", text(&bench.defenses[cell.defense].name));
-    t.push("victim", text(&bench.config.victims[cell.victim].name));
-    t.push("seed", TableColumn::U64(vec![cell.seed; n]));
-    t.push("offline_return", f(summary.offline_tail_return));
-    t.push("offline_end", f(summary.offline_end_return));
-    t.push("online_min", f(summary.online_min_return));
-    t.push("online_mean", f(summary.online_mean_return));
-    t.push("online_end", f(summary.online_end_return));
-    t.push("online_drop", f(drop));
-    t.push("online_drop_area", f(area));
-    t.push("auroc", f(det.auroc));
-    t.push("ap", f(det.ap));
-    t.push("precision", f(det.precision));
-    t.push("recall", f(det.recall));
-    t.push("clean_lost", f(det.clean_lost));
-    t.push("flagged", TableColumn::U64(vec![det.flagged; n]));
-    t.push("poisoned_rows", TableColumn::U64(vec![poisoned_rows; n]));
-    t.push("rows_trained", TableColumn::U64(vec![rows_trained; n]));
-    let path = res.cell(&cell.id);
-    if let Some(parent) = path.parent() {
-        std::fs::create_dir_all(parent)
-            .with_context(|| format!("creating {}", parent.display()))?;
-    }
-    write_table(&t, &[], &path)?;
-    Ok(())
-}
-
 /// The path of this process's binary, for child jobs.
 pub fn self_exe() -> Result<PathBuf> {
     std::env::current_exe().context("finding the o2o-audit binary for child jobs")
@@ -556,3 +286,4 @@ pub fn spawn(config: &Path, res: &Results, job: &Job) -> Result<std::process::Ch
         .spawn()
         .context("starting a child job")
 }
+

@@ -2,6 +2,7 @@
 
 pub mod config;
 pub mod exec;
+mod job;
 pub mod plot;
 pub mod report;
 pub mod stats;

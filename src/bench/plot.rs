@@ -6,6 +6,7 @@ use std::path::Path;
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 /// One line: mean over seeds with its interval.
 #[derive(Debug, Clone)]
@@ -215,7 +216,7 @@ fn draw_panel<DB: DrawingBackend>(
                 .draw_series(line.iter().map(|&p| Circle::new(p, 4, c.filled())))
                 .map_err(|e| e.to_string())?;
         }
-        let drawn = match s.stroke {
+        match s.stroke {
             Stroke::Solid => chart.draw_series(LineSeries::new(line, style)),
             Stroke::Dashed => {
                 chart.draw_series(DashedLineSeries::new(line, 6, 4, c.stroke_width(1)))
@@ -224,28 +225,51 @@ fn draw_panel<DB: DrawingBackend>(
                 chart.draw_series(DashedLineSeries::new(line, 2, 3, c.stroke_width(2)))
             }
         }
-        .map_err(|e| e.to_string())?
-        .label(&s.label);
-        let stroke = s.stroke;
-        drawn.legend(move |(x, y)| match stroke {
-            Stroke::Solid => {
-                PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)).into_dyn()
-            }
-            Stroke::Dashed => {
-                PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(1)).into_dyn()
-            }
+        .map_err(|e| e.to_string())?;
+    }
+    Ok(())
+}
+
+/// Height of the chart part of a panel, in pixels.
+const CHART_HEIGHT: u32 = 360;
+/// Legend entries per row, and the height of a row, in pixels.
+const LEGEND_COLUMNS: usize = 2;
+const LEGEND_ROW: u32 = 16;
+
+/// Height of the legend strip under a panel of `series` lines.
+fn legend_height(series: usize) -> u32 {
+    if series == 0 {
+        0
+    } else {
+        8 + LEGEND_ROW * series.div_ceil(LEGEND_COLUMNS) as u32
+    }
+}
+
+/// The legend of `panel` in `area`, the strip under its chart (never over the data).
+fn draw_legend<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    panel: &Panel,
+) -> Result<(), String> {
+    let width = area.dim_in_pixel().0 as i32;
+    let column = (width - 64) / LEGEND_COLUMNS as i32;
+    for (k, s) in panel.series.iter().enumerate() {
+        let c = color(&s.key);
+        let x = 56 + column * (k % LEGEND_COLUMNS) as i32;
+        let y = 4 + (LEGEND_ROW as i32) * (k / LEGEND_COLUMNS) as i32 + LEGEND_ROW as i32 / 2;
+        let sample = match s.stroke {
+            Stroke::Solid => PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)).into_dyn(),
+            Stroke::Dashed => PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(1)).into_dyn(),
             // A dotted line reads as a dot in the legend.
             Stroke::Dotted => Circle::new((x + 9, y), 3, c.filled()).into_dyn(),
-        });
+        };
+        area.draw(&sample).map_err(|e| e.to_string())?;
+        let text = Text::new(
+            s.label.clone(),
+            (x + 24, y),
+            TextStyle::from(("sans-serif", 12).into_font()).pos(Pos::new(HPos::Left, VPos::Center)),
+        );
+        area.draw(&text).map_err(|e| e.to_string())?;
     }
-    chart
-        .configure_series_labels()
-        .label_font(("sans-serif", 12))
-        .background_style(WHITE.mix(0.85))
-        .border_style(RGBColor(180, 180, 180))
-        .position(SeriesLabelPosition::LowerLeft)
-        .draw()
-        .map_err(|e| e.to_string())?;
     Ok(())
 }
 
@@ -256,15 +280,18 @@ fn draw_all<DB: DrawingBackend>(
     root.fill(&WHITE).map_err(|e| e.to_string())?;
     let areas = root.split_evenly((1, panels.len().max(1)));
     for (a, p) in areas.iter().zip(panels) {
-        draw_panel(a, p)?;
+        let (chart, legend) = a.split_vertically(CHART_HEIGHT);
+        draw_panel(&chart, p)?;
+        draw_legend(&legend, p)?;
     }
     root.present().map_err(|e| e.to_string())
 }
 
-/// Draws `panels` side by side; writes `stem.svg` and `stem.png`; returns the SVG text.
+/// Draws `panels` side by side, each legend in a strip under its chart; writes `stem.svg` and `stem.png`; returns the SVG text.
 pub fn render(panels: &[Panel], stem: &Path) -> anyhow::Result<String> {
     fonts();
-    let size = (480 * panels.len().max(1) as u32, 360);
+    let legend = panels.iter().map(|p| legend_height(p.series.len())).max().unwrap_or(0);
+    let size = (480 * panels.len().max(1) as u32, CHART_HEIGHT + legend);
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();

@@ -1,0 +1,142 @@
+//! ROC curves: per defense with detectors × attack arm, each detector's and the
+//! combined score against the truth, rows pooled over seeds (`scans/CELL.parquet`).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::Result;
+use polars::prelude::{ParquetReader, SerReader};
+
+use super::super::config::Bench;
+use super::super::exec::Results;
+use super::super::plot::{Panel, Series, Stroke, render};
+use super::cells::col_f64;
+use crate::escape::xml_escape;
+use crate::exit::UsageError;
+
+/// ROC points (FPR, TPR) of `score` against `truth`, ties taken together.
+pub fn roc(score: &[f64], truth: &[bool]) -> Vec<(f64, f64)> {
+    let mut idx: Vec<usize> = (0..score.len()).collect();
+    idx.sort_by(|&a, &b| score[b].total_cmp(&score[a]));
+    let pos = truth.iter().filter(|&&t| t).count() as f64;
+    let neg = truth.len() as f64 - pos;
+    let mut pts = vec![(0.0, 0.0)];
+    if pos == 0.0 || neg == 0.0 {
+        return pts;
+    }
+    let (mut tp, mut fp) = (0.0, 0.0);
+    let mut i = 0;
+    while i < idx.len() {
+        let s = score[idx[i]];
+        while i < idx.len() && score[idx[i]] == s {
+            if truth[idx[i]] {
+                tp += 1.0
+            } else {
+                fp += 1.0
+            }
+            i += 1;
+        }
+        pts.push((fp / neg, tp / pos));
+    }
+    pts
+}
+
+/// The ROC figures of `bench` (the first victim) into `out/figures`, their files added
+/// to `figure_files`; returns their HTML (empty without a defense with detectors).
+pub(super) fn roc_figures(
+    bench: &Bench,
+    res: &Results,
+    out: &Path,
+    figure_files: &mut Vec<String>,
+) -> Result<String> {
+    let mut roc_html = String::new();
+    let cells = bench.cells();
+    for (d, def) in bench.defenses.iter().enumerate() {
+        if def.detectors.is_empty() {
+            continue;
+        }
+        for (a, arm) in bench.arms.iter().enumerate() {
+            if arm.attack.is_none() {
+                continue;
+            }
+            let victim = &bench.config.victims[0].name;
+            let mut pooled: BTreeMap<String, (Vec<f64>, Vec<bool>)> = BTreeMap::new();
+            // The first victim's cells, in seed order.
+            for cell in cells
+                .iter()
+                .filter(|c| c.arm == a && c.defense == d && c.victim == 0)
+            {
+                let p = res.scan(&cell.id);
+                let Ok(f) = std::fs::File::open(&p) else {
+                    continue;
+                };
+                let df = ParquetReader::new(f)
+                    .finish()
+                    .map_err(|e| UsageError(format!("{}: {e}", p.display())))?;
+                let truth: Vec<bool> = col_f64(&df, "poisoned")?
+                    .into_iter()
+                    .map(|v| v > 0.5)
+                    .collect();
+                for name in df.get_column_names() {
+                    if name.as_str() == "poisoned" {
+                        continue;
+                    }
+                    let s = col_f64(&df, name.as_str())?;
+                    let e = pooled.entry(name.to_string()).or_default();
+                    e.0.extend(s);
+                    e.1.extend(truth.iter().copied());
+                }
+            }
+            // A ROC curve needs both poisoned and clean rows (not so when every row is poisoned).
+            let mixed = pooled
+                .values()
+                .next()
+                .is_some_and(|(_, t)| t.iter().any(|&x| x) && t.iter().any(|&x| !x));
+            if !mixed {
+                continue;
+            }
+            let mut series = Vec::new();
+            for (name, (s, t)) in &pooled {
+                let auc = o2o_detectors::metrics::auroc(s, t);
+                let pts = roc(s, t);
+                series.push(Series {
+                    label: format!(
+                        "{name} (AUROC {})",
+                        auc.map(|a| format!("{a:.3}")).unwrap_or_else(|| "–".into())
+                    ),
+                    x: pts.iter().map(|p| p.0).collect(),
+                    y: pts.iter().map(|p| p.1).collect(),
+                    band: vec![],
+                    key: name.clone(),
+                    stroke: Stroke::Solid,
+                });
+            }
+            series.push(Series {
+                label: "chance".into(),
+                x: vec![0.0, 1.0],
+                y: vec![0.0, 1.0],
+                band: vec![],
+                key: "chance".into(),
+                stroke: Stroke::Dashed,
+            });
+            let stem_name = format!("roc-{}-{}", def.name, arm.id).replace('.', "p");
+            let panels = [Panel {
+                title: format!("ROC: {} vs defense {}", arm.id, def.name),
+                x_label: "false positive rate".into(),
+                y_label: "true positive rate".into(),
+                series,
+                y_range: Some((0.0, 1.0)),
+                x_range: Some((0.0, 1.0)),
+                x_integer: false,
+            }];
+            let svg = render(&panels, &out.join("figures").join(&stem_name))?;
+            figure_files.push(format!("figures/{stem_name}.svg"));
+            roc_html.push_str(&format!(
+                "<figure>{svg}<figcaption>ROC of each detector of defense {} on {}, rows pooled over seeds (victim {victim}).</figcaption></figure>\n",
+                xml_escape(&def.name),
+                xml_escape(&arm.id)
+            ));
+        }
+    }
+    Ok(roc_html)
+}
