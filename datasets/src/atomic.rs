@@ -13,31 +13,7 @@ use crate::{DatasetError, Result};
 /// reader never sees a partial file. Only a process killed outright (SIGKILL, power loss)
 /// can leave a hidden `.NAME.*.o2o-tmp` file behind; the target itself is never partial.
 pub fn write_atomic<T>(path: &Path, fill: impl FnOnce(&mut File) -> Result<T>) -> Result<T> {
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p,
-        _ => Path::new("."),
-    };
-    let name = path
-        .file_name()
-        .ok_or_else(|| DatasetError::io(path, std::io::Error::other("not a file name")))?
-        .to_string_lossy()
-        .into_owned();
-    let prefix = format!(".{name}.");
-    let mut builder = tempfile::Builder::new();
-    builder.prefix(&prefix).suffix(".o2o-tmp");
-    // tempfile creates 0600 files; a dataset should get the usual 0666 & !umask.
-    #[cfg(unix)]
-    builder.permissions(std::os::unix::fs::PermissionsExt::from_mode(0o666));
-    let mut tmp = builder.tempfile_in(dir).map_err(|e| {
-        // tempfile's own message names the hidden temporary file; name the folder instead.
-        let why = match e.kind() {
-            std::io::ErrorKind::NotFound => "no such folder".to_string(),
-            std::io::ErrorKind::PermissionDenied => "permission denied".to_string(),
-            kind => kind.to_string(),
-        };
-        let msg = format!("cannot create a file in {}: {why}", dir.display());
-        DatasetError::io(path, std::io::Error::new(e.kind(), msg))
-    })?;
+    let mut tmp = temp_beside(path)?;
     let out = fill(tmp.as_file_mut())?;
     tmp.as_file_mut()
         .flush()
@@ -55,6 +31,36 @@ pub fn write_text_atomic(path: &Path, text: &str) -> Result<()> {
     write_atomic(path, |f| {
         f.write_all(text.as_bytes())
             .map_err(|e| DatasetError::io(path, e))
+    })
+}
+
+/// A temporary file in `path`'s folder, named `.NAME.*.o2o-tmp`, with the usual
+/// permissions (0666 & !umask), to be renamed to `path` once complete.
+pub(crate) fn temp_beside(path: &Path) -> Result<tempfile::NamedTempFile> {
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    let name = path
+        .file_name()
+        .ok_or_else(|| DatasetError::io(path, std::io::Error::other("not a file name")))?
+        .to_string_lossy()
+        .into_owned();
+    let prefix = format!(".{name}.");
+    let mut builder = tempfile::Builder::new();
+    builder.prefix(&prefix).suffix(".o2o-tmp");
+    // tempfile creates 0600 files; a dataset should get the usual 0666 & !umask.
+    #[cfg(unix)]
+    builder.permissions(std::os::unix::fs::PermissionsExt::from_mode(0o666));
+    builder.tempfile_in(dir).map_err(|e| {
+        // tempfile's own message names the hidden temporary file; name the folder instead.
+        let why = match e.kind() {
+            std::io::ErrorKind::NotFound => "no such folder".to_string(),
+            std::io::ErrorKind::PermissionDenied => "permission denied".to_string(),
+            kind => kind.to_string(),
+        };
+        let msg = format!("cannot create a file in {}: {why}", dir.display());
+        DatasetError::io(path, std::io::Error::new(e.kind(), msg))
     })
 }
 
