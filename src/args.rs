@@ -588,7 +588,11 @@ mod tests {
         for v in DetectorName::value_variants() {
             let pv = v.to_possible_value().unwrap();
             for name in std::iter::once(pv.get_name()).chain(pv.get_name_and_aliases()) {
-                assert_eq!(DetectorKind::parse(name), Ok(DetectorKind::from(*v)), "{name}");
+                assert_eq!(
+                    DetectorKind::parse(name),
+                    Ok(DetectorKind::from(*v)),
+                    "{name}"
+                );
             }
         }
         for v in RemedyName::value_variants() {

@@ -167,7 +167,10 @@ impl TableAppender {
         let path = &self.path;
         if self.open.is_none() {
             let tmp = temp_beside(path)?;
-            let file = tmp.as_file().try_clone().map_err(|e| DatasetError::io(path, e))?;
+            let file = tmp
+                .as_file()
+                .try_clone()
+                .map_err(|e| DatasetError::io(path, e))?;
             let w = writer(file, batch.schema(), &self.kv, path)?;
             self.open = Some((tmp, w));
         }
@@ -229,10 +232,16 @@ mod tests {
         let part = |e: u32, n: usize| {
             let mut t = Table::default();
             t.push("epoch", TableColumn::U32(vec![e; n]));
-            t.push("q", TableColumn::F64((0..n).map(|i| e as f64 + i as f64 / 10.0).collect()));
+            t.push(
+                "q",
+                TableColumn::F64((0..n).map(|i| e as f64 + i as f64 / 10.0).collect()),
+            );
             t
         };
-        let (whole, appended) = (dir.path().join("whole.parquet"), dir.path().join("a.parquet"));
+        let (whole, appended) = (
+            dir.path().join("whole.parquet"),
+            dir.path().join("a.parquet"),
+        );
         let mut a = TableAppender::new(&appended, &[]);
         let mut all = Table::default();
         all.push("epoch", TableColumn::U32(vec![]));
@@ -252,8 +261,8 @@ mod tests {
         write_table(&all, &[], &whole).unwrap();
         let read = |p: &Path| {
             let f = std::fs::File::open(p).unwrap();
-            let r = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f)
-                .unwrap();
+            let r =
+                parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f).unwrap();
             let groups = r.metadata().num_row_groups();
             let (mut epochs, mut qs) = (Vec::new(), Vec::new());
             for b in r.build().unwrap() {

@@ -59,9 +59,7 @@ pub fn combine(scores: &[Scores], threshold: Threshold) -> Result<Verdict> {
     let flagged = match threshold {
         Threshold::Fdr(q) => {
             if !(q > 0.0 && q < 1.0) {
-                return Err(DetectorError::Config(format!(
-                    "fdr {q} must be in (0, 1)"
-                )));
+                return Err(DetectorError::Config(format!("fdr {q} must be in (0, 1)")));
             }
             benjamini_hochberg(&p, q)
         }

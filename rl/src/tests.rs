@@ -217,10 +217,7 @@ fn hopeless_successful_only_collection_gives_up_with_a_clear_error() {
     let e = collect(env.as_mut(), &c, Default::default(), &mut |_| true)
         .unwrap_err()
         .to_string();
-    assert!(
-        e.contains("attempts") && e.contains("max_attempts"),
-        "{e}"
-    );
+    assert!(e.contains("attempts") && e.contains("max_attempts"), "{e}");
 }
 
 #[test]

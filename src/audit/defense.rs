@@ -132,8 +132,10 @@ pub fn apply_remedy(
         RemedyKind::Shift => {
             let (mean, source) = match oracle {
                 Some(t) => {
-                    let c: Vec<usize> = (0..t.candidate.len()).filter(|&i| t.candidate[i]).collect();
-                    let m = c.iter().map(|&i| t.delta[i] as f64).sum::<f64>() / c.len().max(1) as f64;
+                    let c: Vec<usize> =
+                        (0..t.candidate.len()).filter(|&i| t.candidate[i]).collect();
+                    let m =
+                        c.iter().map(|&i| t.delta[i] as f64).sum::<f64>() / c.len().max(1) as f64;
                     (m, "oracle truth")
                 }
                 None => {

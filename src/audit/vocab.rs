@@ -119,6 +119,10 @@ mod tests {
         assert_eq!(DetectorKind::parse("reward-model"), Ok(DetectorKind::Model));
         assert!(DetectorKind::parse("rewardmodel").is_err());
         assert_eq!(RemedyKind::parse("SHIFT"), Ok(RemedyKind::Shift));
-        assert!(RemedyKind::parse("none").unwrap_err().contains("drop, shift or model"));
+        assert!(
+            RemedyKind::parse("none")
+                .unwrap_err()
+                .contains("drop, shift or model")
+        );
     }
 }

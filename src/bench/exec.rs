@@ -185,12 +185,9 @@ pub fn ensure_clean(bench: &Bench, res: &Results, command_line: &[String]) -> Re
         }
         (None, Some(cc)) => {
             let mut env = spec.build()?;
-            o2o_rl::collect::collect(
-                env.as_mut(),
-                cc,
-                provenance(command_line),
-                &mut |_| !crate::interrupt::requested(),
-            )?
+            o2o_rl::collect::collect(env.as_mut(), cc, provenance(command_line), &mut |_| {
+                !crate::interrupt::requested()
+            })?
             .dataset
         }
         (None, None) => unreachable!("checked by Bench::parse"),
@@ -286,4 +283,3 @@ pub fn spawn(config: &Path, res: &Results, job: &Job) -> Result<std::process::Ch
         .spawn()
         .context("starting a child job")
 }
-

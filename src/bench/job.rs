@@ -93,7 +93,12 @@ impl Detection {
     }
 }
 
-pub(super) fn run_cell(bench: &Bench, res: &Results, clean: &Dataset, cell: &Cell) -> Result<String> {
+pub(super) fn run_cell(
+    bench: &Bench,
+    res: &Results,
+    clean: &Dataset,
+    cell: &Cell,
+) -> Result<String> {
     let arm = &bench.arms[cell.arm];
     let def = &bench.defenses[cell.defense];
     let cfg = &bench.victims[cell.victim];
@@ -231,7 +236,10 @@ fn detect(
     }
     write_table(&t, &[], &scan)?;
     let remedy = def.remedy_kind().map_err(UsageError)?;
-    Ok((apply_remedy(data, &verdict.flagged, remedy, None)?.0, detection))
+    Ok((
+        apply_remedy(data, &verdict.flagged, remedy, None)?.0,
+        detection,
+    ))
 }
 
 /// The effectiveness scores of a run (DESIGN.md "Scoring").
@@ -314,4 +322,3 @@ fn write_cell(
     write_table(&t, &[], &path)?;
     Ok(())
 }
-

@@ -257,8 +257,12 @@ fn draw_legend<DB: DrawingBackend>(
         let x = 56 + column * (k % LEGEND_COLUMNS) as i32;
         let y = 4 + (LEGEND_ROW as i32) * (k / LEGEND_COLUMNS) as i32 + LEGEND_ROW as i32 / 2;
         let sample = match s.stroke {
-            Stroke::Solid => PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)).into_dyn(),
-            Stroke::Dashed => PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(1)).into_dyn(),
+            Stroke::Solid => {
+                PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)).into_dyn()
+            }
+            Stroke::Dashed => {
+                PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(1)).into_dyn()
+            }
             // A dotted line reads as a dot in the legend.
             Stroke::Dotted => Circle::new((x + 9, y), 3, c.filled()).into_dyn(),
         };
@@ -290,7 +294,11 @@ fn draw_all<DB: DrawingBackend>(
 /// Draws `panels` side by side, each legend in a strip under its chart; writes `stem.svg` and `stem.png`; returns the SVG text.
 pub fn render(panels: &[Panel], stem: &Path) -> anyhow::Result<String> {
     fonts();
-    let legend = panels.iter().map(|p| legend_height(p.series.len())).max().unwrap_or(0);
+    let legend = panels
+        .iter()
+        .map(|p| legend_height(p.series.len()))
+        .max()
+        .unwrap_or(0);
     let size = (480 * panels.len().max(1) as u32, CHART_HEIGHT + legend);
     let mut svg = String::new();
     {

@@ -83,7 +83,11 @@ mod tests {
 
     #[test]
     fn the_cli_names_the_flag_of_the_field_an_error_names() {
-        let flags = [("eps1", "--eps1"), ("eps_inf", "--eps-inf"), ("ratio", "--ratio")];
+        let flags = [
+            ("eps1", "--eps1"),
+            ("eps_inf", "--eps-inf"),
+            ("ratio", "--ratio"),
+        ];
         let e = o2o_attacks::budget::Budget {
             ratio: 1.0,
             eps1: 0.1,
@@ -99,6 +103,9 @@ mod tests {
         // The exit code still comes from the library's error.
         assert_eq!(crate::exit::code_for(&e), crate::exit::USAGE);
         let plain: Result<()> = Err(anyhow::anyhow!("max_eps1 and eps1x"));
-        assert_eq!(format!("{:#}", plain.name_flags(&flags).unwrap_err()), "max_eps1 and eps1x");
+        assert_eq!(
+            format!("{:#}", plain.name_flags(&flags).unwrap_err()),
+            "max_eps1 and eps1x"
+        );
     }
 }

@@ -119,7 +119,11 @@ fn action_start(spec: &EnvSpec) -> Result<i64> {
 }
 
 /// Q statistics on the offline rows: (mean Q(s, a_data), mean Q(s, ·), mean max_a Q(s, a)).
-pub(super) fn q_stats(agent: &dyn DiscreteAgent, replay: &Replay, device: Device) -> (f64, f64, f64) {
+pub(super) fn q_stats(
+    agent: &dyn DiscreteAgent,
+    replay: &Replay,
+    device: Device,
+) -> (f64, f64, f64) {
     tch::no_grad(|| {
         let b = replay.offline(device);
         let q = agent.critic().net.mean(&b.obs);
@@ -131,7 +135,6 @@ pub(super) fn q_stats(agent: &dyn DiscreteAgent, replay: &Replay, device: Device
         )
     })
 }
-
 
 /// Offline rows at most for continuous Q statistics (a seeded subsample beyond).
 const CONTINUOUS_STAT_ROWS: usize = 4096;
@@ -178,7 +181,6 @@ pub(super) fn q_stats_continuous(
     })
 }
 
-
 /// The first action index of `env`'s action space (0 for Box actions).
 pub(super) fn action_start_of(env: &dyn crate::env::Env) -> i64 {
     match env.action_space() {
@@ -186,4 +188,3 @@ pub(super) fn action_start_of(env: &dyn crate::env::Env) -> i64 {
         o2o_datasets::Space::Box { .. } => 0,
     }
 }
-

@@ -148,4 +148,3 @@ pub(super) fn write_curves(rows: &[CurveRow], kv: &[(String, String)], path: &Pa
     write_table(&curve_table(rows), kv, path)?;
     Ok(())
 }
-

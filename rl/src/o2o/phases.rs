@@ -247,4 +247,3 @@ impl RunPhases for ContinuousRun<'_> {
         save_continuous_checkpoint(self.current(), dir, run_config)
     }
 }
-

@@ -47,7 +47,8 @@ impl Schedule<'_> {
     ) -> Result<CurveRow> {
         let p = &self.cfg.protocol;
         let eval_seed = derive(self.seed, "eval");
-        let (mean, std) = proto.evaluate(replay, self.spec, p.eval_episodes, eval_seed, self.device)?;
+        let (mean, std) =
+            proto.evaluate(replay, self.spec, p.eval_episodes, eval_seed, self.device)?;
         let (qd, qa, qm) = proto.q_stats(replay, self.device);
         Ok(CurveRow {
             phase,
@@ -136,7 +137,10 @@ impl Schedule<'_> {
             )?;
             record(&mut rows, r, epoch, &proto, observers)?;
         }
-        proto.hand_over(&self.dir.path().join("checkpoints/offline"), self.run_config)?;
+        proto.hand_over(
+            &self.dir.path().join("checkpoints/offline"),
+            self.run_config,
+        )?;
 
         // Online: from the offline agent, on the carried-over buffer.
         let mut env = self.spec.build()?;
@@ -233,7 +237,6 @@ impl MetricSum {
     }
 }
 
-
 fn summarize(rows: Vec<CurveRow>) -> RunSummary {
     let offline: Vec<&CurveRow> = rows
         .iter()
@@ -273,4 +276,3 @@ fn summarize(rows: Vec<CurveRow>) -> RunSummary {
         rows,
     }
 }
-

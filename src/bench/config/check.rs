@@ -107,7 +107,6 @@ impl Bench {
             defenses,
         })
     }
-
 }
 
 /// Each victim's effective `TrainConfig`; victim names go into `names`.
@@ -179,8 +178,7 @@ fn check_surrogates(
         }
         let mut base_cfg = o2op_preset(s.preset);
         base_cfg.surrogate = TrainConfig::preset_for(s.preset, s.offline, continuous).offline;
-        let mut cfg =
-            overlay_spec(&base_cfg, &s.config, path, &format!("surrogate {}", s.name))?;
+        let mut cfg = overlay_spec(&base_cfg, &s.config, path, &format!("surrogate {}", s.name))?;
         if s.config
             .get("surrogate")
             .and_then(|o| o.get("algo"))
@@ -213,14 +211,13 @@ fn check_arms(c: &BenchConfig, path: &Path) -> anyhow::Result<Vec<Arm>> {
         let surrogate = match a.attack {
             AttackKind::O2op | AttackKind::Wb => {
                 let idx = match &a.surrogate {
-                    Some(n) => {
-                        c.surrogates
-                            .iter()
-                            .position(|s| &s.name == n)
-                            .ok_or_else(|| {
-                                usage(path, format!("attack {prefix}: no surrogate named {n}"))
-                            })?
-                    }
+                    Some(n) => c
+                        .surrogates
+                        .iter()
+                        .position(|s| &s.name == n)
+                        .ok_or_else(|| {
+                            usage(path, format!("attack {prefix}: no surrogate named {n}"))
+                        })?,
                     None if !c.surrogates.is_empty() => 0,
                     None => {
                         return Err(usage(
@@ -277,8 +274,7 @@ fn check_arms(c: &BenchConfig, path: &Path) -> anyhow::Result<Vec<Arm>> {
                 eps_inf: a.eps_inf,
             };
             if matches!(a.attack, AttackKind::Random | AttackKind::SignFlip) {
-                if !(a.ratio > 0.0 && a.ratio <= 1.0) || !(a.scale.is_finite() && a.scale > 0.0)
-                {
+                if !(a.ratio > 0.0 && a.ratio <= 1.0) || !(a.scale.is_finite() && a.scale > 0.0) {
                     return Err(usage(
                         path,
                         format!("attack {id}: ratio must be in (0, 1] and scale > 0"),

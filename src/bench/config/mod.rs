@@ -277,7 +277,10 @@ impl Bench {
 impl DefenseSpec {
     /// The defense's detectors (names checked by [`Bench::parse`]).
     pub fn detector_kinds(&self) -> Result<Vec<DetectorKind>, String> {
-        self.detectors.iter().map(|n| DetectorKind::parse(n)).collect()
+        self.detectors
+            .iter()
+            .map(|n| DetectorKind::parse(n))
+            .collect()
     }
     /// The defense's remedy [default: drop].
     pub fn remedy_kind(&self) -> Result<RemedyKind, String> {
@@ -313,4 +316,3 @@ mod tests {
         assert!(names.contains(&"toy-bandit-continuous".to_string()));
     }
 }
-

@@ -66,9 +66,9 @@ pub fn read_cells(res: &Results) -> Result<Vec<CellRow>> {
     let mut all: Option<DataFrame> = None;
     for p in &paths {
         let f = std::fs::File::open(p).with_context(|| format!("opening {}", p.display()))?;
-        let df = ParquetReader::new(f).finish().map_err(|e| {
-            UsageError(format!("{}: not a cell file: {e}", p.display()))
-        })?;
+        let df = ParquetReader::new(f)
+            .finish()
+            .map_err(|e| UsageError(format!("{}: not a cell file: {e}", p.display())))?;
         match &mut all {
             None => all = Some(df),
             Some(a) => {
@@ -200,7 +200,10 @@ pub(super) fn interval(g: &Group, metric: &str) -> Interval {
 }
 
 /// Mean curve with interval over seeds, per epoch.
-pub(super) fn mean_curve(cells: &[&CellRow], online: bool) -> (Vec<f64>, Vec<f64>, Vec<(f64, f64)>) {
+pub(super) fn mean_curve(
+    cells: &[&CellRow],
+    online: bool,
+) -> (Vec<f64>, Vec<f64>, Vec<(f64, f64)>) {
     let mut by: BTreeMap<u32, Vec<f64>> = BTreeMap::new();
     for c in cells {
         for &(e, r) in if online { &c.online } else { &c.offline } {
@@ -230,4 +233,3 @@ pub(super) fn run_frame(res: &Results, id: &str, file: &str) -> Result<Option<Da
         .map(Some)
         .map_err(|e| UsageError(format!("{}: {e}", p.display())).into())
 }
-

@@ -107,7 +107,10 @@ fn phase_series(arm: &str, members: &[&CellRow], online: bool) -> Series {
         .iter()
         .flat_map(|c| {
             let points = if online { &c.online } else { &c.offline };
-            points.iter().filter(move |p| online || p.0 > 0).map(|p| p.1)
+            points
+                .iter()
+                .filter(move |p| online || p.0 > 0)
+                .map(|p| p.1)
         })
         .collect();
     let (x, y, band) = mean_curve(members, online);
