@@ -322,9 +322,12 @@ fn the_toy_bandit_report_has_figure_1_with_the_online_actions() {
     d.expect(0, &["bench", "bandit.toml", "-o", "res", "--jobs", "2"]);
     let html = std::fs::read_to_string(d.path("res/report/report.html")).unwrap();
     assert!(html.contains("Figure 1: Q over the action range"));
-    assert!(html.contains("(b) Online actions off the data support"));
+    // The panels are lettered in order, (a) to (e).
+    assert!(html.contains("(a) End of the offline phase (CQL)"));
     assert!(html.contains("(b) After the first online epoch"));
-    assert!(html.contains("(b) The policy&apos;s action: distance from the data support"));
+    assert!(html.contains("(c) After the last online epoch"));
+    assert!(html.contains("(d) The policy&apos;s action: distance from the data support"));
+    assert!(html.contains("(e) Online actions off the data support"));
     // One table row per arm, each with its seed count and the offline argmax of Q.
     for arm in ["clean", "uniform-eps1"] {
         let row = html
