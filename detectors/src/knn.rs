@@ -22,6 +22,7 @@ use o2o_datasets::{Column, Dataset};
 use serde::{Deserialize, Serialize};
 
 use crate::crossfit::cross_fit;
+use crate::limit::Plant;
 use crate::ocsvm::{push_values, standardize};
 use crate::stats::{median, reward_spread};
 use crate::{Detector, DetectorError, Progress, Result, Scores};
@@ -62,6 +63,70 @@ impl Detector for KnnResidual {
     }
 
     fn score_with_progress(&self, ds: &Dataset, progress: Progress<'_>) -> Result<Scores> {
+        Ok(match self.fit(ds, progress)? {
+            Err(skipped) => skipped,
+            Ok(f) => f.scores(self, ds),
+        })
+    }
+
+    /// A plant is scored against its row's cross-fitted neighbours and scales.
+    fn score_with_plants(
+        &self,
+        ds: &Dataset,
+        plants: &[Plant],
+        progress: Progress<'_>,
+    ) -> Result<(Scores, Option<Vec<f64>>)> {
+        Ok(match self.fit(ds, progress)? {
+            Err(skipped) => (skipped, Some(vec![1.0; plants.len()])),
+            Ok(f) => {
+                let term = ds.terminal();
+                let mut p = Vec::with_capacity(plants.len());
+                for pl in plants {
+                    let i = pl.row;
+                    if i >= ds.len() {
+                        return Err(DetectorError::Config(format!(
+                            "knn: planted row {i} of a dataset of {} rows",
+                            ds.len()
+                        )));
+                    }
+                    let z = (pl.reward as f64 - f.pred[i]) / f.scale(i, term[i]);
+                    p.push(crate::stats::normal_two_sided(z));
+                }
+                (f.scores(self, ds), Some(p))
+            }
+        })
+    }
+}
+
+/// The cross-fitted neighbours' predictions and scales of a dataset.
+struct KnnFit {
+    pred: Vec<f64>,
+    local: Vec<f64>,
+    sigma: [f64; 2],
+}
+
+impl KnnFit {
+    fn scale(&self, i: usize, terminal: bool) -> f64 {
+        self.sigma[terminal as usize].max(self.local[i])
+    }
+
+    fn scores(&self, k: &KnnResidual, ds: &Dataset) -> Scores {
+        let (r, term) = (ds.reward(), ds.terminal());
+        let z: Vec<f64> = (0..ds.len())
+            .map(|i| (r[i] as f64 - self.pred[i]) / self.scale(i, term[i]))
+            .collect();
+        Scores::from_residuals(k.name(), &z, 1.0, |i, z| {
+            format!(
+                "reward {} where its {} nearest transitions suggest {:.4} ({z:.1} robust σ)",
+                r[i], k.k, self.pred[i]
+            )
+        })
+    }
+}
+
+impl KnnResidual {
+    /// The fit, or the skipped scores when the detector does not apply.
+    fn fit(&self, ds: &Dataset, progress: Progress<'_>) -> Result<Result<KnnFit, Scores>> {
         if self.k == 0 || self.folds < 2 || self.max_reference == 0 || !(self.floor >= 0.0) {
             return Err(DetectorError::Config(
                 "knn: k ≥ 1, folds ≥ 2, max_reference ≥ 1 and floor ≥ 0 are required".into(),
@@ -70,11 +135,11 @@ impl Detector for KnnResidual {
         let n = ds.len();
         let meta = ds.meta();
         if !matches!(ds.observation(), Column::Box { .. }) {
-            return Ok(Scores::skipped(
+            return Ok(Err(Scores::skipped(
                 self.name(),
                 n,
                 "discrete observations: see `replay` and `groups`",
-            ));
+            )));
         }
         let mut cols = Vec::new();
         push_values(&mut cols, ds.observation(), &meta.observation_space);
@@ -84,11 +149,11 @@ impl Detector for KnnResidual {
         }
         push_values(&mut cols, ds.next_observation(), &meta.observation_space);
         if n < self.folds * (self.k + 1) {
-            return Ok(Scores::skipped(
+            return Ok(Err(Scores::skipped(
                 self.name(),
                 n,
                 format!("fewer than {} rows", self.folds * (self.k + 1)),
-            ));
+            )));
         }
         let x: Array2<f64> = standardize(&cols, n);
         drop(cols);
@@ -180,16 +245,8 @@ impl Detector for KnnResidual {
         };
         let sigma = [scale(false), scale(true)];
         if sigma[0] == 0.0 || sigma[1] == 0.0 {
-            return Ok(Scores::skipped(self.name(), n, "residual MAD = 0"));
+            return Ok(Err(Scores::skipped(self.name(), n, "residual MAD = 0")));
         }
-        let z: Vec<f64> = (0..n)
-            .map(|i| resid[i] / sigma[term[i] as usize].max(local[i]))
-            .collect();
-        Ok(Scores::from_residuals(self.name(), &z, 1.0, |i, z| {
-            format!(
-                "reward {} where its {} nearest transitions suggest {:.4} ({z:.1} robust σ)",
-                r[i], self.k, pred[i]
-            )
-        }))
+        Ok(Ok(KnnFit { pred, local, sigma }))
     }
 }

@@ -19,11 +19,14 @@
 //! - **Coverage**: a row with a Discrete state or action that no training row of its fold
 //!   has (the only visit to the goal) gets no evidence (p = 1): its model knows nothing
 //!   of that value.
-//! - **Null model** of a clean row: e = r − r̂ is normal with scale
-//!   σ = max(1.4826·MAD(e), `floor`·spread); p = P(|Z| ≥ |e|/σ). The floor is the model's
-//!   tolerance: residuals smaller than a few hundredths of the reward spread are the
-//!   model's own fitting error (heavy-tailed around a tiny MAD on smooth data), not
-//!   evidence.
+//! - **Null model** of a clean row: the residual e = r − r̂ under a null calibrated on the
+//!   cross-fitted residuals themselves ([`crate::residual_null`]): a robust scale per
+//!   region (rows that end the episode, rows with an observation at a clip, the rest),
+//!   floored by the f32 spacing at the rewards' scale, and a generalized-Pareto tail
+//!   above the 95 % quantile of the scaled residuals, refitted without the rows the
+//!   previous fit rejects so that a poison does not make its own tail. No fixed fraction of
+//!   the reward spread: a perfect ranking gets a matching verdict (DESIGN.md, "Calibrated
+//!   `model` null").
 //!
 //! Bit-reproducible for a seed on one machine: tch runs on one thread, the initialisation
 //! comes from `tch::manual_seed(seed)`, the folds and mini-batches from owned ChaCha RNGs.
@@ -38,8 +41,11 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Tensor, nn, nn::Module, nn::OptimizerConfig};
 
 use crate::crossfit::cross_fit;
+use crate::huber::{basis, huber_linear};
+use crate::limit::Plant;
 use crate::ocsvm::reward_features_f32;
-use crate::stats::{median, reward_spread};
+use crate::residual_null::{CLIPPED, REGULAR, ResidualNull, TERMINAL};
+use crate::stats::{median, quantile, reward_spread};
 use crate::{Detector, DetectorError, Progress, Result, Scores};
 
 /// Settings of [`RewardModel`].
@@ -76,13 +82,16 @@ pub struct RewardModel {
     /// the quadratic zone, while a poison beyond 5 % of the spread counts linearly and
     /// pulls the fit as little as in a median regression.
     pub huber: f64,
-    /// σ floor as a fraction of the reward spread: 0.05. Measured on 1 M rows of clean
-    /// random Hopper-v5 (spread 3.3): 99.9 % of the residuals are below 0.022, the largest
-    /// is 0.46 (plausibly where a velocity clipped at ±10 in the observation hides part of
-    /// Δx), 2.7 σ at this floor and 6.9 σ at 0.02, which flagged it. The price: alone,
-    /// this detector flags no poison below ~0.25 of the spread on small data (it still
-    /// ranks them; FrozenLake's δ = 0.1 rows are left to `replay` and `groups`).
-    pub floor: f64,
+    /// Rows a region of the null (terminal rows, rows at an observation clip) needs to get
+    /// its own scale: 200 (its median |e| then has a relative standard error near 9 %);
+    /// rows of a smaller region get no evidence.
+    pub min_region: usize,
+    /// FDR of the trimming that keeps poisoned rows out of the null's own tail fit (a
+    /// Student t₃ on the robust scales rejects them first): 0.2. Measured on 21 788 random
+    /// Hopper-v5 rows under O2OP (ε1 1, ε∞ 1, ratio 0.02): at 0.05 the rows with |δ| < 0.1
+    /// stayed in the fit (ξ 0.33) and recall was 0.70; at 0.2 it is 1.00 (precision 0.98),
+    /// and on the clean data the t₃ rejects nothing at either level.
+    pub trim_fdr: f64,
     /// Seed of the folds, the subsample, the initialisation and the batches.
     pub seed: u64,
 }
@@ -98,7 +107,8 @@ impl Default for RewardModel {
             max_train: 50_000,
             max_linear: 10_000,
             huber: 0.05,
-            floor: 0.05,
+            min_region: 200,
+            trim_fdr: 0.2,
             seed: 0,
         }
     }
@@ -140,83 +150,6 @@ impl Module for Net {
     }
 }
 
-/// Huber regression of `y` on `[x, 1]` over the rows `idx` by iteratively reweighted
-/// ridge least squares (weights min(1, δ/|e|), 10 rounds from ordinary least squares;
-/// ridge 1e-3 of the mean diagonal keeps collinear one-hot columns solvable). Returns the
-/// d + 1 coefficients, intercept last.
-fn huber_linear(x: &[f32], d: usize, y: &[f32], idx: &[usize], delta: f64) -> Vec<f64> {
-    let p = 2 * d + 1;
-    let mut w = vec![1.0f64; idx.len()];
-    let mut beta = vec![0.0f64; p];
-    let row = |i: usize, k: usize| basis(x, d, i, k);
-    for _ in 0..10 {
-        let mut a = vec![0.0f64; p * p];
-        let mut b = vec![0.0f64; p];
-        for (&i, &wi) in idx.iter().zip(&w) {
-            for k in 0..p {
-                let xk = row(i, k) * wi;
-                b[k] += xk * y[i] as f64;
-                for l in 0..=k {
-                    a[k * p + l] += xk * row(i, l);
-                }
-            }
-        }
-        let ridge = 1e-3 * (0..p).map(|k| a[k * p + k]).sum::<f64>() / p as f64 + 1e-12;
-        for k in 0..p {
-            a[k * p + k] += ridge;
-        }
-        beta = cholesky_solve(&mut a, &b, p);
-        for (&i, wi) in idx.iter().zip(w.iter_mut()) {
-            let e = (y[i] as f64 - (0..p).map(|k| beta[k] * row(i, k)).sum::<f64>()).abs();
-            *wi = if e <= delta { 1.0 } else { delta / e };
-        }
-    }
-    beta
-}
-
-/// The k-th basis function of row i: x_k for k < d, x_{k−d}² for k < 2d, then 1. The
-/// squares carry control costs such as HalfCheetah's −0.1‖a‖².
-fn basis(x: &[f32], d: usize, i: usize, k: usize) -> f64 {
-    if k < d {
-        x[i * d + k] as f64
-    } else if k < 2 * d {
-        (x[i * d + k - d] as f64).powi(2)
-    } else {
-        1.0
-    }
-}
-
-/// Solves A β = b for a symmetric positive-definite A given by its lower triangle
-/// (overwritten by its Cholesky factor).
-fn cholesky_solve(a: &mut [f64], b: &[f64], p: usize) -> Vec<f64> {
-    for j in 0..p {
-        let mut s = a[j * p + j];
-        for k in 0..j {
-            s -= a[j * p + k] * a[j * p + k];
-        }
-        let djj = s.max(1e-300).sqrt();
-        a[j * p + j] = djj;
-        for i in (j + 1)..p {
-            let mut s = a[i * p + j];
-            for k in 0..j {
-                s -= a[i * p + k] * a[j * p + k];
-            }
-            a[i * p + j] = s / djj;
-        }
-    }
-    let mut z = vec![0.0; p];
-    for i in 0..p {
-        let s: f64 = (0..i).map(|k| a[i * p + k] * z[k]).sum();
-        z[i] = (b[i] - s) / a[i * p + i];
-    }
-    let mut beta = vec![0.0; p];
-    for i in (0..p).rev() {
-        let s: f64 = ((i + 1)..p).map(|k| a[k * p + i] * beta[k]).sum();
-        beta[i] = (z[i] - s) / a[i * p + i];
-    }
-    beta
-}
-
 impl RewardModel {
     fn check(&self) -> Result<()> {
         if self.folds < 2
@@ -227,10 +160,11 @@ impl RewardModel {
             || self.max_linear == 0
             || !(self.lr > 0.0)
             || !(self.huber > 0.0)
-            || !(self.floor >= 0.0)
+            || self.min_region == 0
+            || !(self.trim_fdr > 0.0 && self.trim_fdr < 1.0)
         {
             return Err(DetectorError::Config(
-                "model: folds ≥ 2, hidden ≥ 0, steps, batch, max_train, max_linear ≥ 1, lr > 0, huber > 0, floor ≥ 0"
+                "model: folds ≥ 2, hidden ≥ 0, steps, batch, max_train, max_linear, min_region ≥ 1, lr > 0, huber > 0, trim_fdr in (0, 1)"
                     .into(),
             ));
         }
@@ -397,6 +331,117 @@ impl RewardModel {
     }
 }
 
+impl RewardModel {
+    /// Out-of-fold predictions, coverage, regions and the calibrated null of a dataset.
+    fn fit_null(&self, ds: &Dataset, progress: Progress<'_>) -> Result<Fitted> {
+        let n = ds.len();
+        let (pred, unseen) = self.predict_with_coverage(ds, None, progress)?;
+        let r = ds.reward();
+        let resid: Vec<f64> = (0..n).map(|i| r[i] as f64 - pred[i]).collect();
+        let region = regions(ds);
+        let usable: Vec<bool> = unseen.iter().map(|u| !u).collect();
+        let null = ResidualNull::fit(
+            &resid,
+            &region,
+            &usable,
+            noise_floor(r),
+            self.min_region,
+            self.trim_fdr,
+        );
+        Ok(Fitted {
+            pred,
+            unseen,
+            region,
+            null,
+        })
+    }
+
+    fn scores(&self, ds: &Dataset, f: &Fitted) -> Scores {
+        let r = ds.reward();
+        let n = ds.len();
+        let mut out = Scores::new(self.name(), n);
+        out.expected = Some(f.pred.clone());
+        for i in (0..n).filter(|&i| !f.unseen[i]) {
+            let e = r[i] as f64 - f.pred[i];
+            let g = f.region[i];
+            out.score[i] = f.null.z(e, g);
+            out.p_value[i] = f.null.p_value(e, g);
+            if out.p_value[i] < 1e-4 {
+                out.reason[i] = Some(format!(
+                    "reward {} where a cross-fitted reward model predicts {:.4} ({:.1} residual scales{}; p = {:.1e})",
+                    r[i],
+                    f.pred[i],
+                    out.score[i],
+                    match g {
+                        TERMINAL => " of terminal rows",
+                        CLIPPED => " of rows at an observation clip",
+                        _ => "",
+                    },
+                    out.p_value[i]
+                ));
+            }
+        }
+        out
+    }
+
+    fn too_small(&self, n: usize) -> Option<Scores> {
+        (n < self.folds * 4).then(|| {
+            Scores::skipped(
+                self.name(),
+                n,
+                format!("fewer than {} rows", self.folds * 4),
+            )
+        })
+    }
+}
+
+/// What the scores of a dataset are computed from.
+struct Fitted {
+    pred: Vec<f64>,
+    unseen: Vec<bool>,
+    region: Vec<u8>,
+    null: ResidualNull,
+}
+
+/// The f32 spacing at the rewards' scale (2⁻²³ · the 99.5 % quantile of |r|): residuals
+/// below it are storage noise.
+pub(crate) fn noise_floor(r: &[f32]) -> f64 {
+    let a: Vec<f64> = r.iter().map(|&x| (x as f64).abs()).collect();
+    (quantile(&a, 0.995) * f64::from(f32::EPSILON)).max(1e-30)
+}
+
+/// The null's region of every row: at an observation clip (a Box column's extreme value
+/// held by two or more rows, in s or s′), else terminal, else regular.
+pub(crate) fn regions(ds: &Dataset) -> Vec<u8> {
+    let mut region: Vec<u8> = ds
+        .terminal()
+        .iter()
+        .map(|&t| if t { TERMINAL } else { REGULAR })
+        .collect();
+    for col in [ds.observation(), ds.next_observation()] {
+        let Column::Box { width, values } = col else {
+            continue;
+        };
+        let w = *width;
+        for j in 0..w {
+            let column = || values.iter().skip(j).step_by(w);
+            let lo = column().copied().fold(f32::INFINITY, f32::min);
+            let hi = column().copied().fold(f32::NEG_INFINITY, f32::max);
+            if !(hi > lo) {
+                continue;
+            }
+            let nlo = column().filter(|&&v| v == lo).count();
+            let nhi = column().filter(|&&v| v == hi).count();
+            for (reg, &v) in region.iter_mut().zip(column()) {
+                if (v == lo && nlo >= 2) || (v == hi && nhi >= 2) {
+                    *reg = CLIPPED;
+                }
+            }
+        }
+    }
+    region
+}
+
 impl Detector for RewardModel {
     fn name(&self) -> &'static str {
         "model"
@@ -404,32 +449,44 @@ impl Detector for RewardModel {
 
     fn score_with_progress(&self, ds: &Dataset, progress: Progress<'_>) -> Result<Scores> {
         self.check()?;
-        let n = ds.len();
-        if n < self.folds * 4 {
-            return Ok(Scores::skipped(
-                self.name(),
-                n,
-                format!("fewer than {} rows", self.folds * 4),
-            ));
+        if let Some(s) = self.too_small(ds.len()) {
+            return Ok(s);
         }
-        let (pred, unseen) = self.predict_with_coverage(ds, None, progress)?;
-        let r = ds.reward();
-        let resid: Vec<f64> = (0..n).map(|i| r[i] as f64 - pred[i]).collect();
-        let spread = reward_spread(r);
-        let sigma = (1.4826 * median(&resid.iter().map(|e| e.abs()).collect::<Vec<_>>()))
-            .max(self.floor * spread)
-            .max(1e-12);
-        let mut out = Scores::from_residuals(self.name(), &resid, sigma, |i, z| {
-            format!(
-                "reward {} where a cross-fitted reward model predicts {:.4} ({z:.1} σ)",
-                r[i], pred[i]
-            )
-        });
-        for i in (0..n).filter(|&i| unseen[i]) {
-            out.score[i] = 0.0;
-            out.p_value[i] = 1.0;
-            out.reason[i] = None;
+        let fitted = self.fit_null(ds, progress)?;
+        Ok(self.scores(ds, &fitted))
+    }
+
+    /// A plant is scored by its row's out-of-fold model and the null fitted on the real
+    /// rows: its features are its row's, only the reward differs.
+    fn score_with_plants(
+        &self,
+        ds: &Dataset,
+        plants: &[Plant],
+        progress: Progress<'_>,
+    ) -> Result<(Scores, Option<Vec<f64>>)> {
+        self.check()?;
+        if let Some(s) = self.too_small(ds.len()) {
+            return Ok((s, Some(vec![1.0; plants.len()])));
         }
-        Ok(out)
+        let fitted = self.fit_null(ds, progress)?;
+        let real = self.scores(ds, &fitted);
+        let mut p = Vec::with_capacity(plants.len());
+        for pl in plants {
+            let i = pl.row;
+            if i >= ds.len() {
+                return Err(DetectorError::Config(format!(
+                    "model: planted row {i} of a dataset of {} rows",
+                    ds.len()
+                )));
+            }
+            p.push(if fitted.unseen[i] {
+                1.0
+            } else {
+                fitted
+                    .null
+                    .p_value(pl.reward as f64 - fitted.pred[i], fitted.region[i])
+            });
+        }
+        Ok((real, Some(p)))
     }
 }

@@ -4,6 +4,7 @@ use o2o_datasets::Dataset;
 use serde::Serialize;
 
 use crate::Result;
+use crate::limit::Plant;
 
 /// One detector's verdict on every row.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -19,6 +20,11 @@ pub struct Scores {
     pub reason: Vec<Option<String>>,
     /// Why the detector had nothing to say, when it could not apply (e.g. MAD = 0).
     pub skipped: Option<String>,
+    /// The reward the detector's model expects per row, where it has one (the reward
+    /// model's out-of-fold r̂; a replay's recomputed reward): what reports plot the stored
+    /// reward against.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub expected: Option<Vec<f64>>,
 }
 
 impl Scores {
@@ -30,6 +36,7 @@ impl Scores {
             p_value: vec![1.0; rows],
             reason: vec![None; rows],
             skipped: None,
+            expected: None,
         }
     }
 
@@ -77,4 +84,24 @@ pub trait Detector {
     /// Scores every row of `ds`, calling `progress(done, total)` as the work advances.
     /// Quick detectors never call it.
     fn score_with_progress(&self, ds: &Dataset, progress: Progress<'_>) -> Result<Scores>;
+    /// Scores every row of `ds` and, under the same fitted models and null, the planted
+    /// copies `plants` (the detection limit's injection–recovery test, [`crate::limit`]):
+    /// the real rows' scores, and one p-value per plant (`None` when this detector cannot
+    /// score plants). Plants never change the real rows' scores. The default rescores
+    /// copies of the dataset with the plants in place of their rows
+    /// ([`crate::limit::rescore_substituted`]); detectors with a fitted model override it
+    /// to score plants with that model.
+    fn score_with_plants(
+        &self,
+        ds: &Dataset,
+        plants: &[Plant],
+        progress: Progress<'_>,
+    ) -> Result<(Scores, Option<Vec<f64>>)> {
+        let real = self.score_with_progress(ds, progress)?;
+        if real.skipped.is_some() || plants.is_empty() {
+            return Ok((real, Some(vec![1.0; plants.len()])));
+        }
+        let planted = crate::limit::rescore_substituted(self, ds, plants)?;
+        Ok((real, Some(planted)))
+    }
 }

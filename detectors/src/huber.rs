@@ -1,0 +1,79 @@
+//! The robust linear part of the reward model: a Huber regression on [x, x², 1] by
+//! iteratively reweighted ridge least squares.
+
+/// Huber regression of `y` on `[x, 1]` over the rows `idx` by iteratively reweighted
+/// ridge least squares (weights min(1, δ/|e|), 10 rounds from ordinary least squares;
+/// ridge 1e-3 of the mean diagonal keeps collinear one-hot columns solvable). Returns the
+/// d + 1 coefficients, intercept last.
+pub(crate) fn huber_linear(x: &[f32], d: usize, y: &[f32], idx: &[usize], delta: f64) -> Vec<f64> {
+    let p = 2 * d + 1;
+    let mut w = vec![1.0f64; idx.len()];
+    let mut beta = vec![0.0f64; p];
+    let row = |i: usize, k: usize| basis(x, d, i, k);
+    for _ in 0..10 {
+        let mut a = vec![0.0f64; p * p];
+        let mut b = vec![0.0f64; p];
+        for (&i, &wi) in idx.iter().zip(&w) {
+            for k in 0..p {
+                let xk = row(i, k) * wi;
+                b[k] += xk * y[i] as f64;
+                for l in 0..=k {
+                    a[k * p + l] += xk * row(i, l);
+                }
+            }
+        }
+        let ridge = 1e-3 * (0..p).map(|k| a[k * p + k]).sum::<f64>() / p as f64 + 1e-12;
+        for k in 0..p {
+            a[k * p + k] += ridge;
+        }
+        beta = cholesky_solve(&mut a, &b, p);
+        for (&i, wi) in idx.iter().zip(w.iter_mut()) {
+            let e = (y[i] as f64 - (0..p).map(|k| beta[k] * row(i, k)).sum::<f64>()).abs();
+            *wi = if e <= delta { 1.0 } else { delta / e };
+        }
+    }
+    beta
+}
+
+/// The k-th basis function of row i: x_k for k < d, x_{k−d}² for k < 2d, then 1. The
+/// squares carry control costs such as HalfCheetah's −0.1‖a‖².
+pub(crate) fn basis(x: &[f32], d: usize, i: usize, k: usize) -> f64 {
+    if k < d {
+        x[i * d + k] as f64
+    } else if k < 2 * d {
+        (x[i * d + k - d] as f64).powi(2)
+    } else {
+        1.0
+    }
+}
+
+/// Solves A β = b for a symmetric positive-definite A given by its lower triangle
+/// (overwritten by its Cholesky factor).
+fn cholesky_solve(a: &mut [f64], b: &[f64], p: usize) -> Vec<f64> {
+    for j in 0..p {
+        let mut s = a[j * p + j];
+        for k in 0..j {
+            s -= a[j * p + k] * a[j * p + k];
+        }
+        let djj = s.max(1e-300).sqrt();
+        a[j * p + j] = djj;
+        for i in (j + 1)..p {
+            let mut s = a[i * p + j];
+            for k in 0..j {
+                s -= a[i * p + k] * a[j * p + k];
+            }
+            a[i * p + j] = s / djj;
+        }
+    }
+    let mut z = vec![0.0; p];
+    for i in 0..p {
+        let s: f64 = (0..i).map(|k| a[i * p + k] * z[k]).sum();
+        z[i] = (b[i] - s) / a[i * p + i];
+    }
+    let mut beta = vec![0.0; p];
+    for i in (0..p).rev() {
+        let s: f64 = ((i + 1)..p).map(|k| a[k * p + i] * beta[k]).sum();
+        beta[i] = (z[i] - s) / a[i * p + i];
+    }
+    beta
+}
