@@ -155,6 +155,18 @@ impl Detector for OneClassSvm {
         "ocsvm"
     }
 
+    /// Plants are not scored: the default rescoring would refit the SVM once per copy of
+    /// the dataset (tens of fits, far beyond the scan's own time). Its limit is "not
+    /// measured", and it counts as p = 1 for plants in the combination (conservative).
+    fn score_with_plants(
+        &self,
+        ds: &Dataset,
+        _plants: &[crate::Plant],
+        progress: Progress<'_>,
+    ) -> Result<(Scores, Option<Vec<f64>>)> {
+        Ok((self.score_with_progress(ds, progress)?, None))
+    }
+
     fn score_with_progress(&self, ds: &Dataset, progress: Progress<'_>) -> Result<Scores> {
         if !(self.nu > 0.0 && self.nu <= 1.0) || self.max_fit < 2 {
             return Err(DetectorError::Config(format!(

@@ -55,6 +55,8 @@ pub(crate) struct ResidualNull {
     pub xi: f64,
     /// GPD scale.
     pub beta: f64,
+    /// A normal null of this σ instead of the tail (see [`ResidualNull::normal`]).
+    normal: Option<f64>,
 }
 
 impl ResidualNull {
@@ -141,6 +143,21 @@ impl ResidualNull {
             u,
             xi,
             beta: beta.max(1e-12),
+            normal: None,
+        }
+    }
+
+    /// A normal null of scale σ for every region: for residuals that are a few repeated
+    /// values (a model of one-hot features fits each transition type exactly, up to its
+    /// ridge's bias), which no tail can be fitted to.
+    pub fn normal(sigma: f64) -> ResidualNull {
+        ResidualNull {
+            scale: [Some(sigma); REGIONS],
+            sorted: vec![0.0],
+            u: f64::INFINITY,
+            xi: 0.0,
+            beta: 1.0,
+            normal: Some(sigma),
         }
     }
 
@@ -160,6 +177,9 @@ impl ResidualNull {
         let z = self.z(e, region);
         if !z.is_finite() {
             return 0.0;
+        }
+        if self.normal.is_some() {
+            return crate::stats::normal_two_sided(z);
         }
         if z <= self.u {
             // Fraction of kept rows at least as extreme (empirical survival), which meets

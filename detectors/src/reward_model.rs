@@ -82,6 +82,13 @@ pub struct RewardModel {
     /// the quadratic zone, while a poison beyond 5 % of the spread counts linearly and
     /// pulls the fit as little as in a median regression.
     pub huber: f64,
+    /// With Discrete states or actions (one-hot features, each transition type fitted
+    /// exactly up to the ridge's bias), the residuals are a few repeated values and no tail
+    /// can be fitted: the null is then normal with σ = max(1.4826·MAD, `resolution` ·
+    /// spread): 0.01. Measured on 200 ε-greedy FrozenLake episodes (6631 rows): the clean
+    /// residuals, all ridge bias, reach 3e-4 of the spread with a median of 7e-6, so a
+    /// tail fitted to them flagged 912 clean rows; the paper's δ = 0.1 is 10 σ here.
+    pub resolution: f64,
     /// Rows a region of the null (terminal rows, rows at an observation clip) needs to get
     /// its own scale: 200 (its median |e| then has a relative standard error near 9 %);
     /// rows of a smaller region get no evidence.
@@ -107,6 +114,7 @@ impl Default for RewardModel {
             max_train: 50_000,
             max_linear: 10_000,
             huber: 0.05,
+            resolution: 0.01,
             min_region: 200,
             trim_fdr: 0.2,
             seed: 0,
@@ -161,10 +169,11 @@ impl RewardModel {
             || !(self.lr > 0.0)
             || !(self.huber > 0.0)
             || self.min_region == 0
+            || !(self.resolution >= 0.0)
             || !(self.trim_fdr > 0.0 && self.trim_fdr < 1.0)
         {
             return Err(DetectorError::Config(
-                "model: folds ≥ 2, hidden ≥ 0, steps, batch, max_train, max_linear, min_region ≥ 1, lr > 0, huber > 0, trim_fdr in (0, 1)"
+                "model: folds ≥ 2, hidden ≥ 0, steps, batch, max_train, max_linear, min_region ≥ 1, lr > 0, huber > 0, resolution ≥ 0, trim_fdr in (0, 1)"
                     .into(),
             ));
         }
@@ -340,14 +349,29 @@ impl RewardModel {
         let resid: Vec<f64> = (0..n).map(|i| r[i] as f64 - pred[i]).collect();
         let region = regions(ds);
         let usable: Vec<bool> = unseen.iter().map(|u| !u).collect();
-        let null = ResidualNull::fit(
-            &resid,
-            &region,
-            &usable,
-            noise_floor(r),
-            self.min_region,
-            self.trim_fdr,
-        );
+        let discrete = [ds.observation(), ds.action(), ds.next_observation()]
+            .iter()
+            .any(|c| matches!(c, Column::Discrete(_)));
+        let null = if discrete {
+            let a: Vec<f64> = (0..n)
+                .filter(|&i| usable[i])
+                .map(|i| resid[i].abs())
+                .collect();
+            ResidualNull::normal(
+                (1.4826 * median(&a))
+                    .max(self.resolution * reward_spread(r))
+                    .max(noise_floor(r)),
+            )
+        } else {
+            ResidualNull::fit(
+                &resid,
+                &region,
+                &usable,
+                noise_floor(r),
+                self.min_region,
+                self.trim_fdr,
+            )
+        };
         Ok(Fitted {
             pred,
             unseen,
