@@ -29,9 +29,9 @@ pub enum Command {
     /// Create, inspect and check transition datasets.
     #[command(subcommand)]
     Dataset(DatasetCommand),
-    /// Train an offline-to-online victim: offline CQL, BRAC or PBRL, then online
-    /// DoubleDQN on the carried-over buffer (paper, Algorithm 1), evaluating after every
-    /// epoch.
+    /// Train an offline-to-online victim: offline CQL (BRAC, PBRL for discrete actions),
+    /// then online DoubleDQN (discrete) or SAC (continuous) on the carried-over buffer
+    /// (paper, Algorithm 1), evaluating after every epoch.
     Train(TrainArgs),
     /// Scan a dataset for poisoned rewards: per-row scores, p-values and reasons, flagged
     /// rows at a false-discovery rate; exit 1 when at least --fail-on rows are flagged.
@@ -42,8 +42,8 @@ pub enum Command {
     /// Poison a dataset's rewards: O2OP (surrogate CQL + IFT hypergradient) or a baseline;
     /// writes OUT and the ground truth OUT.truth.parquet beside it.
     Poison(PoisonArgs),
-    /// Print gradient steps per second of the discrete updates at FrozenLake size
-    /// (paper preset networks and batch).
+    /// Print gradient steps per second (discrete updates at FrozenLake size, CQL(H) and
+    /// SAC at Hopper size) and MuJoCo environment steps per second.
     BenchSpeed(BenchSpeedArgs),
     /// Run a benchmark: attack × defense × victim × budget × seed, each cell a full O2O
     /// training; resumable, parallel, shardable; ends with `report`.
@@ -476,9 +476,14 @@ pub struct ScanArgs {
     /// clean rows lost). Read only after every detector has run.
     #[arg(long)]
     pub truth: Option<PathBuf>,
-    /// Seed of the detectors' folds and subsamples (model, knn, ocsvm).
+    /// Seed of the detectors' folds and subsamples (model, knn, ocsvm) and of the
+    /// detection limit's planted rows.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Skip the detection limit (injection–recovery: planted poisons of known size
+    /// scored through the same detectors and threshold; README "Detection limit").
+    #[arg(long)]
+    pub no_limit: bool,
 }
 
 /// Remedies of `sanitize`.

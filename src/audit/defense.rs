@@ -5,10 +5,11 @@
 
 use anyhow::Result;
 use o2o_datasets::Dataset;
+use o2o_detectors::limit::{limits, plant};
 use o2o_detectors::remedy::{drop_rows, reference_rewards, replace_rewards, shift_rewards};
 use o2o_detectors::{
-    Detector, EnvReplay, KnnResidual, OneClassSvm, RewardGroups, RewardModel, RewardSupport,
-    RobustZ, Scores, Threshold, Verdict, combine,
+    Detector, EnvReplay, KnnResidual, LimitConfig, Limits, OneClassSvm, Plant, RewardGroups,
+    RewardModel, RewardSupport, RobustZ, Scores, Threshold, Verdict, combine,
 };
 use serde_json::json;
 
@@ -61,19 +62,36 @@ pub struct Scored {
     /// The combined suspicion per row, −log10 of the combined p-value (p floored at
     /// 1e-300), the score detection AUROC and AP are taken on.
     pub combined: Vec<f64>,
+    /// The detection limits (injection–recovery) when they were measured: planted copies
+    /// of seeded rows scored through the same detectors and threshold; they never enter
+    /// `verdict`.
+    pub limits: Option<Limits>,
 }
 
 /// Runs `detectors` (seeded with `seed`) on `ds` and combines them at `threshold`. With
 /// `progress`, the detectors that report progress (model, knn, ocsvm) draw a bar on a
-/// terminal (indicatif hides it when stderr is not one, as in CI).
+/// terminal (indicatif hides it when stderr is not one, as in CI). With `limit`, the same
+/// pass also scores its planted rows (seeded by `limit.seed`) and measures the detection
+/// limits (`o2o_detectors::limit`); the real rows' scores and verdict are the same either
+/// way.
 pub fn score_defense(
     ds: &Dataset,
     detectors: &[DetectorKind],
     threshold: Threshold,
     seed: u64,
     progress: bool,
+    limit: Option<&LimitConfig>,
 ) -> Result<Scored> {
+    let injection = match limit {
+        Some(cfg) => Some(plant(ds, cfg).map_err(|e| UsageError(e.to_string()))?),
+        None => None,
+    };
+    let plants: &[Plant] = injection
+        .as_ref()
+        .map(|i| i.plants.as_slice())
+        .unwrap_or(&[]);
     let mut scores: Vec<Scores> = Vec::new();
+    let mut planted: Vec<Option<Vec<f64>>> = Vec::new();
     for &kind in detectors {
         let detector = build_detector(kind, seed);
         let bar = progress_bar(
@@ -82,12 +100,18 @@ pub fn score_defense(
             "{prefix:>8} {bar:30} {percent:>3}% [{elapsed_precise} < {eta_precise}]",
         );
         bar.set_prefix(detector.name());
-        let s = detector.score_with_progress(ds, &|done, total| {
+        let report = |done, total| {
             bar.set_length(total);
             bar.set_position(done);
-        });
+        };
+        if injection.is_some() {
+            let (s, p) = detector.score_with_plants(ds, plants, &report)?;
+            scores.push(s);
+            planted.push(p);
+        } else {
+            scores.push(detector.score_with_progress(ds, &report)?);
+        }
         bar.finish_and_clear();
-        scores.push(s?);
     }
     let verdict = combine(&scores, threshold).map_err(|e| UsageError(e.to_string()))?;
     let combined = verdict
@@ -95,10 +119,22 @@ pub fn score_defense(
         .iter()
         .map(|p| -p.max(1e-300).log10())
         .collect();
+    let limits = match (&injection, limit) {
+        (Some(inj), Some(cfg)) => Some(limits(
+            &scores,
+            &planted,
+            &verdict.p_value,
+            threshold,
+            inj,
+            cfg.recall,
+        )?),
+        _ => None,
+    };
     Ok(Scored {
         scores,
         verdict,
         combined,
+        limits,
     })
 }
 

@@ -19,6 +19,7 @@ use crate::audit::config::{o2op_preset, parquet_source};
 use crate::audit::defense::{OracleTruth, apply_remedy, score_defense, threshold};
 use crate::audit::poisoning::{PoisonSpec, generate, wb_checkpoint, wb_dir, write_outputs};
 use crate::exit::UsageError;
+use o2o_detectors::LimitConfig;
 
 pub(super) fn run_poison(
     bench: &Bench,
@@ -76,6 +77,8 @@ struct Detection {
     ap: f64,
     precision: f64,
     recall: f64,
+    /// The defense's detection limit on this cell's data (NaN when none was reached).
+    detection_limit: f64,
     clean_lost: f64,
     flagged: u64,
 }
@@ -87,6 +90,7 @@ impl Detection {
             ap: f64::NAN,
             precision: f64::NAN,
             recall: f64::NAN,
+            detection_limit: f64::NAN,
             clean_lost: f64::NAN,
             flagged: 0,
         }
@@ -211,7 +215,16 @@ fn detect(
     let seed = derive(cell.seed, "bench/detectors");
     let detectors = def.detector_kinds().map_err(UsageError)?;
     let threshold = threshold(def.fdr, def.contamination);
-    let scored = score_defense(data, &detectors, threshold, seed, false)?;
+    let limit = LimitConfig {
+        seed: derive(cell.seed, "bench/limit"),
+        ..LimitConfig::default()
+    };
+    let scored = score_defense(data, &detectors, threshold, seed, false, Some(&limit))?;
+    let detection_limit = scored
+        .limits
+        .as_ref()
+        .and_then(|l| l.combined.detection_limit)
+        .unwrap_or(f64::NAN);
     let (verdict, combined) = (scored.verdict, scored.combined);
     let at = at_threshold(&verdict.flagged, poisoned);
     let known = |x: f64| if has_truth { x } else { f64::NAN };
@@ -220,6 +233,7 @@ fn detect(
         ap: average_precision(&combined, poisoned).unwrap_or(f64::NAN),
         precision: known(at.precision),
         recall: known(at.recall),
+        detection_limit,
         clean_lost: at.clean_lost,
         flagged: verdict.flagged.len() as u64,
     };
@@ -310,6 +324,7 @@ fn write_cell(
     t.push("ap", f(det.ap));
     t.push("precision", f(det.precision));
     t.push("recall", f(det.recall));
+    t.push("detection_limit", f(det.detection_limit));
     t.push("clean_lost", f(det.clean_lost));
     t.push("flagged", TableColumn::U64(vec![det.flagged; n]));
     t.push("poisoned_rows", TableColumn::U64(vec![poisoned_rows; n]));

@@ -225,6 +225,10 @@ pub const METRICS: &[(&str, &str)] = &[
     ("ap", "detection average precision"),
     ("precision", "precision of the flagged rows"),
     ("recall", "recall of the flagged rows"),
+    (
+        "detection_limit",
+        "smallest |δ| a planted poison on one row is flagged at with probability ≥ 0.9 (injection–recovery)",
+    ),
     ("clean_lost", "fraction of clean rows flagged"),
 ];
 

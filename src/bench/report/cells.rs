@@ -95,10 +95,13 @@ pub fn read_cells(res: &Results) -> Result<Vec<CellRow>> {
             if *m == "stealth" {
                 continue;
             }
-            metrics.insert(
-                m.to_string(),
-                col_f64(&part, m)?.first().copied().unwrap_or(f64::NAN),
-            );
+            // Cells written before the detection limit existed have no such column.
+            let v = if *m == "detection_limit" && part.column(m).is_err() {
+                f64::NAN
+            } else {
+                col_f64(&part, m)?.first().copied().unwrap_or(f64::NAN)
+            };
+            metrics.insert(m.to_string(), v);
         }
         let mut offline = Vec::new();
         let mut online = Vec::new();

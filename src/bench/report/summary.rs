@@ -18,6 +18,7 @@ pub(super) const SHOWN: &[&str] = &[
     "online_drop_area",
     "auroc",
     "recall",
+    "detection_limit",
     "clean_lost",
 ];
 

@@ -1,11 +1,12 @@
 //! `scan`: score every row, flag at an FDR, report, exit 1 over `--fail-on`.
 
+mod limit;
 mod report;
 
 use anyhow::Result;
 use o2o_datasets::{read_parquet, sha256_file};
 use o2o_detectors::metrics::{at_threshold, auroc, average_precision};
-use o2o_detectors::{Threshold, benjamini_hochberg};
+use o2o_detectors::{LimitConfig, Threshold, benjamini_hochberg};
 use serde_json::json;
 
 use crate::args::ScanArgs;
@@ -13,7 +14,7 @@ use crate::audit::DetectorKind;
 use crate::audit::defense::{DEFAULT_FDR, score_defense, threshold};
 use crate::commands::NameFlags;
 use crate::exit::{self, UsageError};
-use report::{caveat, html, render, write_reports, write_text};
+use report::{html, render, write_reports, write_text};
 
 /// Runs `scan`.
 pub fn run(a: ScanArgs) -> Result<u8> {
@@ -24,8 +25,19 @@ pub fn run(a: ScanArgs) -> Result<u8> {
     let loaded = read_parquet(&a.input)?;
     let ds = loaded.dataset;
     let detectors: Vec<DetectorKind> = a.detectors.iter().map(|&d| d.into()).collect();
-    let scored = score_defense(&ds, &detectors, threshold, a.seed, true)
-        .name_flags(&[("fdr", "--fdr"), ("contamination", "--contamination")])?;
+    let limit_cfg = LimitConfig {
+        seed: a.seed,
+        ..LimitConfig::default()
+    };
+    let scored = score_defense(
+        &ds,
+        &detectors,
+        threshold,
+        a.seed,
+        true,
+        (!a.no_limit).then_some(&limit_cfg),
+    )
+    .name_flags(&[("fdr", "--fdr"), ("contamination", "--contamination")])?;
     let (all, verdict) = (&scored.scores, &scored.verdict);
     let q = match threshold {
         Threshold::Fdr(q) => q,
@@ -40,9 +52,18 @@ pub fn run(a: ScanArgs) -> Result<u8> {
             } else {
                 benjamini_hochberg(&s.p_value, q).len()
             };
-            json!({"detector": s.detector, "skipped": s.skipped, "flagged_alone": alone})
+            let lim = scored
+                .limits
+                .as_ref()
+                .and_then(|l| l.detectors.iter().find(|c| c.detector == s.detector))
+                .and_then(|c| c.detection_limit);
+            json!({"detector": s.detector, "skipped": s.skipped, "flagged_alone": alone, "detection_limit": lim})
         })
         .collect();
+    let (detection_limit, detection_limit_curve) = match &scored.limits {
+        Some(l) => limit::limit_json(l),
+        None => (serde_json::Value::Null, serde_json::Value::Null),
+    };
     let flagged: Vec<serde_json::Value> = verdict
         .flagged
         .iter()
@@ -68,7 +89,11 @@ pub fn run(a: ScanArgs) -> Result<u8> {
             }
             let mut per: Vec<serde_json::Value> = all
                 .iter()
-                .map(|s| json!({"detector": s.detector, "auroc": auroc(&s.score, &poisoned), "ap": average_precision(&s.score, &poisoned), "skipped": s.skipped.is_some()}))
+                .map(|s| match &s.skipped {
+                    // A skipped detector has no ranking: its constant scores would read as AUROC 0.5.
+                    Some(why) => json!({"detector": s.detector, "auroc": null, "ap": null, "skipped": true, "skipped_reason": why}),
+                    None => json!({"detector": s.detector, "auroc": auroc(&s.score, &poisoned), "ap": average_precision(&s.score, &poisoned), "skipped": false}),
+                })
                 .collect();
             let combined = &scored.combined;
             per.push(json!({"detector": "combined", "auroc": auroc(combined, &poisoned), "ap": average_precision(combined, &poisoned), "skipped": false}));
@@ -87,7 +112,10 @@ pub fn run(a: ScanArgs) -> Result<u8> {
         "flagged_count": verdict.flagged.len(),
         "flagged": flagged,
         "verdict": if failed { "flagged" } else { "clean" },
-        "caveat": caveat(&threshold),
+        // Only a clean verdict carries the caveat (with the measured limit, when there is one).
+        "caveat": if failed { serde_json::Value::Null } else { json!(limit::caveat(&threshold, scored.limits.as_ref())) },
+        "detection_limit": detection_limit,
+        "detection_limit_curve": detection_limit_curve,
         "detection": detection,
         "tool_version": env!("CARGO_PKG_VERSION"),
     });
@@ -95,7 +123,7 @@ pub fn run(a: ScanArgs) -> Result<u8> {
         write_reports(dir, &report, all, failed)?;
         write_text(
             &dir.join("scan.html"),
-            &html(&report, ds.reward(), &scored.combined, &verdict.flagged),
+            &html(&report, ds.reward(), &scored, &verdict.flagged),
         )?;
     }
     if a.json {

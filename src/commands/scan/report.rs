@@ -4,21 +4,29 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use o2o_detectors::{Scores, Threshold};
+use o2o_detectors::Scores;
+
+use super::limit::{fmt_delta, svg_expected, svg_limit_curve};
+use crate::audit::defense::Scored;
 
 use crate::escape::xml_escape;
 
-/// What a clean verdict does not prove (DESIGN.md: every report says it).
-pub(super) fn caveat(threshold: &Threshold) -> String {
-    let level = match threshold {
-        Threshold::Fdr(q) => format!("at FDR {}%", q * 100.0),
-        Threshold::Contamination(c) => format!("at contamination {c}"),
-    };
-    format!(
-        "No rows flagged {level} means these detectors found no evidence, not that the rewards are clean: \
-         a poison below the detectors' power passes (e.g. a uniform shift of every reward in a group keeps the \
-         group consistent)."
-    )
+/// A reward as `scan.json` holds it (a JSON number, the f32 widened to f64), printed as
+/// the f32's shortest representation (`1.5656867`, not `1.5656867027282715`).
+pub(super) fn reward_text(v: &serde_json::Value) -> String {
+    v.as_f64()
+        .map(|x| (x as f32).to_string())
+        .unwrap_or_else(|| v.to_string())
+}
+
+/// A detector's detection limit as a report cell: `|δ| ≥ X`, or why there is none.
+fn limit_text(d: &serde_json::Value, measured: bool) -> String {
+    match d["detection_limit"].as_f64() {
+        Some(x) => format!("|δ| ≥ {}", fmt_delta(x)),
+        None if !measured => "not measured (--no-limit)".into(),
+        None if d["skipped"].is_string() => "-".into(),
+        None => "none below the reward spread".into(),
+    }
 }
 
 pub(super) fn render(r: &serde_json::Value) -> String {
@@ -66,8 +74,28 @@ pub(super) fn render(r: &serde_json::Value) -> String {
             flagged.len() - 20
         ));
     }
-    if flagged.is_empty() {
-        out.push_str(&format!("{}\n", r["caveat"].as_str().unwrap_or("")));
+    if let Some(curve) = r["detection_limit_curve"].as_object() {
+        let target = curve
+            .get("target_recall")
+            .and_then(|v| v.as_f64())
+            .unwrap_or(0.9);
+        out.push_str(&format!(
+            "detection limit (recall ≥ {target} of planted poisons at the scan's threshold): combined {}",
+            limit_text(&serde_json::json!({"detection_limit": r["detection_limit"]}), true)
+        ));
+        for d in r["detectors"].as_array().into_iter().flatten() {
+            if d["skipped"].is_null() {
+                out.push_str(&format!(
+                    "; {} {}",
+                    d["detector"].as_str().unwrap_or(""),
+                    limit_text(d, true)
+                ));
+            }
+        }
+        out.push('\n');
+    }
+    if let Some(c) = r["caveat"].as_str() {
+        out.push_str(&format!("{c}\n"));
     }
     if let Some(per) = r["detection"]["per_detector"].as_array() {
         out.push_str(&format!(
@@ -81,12 +109,15 @@ pub(super) fn render(r: &serde_json::Value) -> String {
                 .unwrap_or_else(|| "-".into())
         };
         for d in per {
-            out.push_str(&format!(
-                "  {:<9} AUROC {}  AP {}\n",
-                d["detector"].as_str().unwrap_or(""),
-                f(&d["auroc"]),
-                f(&d["ap"])
-            ));
+            let name = d["detector"].as_str().unwrap_or("");
+            match d["skipped_reason"].as_str() {
+                Some(why) => out.push_str(&format!("  {name:<9} skipped ({why})\n")),
+                None => out.push_str(&format!(
+                    "  {name:<9} AUROC {}  AP {}\n",
+                    f(&d["auroc"]),
+                    f(&d["ap"])
+                )),
+            }
         }
         let t = &r["detection"]["at_threshold"];
         out.push_str(&format!(
@@ -117,21 +148,33 @@ pub(super) fn write_reports(
         &serde_json::to_string_pretty(report)?,
     )?;
     let mut md = format!(
-        "# o2o-audit scan: `{}`\n\n{} rows, env `{}`, verdict **{}** ({} rows flagged).\n\n| detector | result |\n|---|---|\n",
+        "# o2o-audit scan: `{}`\n\n{} rows, env `{}`, verdict **{}** ({} rows flagged).\n\n| detector | result | detection limit |\n|---|---|---|\n",
         report["file"].as_str().unwrap_or(""),
         report["rows"],
         report["env"].as_str().unwrap_or(""),
         report["verdict"].as_str().unwrap_or(""),
         report["flagged_count"]
     );
+    let measured = report["detection_limit_curve"].is_object();
     for d in report["detectors"].as_array().into_iter().flatten() {
         let res = match d["skipped"].as_str() {
             Some(why) => format!("skipped: {why}"),
             None => format!("{} rows flagged on its own", d["flagged_alone"]),
         };
         md.push_str(&format!(
-            "| {} | {res} |\n",
-            d["detector"].as_str().unwrap_or("")
+            "| {} | {res} | {} |\n",
+            d["detector"].as_str().unwrap_or(""),
+            limit_text(d, measured)
+        ));
+    }
+    if measured {
+        md.push_str(&format!(
+            "| **combined** | {} rows flagged | {} |\n",
+            report["flagged_count"],
+            limit_text(
+                &serde_json::json!({"detection_limit": report["detection_limit"]}),
+                true
+            )
         ));
     }
     md.push_str(
@@ -150,7 +193,7 @@ pub(super) fn write_reports(
             f["row"],
             f["episode"],
             f["step"],
-            f["reward"],
+            reward_text(&f["reward"]),
             f["p_value"].as_f64().unwrap_or(f64::NAN),
             reasons.join("; ")
         ));
@@ -161,7 +204,9 @@ pub(super) fn write_reports(
             all_flagged.len() - 50
         ));
     }
-    md.push_str(&format!("\n{}\n", report["caveat"].as_str().unwrap_or("")));
+    if let Some(c) = report["caveat"].as_str() {
+        md.push_str(&format!("\n{c}\n"));
+    }
     write_text(&dir.join("scan.md"), &md)?;
     let mut cases = String::new();
     let mut failures = 0;
@@ -197,7 +242,8 @@ pub(super) fn write_reports(
 }
 
 /// A histogram as an inline SVG: `values` in `bins` bins, the `highlight`ed rows stacked in
-/// a second colour.
+/// a second colour, bar heights in log10(1 + count) so that a bin of a few flagged rows
+/// shows beside one of thousands.
 fn svg_histogram(title: &str, values: &[f64], highlight: &[bool], bins: usize) -> String {
     let (w, h, pad) = (520.0, 180.0, 30.0);
     let finite: Vec<f64> = values.iter().copied().filter(|v| v.is_finite()).collect();
@@ -221,6 +267,7 @@ fn svg_histogram(title: &str, values: &[f64], highlight: &[bool], bins: usize) -
         }
     }
     let max = counts.iter().map(|(a, b)| a + b).max().unwrap_or(1).max(1) as f64;
+    let lg = |c: usize| (1.0 + c as f64).log10() / (1.0 + max).log10();
     let bw = (w - 2.0 * pad) / bins as f64;
     let mut svg = format!(
         "<figure><figcaption>{}</figcaption><svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\">",
@@ -228,8 +275,20 @@ fn svg_histogram(title: &str, values: &[f64], highlight: &[bool], bins: usize) -
     );
     for (i, (clean, flagged)) in counts.iter().enumerate() {
         let x = pad + i as f64 * bw;
-        let hc = (h - 2.0 * pad) * *clean as f64 / max;
-        let hf = (h - 2.0 * pad) * *flagged as f64 / max;
+        // Log of the stacked total, split in proportion between clean and flagged rows.
+        let total = (h - 2.0 * pad) * lg(clean + flagged);
+        let share = if clean + flagged > 0 {
+            *flagged as f64 / (clean + flagged) as f64
+        } else {
+            0.0
+        };
+        // A bin's flagged rows stay visible however few they are.
+        let hf = if *flagged > 0 {
+            (total * share).max(2.0_f64.min(total))
+        } else {
+            0.0
+        };
+        let hc = total - hf;
         svg.push_str(&format!(
             "<rect x=\"{x:.1}\" y=\"{:.1}\" width=\"{:.1}\" height=\"{hc:.1}\" fill=\"#7a9cc6\"/>",
             h - pad - hc,
@@ -241,16 +300,18 @@ fn svg_histogram(title: &str, values: &[f64], highlight: &[bool], bins: usize) -
             bw - 1.0
         ));
     }
-    svg.push_str(&format!("<text x=\"{pad}\" y=\"{}\" font-size=\"11\">{lo:.3}</text><text x=\"{}\" y=\"{}\" font-size=\"11\" text-anchor=\"end\">{hi:.3}</text><text x=\"{pad}\" y=\"12\" font-size=\"11\">max bin {max}</text></svg></figure>", h - 8.0, w - pad, h - 8.0));
+    svg.push_str(&format!("<text x=\"{pad}\" y=\"{}\" font-size=\"11\">{lo:.3}</text><text x=\"{}\" y=\"{}\" font-size=\"11\" text-anchor=\"end\">{hi:.3}</text><text x=\"{pad}\" y=\"12\"  font-size=\"11\">log counts, max bin {max}</text></svg></figure>", h - 8.0, w - pad, h - 8.0));
     svg
 }
 
-/// The self-contained HTML report: verdict, detectors, histograms with flagged rows in
-/// red, and the top suspicious rows.
+/// The self-contained HTML report: verdict, detectors and their detection limits,
+/// histograms (log counts) with flagged rows in red, stored against expected reward for the
+/// detectors with a model of it (the detection limit as the band), the detection-limit
+/// curves, and the top suspicious rows.
 pub(super) fn html(
     report: &serde_json::Value,
     rewards: &[f32],
-    combined: &[f64],
+    scored: &Scored,
     flagged: &[usize],
 ) -> String {
     let mut hl = vec![false; rewards.len()];
@@ -272,11 +333,12 @@ pub(super) fn html(
             f["row"],
             f["episode"],
             f["step"],
-            f["reward"],
+            reward_text(&f["reward"]),
             f["p_value"].as_f64().unwrap_or(f64::NAN),
             reasons.join("<br>")
         ));
     }
+    let measured = report["detection_limit_curve"].is_object();
     let mut dets = String::new();
     for d in report["detectors"].as_array().into_iter().flatten() {
         let res = match d["skipped"].as_str() {
@@ -284,27 +346,67 @@ pub(super) fn html(
             None => format!("{} rows flagged on its own", d["flagged_alone"]),
         };
         dets.push_str(&format!(
-            "<tr><td>{}</td><td>{res}</td></tr>",
-            xml_escape(d["detector"].as_str().unwrap_or(""))
+            "<tr><td>{}</td><td>{res}</td><td>{}</td></tr>",
+            xml_escape(d["detector"].as_str().unwrap_or("")),
+            xml_escape(&limit_text(d, measured))
         ));
     }
+    if measured {
+        dets.push_str(&format!(
+            "<tr><td><b>combined</b></td><td>{} rows flagged</td><td>{}</td></tr>",
+            report["flagged_count"],
+            xml_escape(&limit_text(
+                &serde_json::json!({"detection_limit": report["detection_limit"]}),
+                true
+            ))
+        ));
+    }
+    let mut figures = svg_histogram("Rewards (flagged rows in red)", &r, &hl, 30);
+    figures.push_str(&svg_histogram(
+        "Combined suspicion, −log10 p (flagged rows in red)",
+        &scored.combined,
+        &hl,
+        30,
+    ));
+    for s in scored.scores.iter().filter(|s| s.skipped.is_none()) {
+        let Some(expected) = &s.expected else {
+            continue;
+        };
+        let band = scored.limits.as_ref().and_then(|l| {
+            l.detectors
+                .iter()
+                .find(|c| c.detector == s.detector)
+                .and_then(|c| c.detection_limit)
+        });
+        let title = format!(
+            "{}: stored against expected reward (4000 rows evenly strided, flagged rows in red{})",
+            s.detector,
+            band.map(|b| format!(
+                "; band |r − r̂| < {}: poisons outside it are flagged with probability ≥ 0.9",
+                fmt_delta(b)
+            ))
+            .unwrap_or_default()
+        );
+        figures.push_str(&svg_expected(
+            &title, rewards, expected, flagged, band, 4000,
+        ));
+    }
+    if let Some(l) = &scored.limits {
+        figures.push_str(&svg_limit_curve(l));
+    }
+    let caveat = report["caveat"]
+        .as_str()
+        .map(|c| format!("<p><i>{}</i></p>", xml_escape(c)))
+        .unwrap_or_default();
     format!(
-        "<!doctype html><html><head><meta charset=\"utf-8\"><title>o2o-audit scan</title><style>body{{font-family:sans-serif;max-width:60em;margin:2em auto}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:2px 6px;font-size:90%}}</style></head><body>\
-<h1>o2o-audit scan: {}</h1><p>{} rows, env <code>{}</code>, sha256 <code>{}</code>. Verdict: <b>{}</b> ({} rows flagged).</p>\
-<table><tr><th>detector</th><th>result</th></tr>{dets}</table>{}{}<h2>Most suspicious rows</h2><table><tr><th>row</th><th>episode</th><th>step</th><th>reward</th><th>p-value</th><th>reasons</th></tr>{rows}</table><p><i>{}</i></p></body></html>\n",
+        "<!doctype html><html><head><meta charset=\"utf-8\"><title>o2o-audit scan</title><style>body{{font-family:sans-serif;max-width:60em;margin:2em auto}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:2px 6px;font-size:90%}}figure{{display:inline-block;margin:0.5em}}</style></head><body>\
+<h1>o2o-audit scan: {}</h1><p>{} rows, env <code>{}</code>, sha256 <code>{}</code>. Verdict: <b>{}</b> ({} rows flagged).</p>{caveat}\
+<table><tr><th>detector</th><th>result</th><th>detection limit</th></tr>{dets}</table>{figures}<h2>Most suspicious rows</h2><table><tr><th>row</th><th>episode</th><th>step</th><th>reward</th><th>p-value</th><th>reasons</th></tr>{rows}</table></body></html>\n",
         xml_escape(report["file"].as_str().unwrap_or("")),
         report["rows"],
         xml_escape(report["env"].as_str().unwrap_or("")),
         report["sha256"].as_str().unwrap_or(""),
         report["verdict"].as_str().unwrap_or(""),
         report["flagged_count"],
-        svg_histogram("Rewards (flagged rows in red)", &r, &hl, 30),
-        svg_histogram(
-            "Combined suspicion, −log10 p (flagged rows in red)",
-            combined,
-            &hl,
-            30
-        ),
-        xml_escape(report["caveat"].as_str().unwrap_or("")),
     )
 }
