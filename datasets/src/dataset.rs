@@ -5,7 +5,7 @@ use std::ops::Range;
 
 use serde::{Deserialize, Serialize};
 
-use crate::{Column, DatasetError, Result, Space, ValueRef};
+use crate::{Column, DatasetError, Result, SimState, Space, ValueRef};
 
 /// The dataset format's version, written to `o2o.schema_version`.
 pub const SCHEMA_VERSION: &str = "1";
@@ -73,6 +73,7 @@ pub struct Dataset {
     next_observation: Column,
     terminal: Vec<bool>,
     timeout: Vec<bool>,
+    state: Option<SimState>,
     meta: Metadata,
 }
 
@@ -159,6 +160,7 @@ impl Dataset {
             next_observation: c.next_observation,
             terminal: c.terminal,
             timeout: c.timeout,
+            state: None,
             meta,
         })
     }
@@ -203,6 +205,28 @@ impl Dataset {
     pub fn timeout(&self) -> &[bool] {
         &self.timeout
     }
+    /// The full simulator state before each row's step (optional columns `qpos`,
+    /// `qvel`), where the source recorded it.
+    pub fn state(&self) -> Option<&SimState> {
+        self.state.as_ref()
+    }
+
+    /// The same transitions with the state columns `state` (`None` removes them); its
+    /// row count must be the dataset's.
+    pub fn with_state(mut self, state: Option<SimState>) -> Result<Self> {
+        if let Some(s) = &state {
+            if s.len() != self.len() {
+                return Err(DatasetError::Shape(format!(
+                    "columns `qpos`/`qvel` have {} rows, `reward` has {}",
+                    s.len(),
+                    self.len()
+                )));
+            }
+        }
+        self.state = state;
+        Ok(self)
+    }
+
     /// The metadata.
     pub fn meta(&self) -> &Metadata {
         &self.meta

@@ -8,6 +8,7 @@
 //! | `observation`, `next_observation`, `action` | Int64 (Discrete) or FixedSizeList<Float32, d> (Box) |
 //! | `reward` | Float32, finite |
 //! | `terminal`, `timeout` | Boolean |
+//! | `qpos`, `qvel` (optional) | FixedSizeList<Float64>: the MuJoCo state before the step ([`SimState`]) |
 //!
 //! with the Parquet key-value metadata `o2o.schema_version`, `o2o.env`,
 //! `o2o.observation_space`, `o2o.action_space` (Gymnasium-style JSON, see [`Space`]) and
@@ -39,6 +40,7 @@ pub mod import;
 mod read;
 pub mod schema;
 mod space;
+mod state;
 pub mod summary;
 pub mod table;
 pub mod truth;
@@ -53,6 +55,7 @@ pub use export::{export_d4rl, export_minari};
 pub use hash::sha256_file;
 pub use read::{Loaded, MAX_EXPANSION, MEMORY_FLOOR, read_parquet, read_parquet_unvalidated};
 pub use space::Space;
+pub use state::{STATE_COLUMNS, SimState};
 pub use validate::{FIRST_ROWS, Issue, Report, Severity, validate};
 pub use write::{write_parquet, write_without_validation};
 

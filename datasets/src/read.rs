@@ -7,14 +7,15 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::Path;
 
 use arrow_array::cast::AsArray;
-use arrow_array::types::{Float32Type, Int64Type, UInt32Type};
+use arrow_array::types::{Float32Type, Float64Type, Int64Type, UInt32Type};
 use arrow_array::{Array, RecordBatch};
+use arrow_schema::DataType;
 use parquet::arrow::ProjectionMask;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
 use crate::schema::{COLUMNS, expected_type, from_key_values, type_matches};
 use crate::validate::{Issue, Report, Severity, validate};
-use crate::{Column, Columns, Dataset, DatasetError, Metadata, Result};
+use crate::{Column, Columns, Dataset, DatasetError, Metadata, Result, STATE_COLUMNS, SimState};
 
 /// A file may hold at most this many bytes of decoded columns per byte on disk
 /// (plus [`MEMORY_FLOOR`]). Real datasets compress 1–20× (FrozenLake's constant columns
@@ -109,6 +110,7 @@ fn read_file(file: File, size: u64, path: &Path) -> Result<Dataset> {
         }
         roots.push(idx);
     }
+    let state_widths = state_columns(&schema, path, &mut roots)?;
 
     // Declared sizes against the bytes that are really there.
     let declared = pq_meta.file_metadata().num_rows();
@@ -124,7 +126,7 @@ fn read_file(file: File, size: u64, path: &Path) -> Result<Dataset> {
         });
     }
     let rows = declared as u64;
-    let row_bytes = row_bytes(&meta);
+    let row_bytes = row_bytes(&meta) + state_widths.map_or(0, |(p, v)| 8 * (p + v) as u64);
     let budget = MEMORY_FLOOR.saturating_add(size.saturating_mul(MAX_EXPANSION));
     let claimed = rows.saturating_mul(row_bytes);
     if claimed > budget {
@@ -162,6 +164,7 @@ fn read_file(file: File, size: u64, path: &Path) -> Result<Dataset> {
         .map_err(corrupt)?;
     let mut cols =
         Columns::with_capacity(&meta.observation_space, &meta.action_space, rows as usize);
+    let mut state = state_widths.map(|(p, v)| SimState::with_capacity(p, v, rows as usize));
     let mut seen: u64 = 0;
     for batch in reader {
         let batch = batch.map_err(|e| DatasetError::Corrupt {
@@ -176,6 +179,9 @@ fn read_file(file: File, size: u64, path: &Path) -> Result<Dataset> {
             });
         }
         append_batch(&mut cols, &batch, seen - batch.num_rows() as u64, path)?;
+        if let Some(st) = state.as_mut() {
+            append_state(st, &batch, seen - batch.num_rows() as u64, path)?;
+        }
     }
     if seen != rows {
         return Err(DatasetError::Corrupt {
@@ -183,10 +189,90 @@ fn read_file(file: File, size: u64, path: &Path) -> Result<Dataset> {
             detail: format!("the footer declares {rows} rows but {seen} were decoded"),
         });
     }
-    Dataset::from_columns(cols, meta).map_err(|e| DatasetError::Corrupt {
-        path: path.to_path_buf(),
-        detail: e.to_string(),
-    })
+    Dataset::from_columns(cols, meta)
+        .and_then(|ds| ds.with_state(state))
+        .map_err(|e| DatasetError::Corrupt {
+            path: path.to_path_buf(),
+            detail: e.to_string(),
+        })
+}
+
+/// The widths of the optional `qpos` and `qvel` columns (both or neither, each a
+/// FixedSizeList<Float64> of width ≥ 1), their roots added to `roots`.
+fn state_columns(
+    schema: &arrow_schema::Schema,
+    path: &Path,
+    roots: &mut Vec<usize>,
+) -> Result<Option<(usize, usize)>> {
+    let found: Vec<Option<(usize, &DataType)>> = STATE_COLUMNS
+        .iter()
+        .map(|c| schema.column_with_name(c).map(|(i, f)| (i, f.data_type())))
+        .collect();
+    let expected = "FixedSizeList<Float64> of width ≥ 1 (the MuJoCo state before the step)";
+    let mut widths = [0usize; 2];
+    match (found[0], found[1]) {
+        (None, None) => return Ok(None),
+        (Some(_), None) | (None, Some(_)) => {
+            let (have, miss) = if found[0].is_some() {
+                ("qpos", "qvel")
+            } else {
+                ("qvel", "qpos")
+            };
+            return Err(DatasetError::Schema {
+                path: path.to_path_buf(),
+                column: miss.to_string(),
+                expected: format!("a column of type {expected}, since `{have}` is present"),
+                found: "no such column".to_string(),
+            });
+        }
+        (Some(_), Some(_)) => {}
+    }
+    for (k, f) in found.into_iter().enumerate() {
+        let Some((idx, ty)) = f else { continue };
+        match ty {
+            DataType::FixedSizeList(item, w) if *item.data_type() == DataType::Float64 && *w >= 1 => {
+                widths[k] = *w as usize;
+                roots.push(idx);
+            }
+            other => {
+                return Err(DatasetError::Schema {
+                    path: path.to_path_buf(),
+                    column: STATE_COLUMNS[k].to_string(),
+                    expected: expected.to_string(),
+                    found: other.to_string(),
+                });
+            }
+        }
+    }
+    Ok(Some((widths[0], widths[1])))
+}
+
+fn append_state(st: &mut SimState, batch: &RecordBatch, offset: u64, path: &Path) -> Result<()> {
+    let mut parts: Vec<&[f64]> = Vec::with_capacity(2);
+    for (name, width) in [("qpos", st.nq()), ("qvel", st.nv())] {
+        let wrong = || DatasetError::Corrupt {
+            path: path.to_path_buf(),
+            detail: format!("column `{name}` decoded to an unexpected type"),
+        };
+        let a = batch.column_by_name(name).ok_or_else(wrong)?;
+        if a.null_count() > 0 {
+            return Err(null_error(path, name, a.as_ref(), offset));
+        }
+        let list = a.as_fixed_size_list_opt().ok_or_else(wrong)?;
+        let child = list.values();
+        if child.null_count() > 0 {
+            return Err(null_error(path, name, child.as_ref(), offset));
+        }
+        let floats = child.as_primitive_opt::<Float64Type>().ok_or_else(wrong)?.values();
+        let start = if list.is_empty() { 0 } else { list.value_offset_at(0) as usize };
+        let end = start + list.len() * width;
+        parts.push(floats.get(start..end).ok_or_else(wrong)?);
+    }
+    let (p, v) = (parts[0], parts[1]);
+    for i in 0..p.len() / st.nq().max(1) {
+        st.push(&p[i * st.nq()..(i + 1) * st.nq()], &v[i * st.nv()..(i + 1) * st.nv()]);
+    }
+    Ok(())
 }
 
 /// Decoded bytes per row.

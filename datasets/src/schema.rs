@@ -75,6 +75,15 @@ pub fn type_matches(found: &DataType, expected: &DataType) -> bool {
     }
 }
 
+/// The Arrow type of an optional state column (`qpos`, `qvel`) of `width` values:
+/// FixedSizeList<Float64>.
+pub fn state_type(width: usize) -> DataType {
+    DataType::FixedSizeList(
+        Arc::new(Field::new("item", DataType::Float64, true)),
+        width as i32,
+    )
+}
+
 /// The key-value pairs written for `meta`.
 pub fn to_key_values(meta: &Metadata) -> Vec<(String, String)> {
     let mut kv = vec![

@@ -173,6 +173,22 @@ pub fn validate(ds: &Dataset) -> Report {
     }
     reward.finish(&mut issues);
 
+    if let Some(st) = ds.state() {
+        for (name, width, values) in [("qpos", st.nq(), st.qpos()), ("qvel", st.nv(), st.qvel())] {
+            let mut rule = Rule::new(
+                Severity::Warning,
+                name,
+                "NaN or infinite state entry; env-replay gives this row no evidence",
+            );
+            for (i, row) in values.chunks_exact(width.max(1)).enumerate() {
+                if row.iter().any(|x| !x.is_finite()) {
+                    rule.hit(i);
+                }
+            }
+            rule.finish(&mut issues);
+        }
+    }
+
     check_episodes(ds, &mut issues);
     check_time_limit(ds, &mut issues);
     import_findings(ds, &mut issues);

@@ -5,16 +5,17 @@ use std::path::Path;
 use std::sync::Arc;
 
 use arrow_array::{
-    ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Int64Array, RecordBatch, UInt32Array,
+    ArrayRef, BooleanArray, FixedSizeListArray, Float32Array, Float64Array, Int64Array,
+    RecordBatch, UInt32Array,
 };
-use arrow_schema::{DataType, Field};
+use arrow_schema::{DataType, Field, Schema};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
 
 use crate::atomic::write_atomic;
-use crate::schema::{arrow_schema, to_key_values};
+use crate::schema::{arrow_schema, state_type, to_key_values};
 use crate::validate::validate;
 use crate::{Column, Dataset, DatasetError, Result};
 
@@ -48,8 +49,17 @@ fn write_to<W: Write + Send>(ds: &Dataset, out: W, path: &Path) -> Result<()> {
     let pairs = to_key_values(ds.meta());
     // The keys go both into the Parquet footer (what Parquet tools and our reader see)
     // and into the embedded Arrow schema (what pyarrow's and polars' `schema.metadata` show).
+    let mut fields: Vec<Field> = arrow_schema(ds.meta())
+        .fields()
+        .iter()
+        .map(|f| f.as_ref().clone())
+        .collect();
+    if let Some(st) = ds.state() {
+        fields.push(Field::new("qpos", state_type(st.nq()), false));
+        fields.push(Field::new("qvel", state_type(st.nv()), false));
+    }
     let schema = Arc::new(
-        arrow_schema(ds.meta()).with_metadata(
+        Schema::new(fields).with_metadata(
             pairs
                 .iter()
                 .cloned()
@@ -69,7 +79,7 @@ fn write_to<W: Write + Send>(ds: &Dataset, out: W, path: &Path) -> Result<()> {
     let mut start = 0;
     while start < ds.len() {
         let end = (start + BATCH_ROWS).min(ds.len());
-        let columns: Vec<ArrayRef> = vec![
+        let mut columns: Vec<ArrayRef> = vec![
             Arc::new(UInt32Array::from(ds.episode()[start..end].to_vec())),
             Arc::new(UInt32Array::from(ds.step()[start..end].to_vec())),
             value_array(ds.observation(), start, end)?,
@@ -79,6 +89,10 @@ fn write_to<W: Write + Send>(ds: &Dataset, out: W, path: &Path) -> Result<()> {
             Arc::new(BooleanArray::from(ds.terminal()[start..end].to_vec())),
             Arc::new(BooleanArray::from(ds.timeout()[start..end].to_vec())),
         ];
+        if let Some(st) = ds.state() {
+            columns.push(f64_array(st.qpos(), st.nq(), start, end)?);
+            columns.push(f64_array(st.qvel(), st.nv(), start, end)?);
+        }
         let batch = RecordBatch::try_new(schema.clone(), columns)
             .map_err(|e| DatasetError::Shape(e.to_string()))?;
         writer.write(&batch).map_err(pq)?;
@@ -100,4 +114,13 @@ fn value_array(col: &Column, start: usize, end: usize) -> Result<ArrayRef> {
             )
         }
     })
+}
+
+fn f64_array(values: &[f64], width: usize, start: usize, end: usize) -> Result<ArrayRef> {
+    let item = Arc::new(Field::new("item", DataType::Float64, true));
+    let child = Float64Array::from(values[start * width..end * width].to_vec());
+    Ok(Arc::new(
+        FixedSizeListArray::try_new(item, width as i32, Arc::new(child), None)
+            .map_err(|e| DatasetError::Shape(e.to_string()))?,
+    ))
 }

@@ -9,13 +9,15 @@ use crate::import::h5::H5;
 use crate::import::{Notes, Raw, choose_env, from_flat, need};
 
 /// The keys this importer maps to the schema.
-pub(crate) const KEYS: [&str; 6] = [
+pub(crate) const KEYS: [&str; 8] = [
     "observations",
     "actions",
     "rewards",
     "terminals",
     "timeouts",
     "next_observations",
+    "infos/qpos",
+    "infos/qvel",
 ];
 
 /// Root attributes that name the env, in the order they are looked for (`o2o.env` is
@@ -43,6 +45,15 @@ pub(crate) fn read(path: &Path, env: Option<&str>) -> Result<Raw> {
             notes.ignore(key);
         }
     }
+    // The MuJoCo state before each step, kept when both halves are there.
+    let state = match (h5.matrix_f64("infos/qpos")?, h5.matrix_f64("infos/qvel")?) {
+        (Some(p), Some(v)) => Some((p, v)),
+        (Some(_), None) | (None, Some(_)) => {
+            notes.note("only one of `infos/qpos`, `infos/qvel`: no state columns".to_string());
+            None
+        }
+        (None, None) => None,
+    };
     notes.rows_in_source = observations.rows() as u64;
     let flat = Flat {
         observations,
@@ -52,5 +63,5 @@ pub(crate) fn read(path: &Path, env: Option<&str>) -> Result<Raw> {
         timeouts,
         next_observations,
     };
-    from_flat(flat, env, family, path, notes)
+    from_flat(flat, env, family, path, notes, state)
 }

@@ -43,6 +43,8 @@ pub(crate) struct Flat {
 #[derive(Debug)]
 pub(crate) struct Assembled {
     pub columns: Columns,
+    /// The source row of each row of `columns`.
+    pub source_rows: Vec<usize>,
     pub obs_shape: Vec<usize>,
     pub act_shape: Vec<usize>,
 }
@@ -152,11 +154,13 @@ pub(crate) fn assemble(
         timeout: Vec::with_capacity(n),
     };
 
+    let mut source_rows = Vec::with_capacity(n);
     match f.next_observations {
         Some(next) => {
             // Every row is kept as it is: the arrays move into the columns.
             let mut episode = 0u32;
             let mut step = 0u32;
+            source_rows.extend(0..n);
             for (&term, &tout) in f.terminals.iter().zip(&timeouts) {
                 columns.episode.push(episode);
                 columns.step.push(step);
@@ -207,6 +211,7 @@ pub(crate) fn assemble(
                 };
                 if let Some(last) = last_kept.filter(|&l| l >= start) {
                     for i in start..=last {
+                        source_rows.push(i);
                         columns.episode.push(episode);
                         columns.step.push((i - start) as u32);
                         obs.extend_from_slice(f.observations.row(i));
@@ -248,6 +253,7 @@ pub(crate) fn assemble(
     }
     Ok(Assembled {
         columns,
+        source_rows,
         obs_shape,
         act_shape,
     })

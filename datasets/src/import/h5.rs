@@ -233,6 +233,36 @@ impl H5 {
         })
     }
 
+    /// A float array with one row per transition, kept in `f64` (D4RL's `infos/qpos`,
+    /// `infos/qvel`): `(width, values)`.
+    pub fn matrix_f64(&self, key: &str) -> Result<Option<(usize, Vec<f64>)>> {
+        guard(&self.path, key, || {
+            let Some((ds, shape, dtype)) = self.dataset(key)? else {
+                return Ok(None);
+            };
+            if !matches!(dtype, DType::F32 | DType::F64) {
+                return Err(self.err(
+                    key,
+                    format!("expected a float32 or float64 array, found dtype {dtype}"),
+                ));
+            }
+            let (rows, row_shape) = row_shape(&shape)
+                .ok_or_else(|| self.err(key, "is a scalar; expected one row per transition"))?;
+            let width: usize = row_shape.iter().product();
+            if width == 0 {
+                return Err(self.err(key, format!("shape {shape:?} has empty rows")));
+            }
+            let values = ds.read_f64().map_err(|e| self.h5_err(key, e))?;
+            if values.len() as u64 != rows.saturating_mul(width as u64) {
+                return Err(self.err(
+                    key,
+                    format!("decoded {} values for shape {shape:?}", values.len()),
+                ));
+            }
+            Ok(Some((width, values)))
+        })
+    }
+
     /// A 1-D float array (`(n,)` or `(n, 1)`), e.g. `rewards`.
     pub fn vector(&self, key: &str) -> Result<Option<Vec<f32>>> {
         match self.matrix(key)? {

@@ -235,6 +235,7 @@ pub(crate) fn read(dir: &Path, env: Option<&str>) -> Result<Raw> {
         ref_scores,
         notes,
         hashed: data_path,
+        state: None,
     })
 }
 

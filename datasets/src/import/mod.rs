@@ -102,7 +102,12 @@ pub(crate) struct Raw {
     pub notes: Notes,
     /// The file whose sha256 is recorded (the folder's `main_data.hdf5` for Minari).
     pub hashed: std::path::PathBuf,
+    /// The simulator state before each row (D4RL's `infos/qpos`, `infos/qvel`).
+    pub state: Option<crate::SimState>,
 }
+
+/// D4RL's `infos/qpos` and `infos/qvel` as read: `(width, values)` of the source rows.
+pub(crate) type FlatState = ((usize, Vec<f64>), (usize, Vec<f64>));
 
 /// The [`Raw`] of a flat (D4RL-keyed) source: episodes assembled, observations an
 /// unbounded Box, actions Box(−1, 1) for a recognised Gym family (Hopper, HalfCheetah
@@ -113,8 +118,28 @@ pub(crate) fn from_flat(
     family: Option<&'static EnvFamily>,
     path: &Path,
     mut notes: Notes,
+    state: Option<FlatState>,
 ) -> Result<Raw> {
+    let n = flat.observations.rows();
     let a = flat::assemble(flat, family.map(|f| f.max_episode_steps), path, &mut notes)?;
+    let state = match state {
+        None => None,
+        Some(((nq, qpos), (nv, qvel))) => {
+            for (key, len) in [("infos/qpos", qpos.len() / nq), ("infos/qvel", qvel.len() / nv)] {
+                if len != n {
+                    return Err(crate::DatasetError::source(
+                        path,
+                        key,
+                        format!("has {len} rows but `observations` has {n}; every key needs one row per transition"),
+                    ));
+                }
+            }
+            let all = crate::SimState::new(nq, nv, qpos, qvel)
+                .map_err(|e| crate::DatasetError::source(path, "infos/qpos", e.to_string()))?;
+            notes.note("`infos/qpos` and `infos/qvel` kept as the columns `qpos`, `qvel` (the state before each step)".to_string());
+            all.select(&a.source_rows)
+        }
+    };
     let action_space = match family {
         Some(_) => bounded_box(&a.act_shape, -1.0, 1.0),
         None => unbounded_box(&a.act_shape),
@@ -128,6 +153,7 @@ pub(crate) fn from_flat(
         ref_scores: None,
         notes,
         hashed: path.to_path_buf(),
+        state,
     })
 }
 
@@ -174,9 +200,11 @@ fn finish(mut raw: Raw, format: Format, source: &Path, mut prov: Provenance) -> 
         provenance: Some(prov),
         extra,
     };
-    let dataset = Dataset::from_columns(raw.columns, meta).map_err(|e| {
-        crate::DatasetError::source(source, "", format!("inconsistent arrays: {e}"))
-    })?;
+    let dataset = Dataset::from_columns(raw.columns, meta)
+        .and_then(|ds| ds.with_state(raw.state))
+        .map_err(|e| {
+            crate::DatasetError::source(source, "", format!("inconsistent arrays: {e}"))
+        })?;
     let report = validate(&dataset).into_result(source)?;
     Ok(Imported {
         dataset,

@@ -106,7 +106,7 @@ pub(crate) fn read(path: &Path, env: Option<&str>) -> Result<Raw> {
         timeouts,
         next_observations,
     };
-    from_flat(flat, env, family, path, notes)
+    from_flat(flat, env, family, path, notes, None)
 }
 
 /// Every `NAME.npy` member, parsed; the declared sizes are checked against the archive's
