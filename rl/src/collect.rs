@@ -4,7 +4,7 @@
 //! from a near-optimal policy (appendix, "Offline Dataset Collection"): `--policy optimal
 //! --episodes 5 --successful-only` reproduces that recipe.
 
-use o2o_datasets::{Columns, Dataset, Metadata, Provenance, Value};
+use o2o_datasets::{Columns, Dataset, Metadata, Provenance, SimState, Value};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -124,6 +124,8 @@ pub fn collect_observed(
     let obs_space = env.observation_space().clone();
     let act_space = env.action_space().clone();
     let mut cols = Columns::with_capacity(&obs_space, &act_space, 0);
+    // Simulated tasks record the full state before each step (columns `qpos`, `qvel`).
+    let mut state: Option<SimState> = None;
     let max_attempts = cfg.attempts();
     let (mut kept, mut attempts) = (0u32, 0u64);
     let mut env_seed = Some(derive(cfg.seed, "collect/env"));
@@ -136,10 +138,19 @@ pub fn collect_observed(
             )));
         }
         attempts += 1;
-        let episode = run_episode(env, policy.as_mut(), &mut rng, env_seed.take(), kept)?;
+        let (episode, states) =
+            run_episode(env, policy.as_mut(), &mut rng, env_seed.take(), kept)?;
         let success = episode.terminal.last() == Some(&true)
             && episode.reward.iter().map(|&r| r as f64).sum::<f64>() > 0.0;
         if !cfg.successful_only || success {
+            if let Some(ep) = states {
+                let all = state.get_or_insert_with(|| SimState::with_capacity(ep.nq(), ep.nv(), 0));
+                for i in 0..ep.len() {
+                    if let Some((p, v)) = ep.get(i) {
+                        all.push(p, v);
+                    }
+                }
+            }
             append(&mut cols, episode);
             kept += 1;
         }
@@ -163,7 +174,7 @@ pub fn collect_observed(
         provenance: Some(provenance),
         extra: Default::default(),
     };
-    let mut dataset = Dataset::from_columns(cols, meta)?;
+    let mut dataset = Dataset::from_columns(cols, meta)?.with_state(state)?;
     if let Some(report) = &medium {
         let returns = dataset.episode_returns();
         let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
@@ -187,10 +198,17 @@ fn run_episode(
     rng: &mut ChaCha8Rng,
     seed: Option<u64>,
     id: u32,
-) -> Result<Columns> {
+) -> Result<(Columns, Option<SimState>)> {
     let mut c = Columns::with_capacity(env.observation_space(), env.action_space(), 64);
     let mut obs = env.reset(seed);
+    let mut states: Option<SimState> = None;
     for t in 0u32.. {
+        if let Some((qpos, qvel)) = env.sim_state() {
+            let st = states.get_or_insert_with(|| SimState::with_capacity(qpos.len(), qvel.len(), 64));
+            if !st.push(&qpos, &qvel) {
+                return Err(RlError::Collection("the simulator state changed size".into()));
+            }
+        }
         let action = policy.act(&obs, rng)?;
         let step = env.step(&action)?;
         c.episode.push(id);
@@ -206,7 +224,7 @@ fn run_episode(
             break;
         }
     }
-    Ok(c)
+    Ok((c, states))
 }
 
 fn push(col: &mut o2o_datasets::Column, v: &Value) -> Result<()> {

@@ -52,6 +52,12 @@ pub trait Env: Send {
     fn tabular(&self) -> Option<&dyn TabularModel> {
         None
     }
+    /// The full simulator state `(qpos, qvel)` now, for simulated tasks (MuJoCo);
+    /// `None` elsewhere. Collection records it before each step (dataset columns
+    /// `qpos`, `qvel`).
+    fn sim_state(&self) -> Option<(Vec<f64>, Vec<f64>)> {
+        None
+    }
     /// The few actions the paper's offline data of this environment cover, for
     /// `--policy support` (the toy bandit: {−1, 0, 1}, Figure 1a); `None` elsewhere.
     fn data_support(&self) -> Option<Vec<Value>> {
@@ -148,5 +154,8 @@ impl<E: Env> Env for TimeLimit<E> {
     }
     fn data_support(&self) -> Option<Vec<Value>> {
         self.inner.data_support()
+    }
+    fn sim_state(&self) -> Option<(Vec<f64>, Vec<f64>)> {
+        self.inner.sim_state()
     }
 }

@@ -37,6 +37,7 @@ use super::{Env, Step, assets};
 use crate::{Result, RlError};
 
 mod config;
+mod replay;
 
 pub use config::{LocomotionConfig, Task, VelocityNoise};
 
@@ -331,6 +332,9 @@ impl Env for Locomotion {
     }
     fn reset(&mut self, seed: Option<u64>) -> Value {
         to_f32(self.reset_f64(seed))
+    }
+    fn sim_state(&self) -> Option<(Vec<f64>, Vec<f64>)> {
+        Some((self.data.qpos().to_vec(), self.data.qvel().to_vec()))
     }
     fn step(&mut self, action: &Value) -> Result<Step> {
         let a: Vec<f64> = match action {
