@@ -41,7 +41,7 @@ pub use error::{DetectorError, Result};
 pub use groups::RewardGroups;
 pub use knn::KnnResidual;
 pub use ocsvm::OneClassSvm;
-pub use replay::{CONTRADICTION_P, EnvReplay};
+pub use replay::{CONTRADICTION_P, EnvReplay, ReplayModel, Unreplayable, replayed_rewards};
 pub use reward_model::RewardModel;
 pub use scores::{Detector, Progress, Scores};
 pub use support::RewardSupport;

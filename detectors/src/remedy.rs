@@ -60,7 +60,9 @@ pub fn drop_rows(ds: &Dataset, flagged: &[usize]) -> Result<Dataset> {
     if open && n > 0 && !keep[n - 1] {
         mark_cut(&mut c);
     }
-    Ok(Dataset::from_columns(c, meta)?)
+    let kept: Vec<usize> = (0..n).filter(|&i| keep[i]).collect();
+    let state = ds.state().and_then(|s| s.select(&kept));
+    Ok(Dataset::from_columns(c, meta)?.with_state(state)?)
 }
 
 /// Marks the last row as a truncation unless it is a true termination.
@@ -73,7 +75,8 @@ fn mark_cut(c: &mut Columns) {
 }
 
 /// A reference reward r̂ for each row, where one exists: the environment's own reward
-/// (env replay) when the dataset's environment is buildable with a tabular model, else
+/// (env replay) when the dataset's environment is buildable with a tabular model or is a
+/// MuJoCo task the tool simulates (the replayed reward of each replayable row), else
 /// the most common reward of the row's (s, a, s′) group among the rows not in `exclude`;
 /// for data that is not all Discrete, the prediction of the [`RewardModel`] (default
 /// settings, seed 0) trained on the rows not in `exclude`.
@@ -82,11 +85,23 @@ pub fn reference_rewards(ds: &Dataset, exclude: &[usize]) -> Vec<Option<f32>> {
     let (Column::Discrete(s), Column::Discrete(a), Column::Discrete(s2)) =
         (ds.observation(), ds.action(), ds.next_observation())
     else {
+        // A simulated task: the replayed reward where the row replays; the reward model
+        // for the rest (and for data the tool cannot simulate).
+        let replayed = crate::replayed_rewards(ds);
+        if let Some(r) = &replayed {
+            if r.iter().all(Option::is_some) {
+                return r.clone();
+            }
+        }
         let excluded: std::collections::HashSet<usize> = exclude.iter().copied().collect();
         let keep: Vec<usize> = (0..n).filter(|i| !excluded.contains(i)).collect();
-        return match RewardModel::default().predict_from(ds, &keep) {
+        let model: Vec<Option<f32>> = match RewardModel::default().predict_from(ds, &keep) {
             Ok(pred) => pred.into_iter().map(|v| Some(v as f32)).collect(),
             Err(_) => vec![None; n],
+        };
+        return match replayed {
+            Some(r) => r.into_iter().zip(model).map(|(a, b)| a.or(b)).collect(),
+            None => model,
         };
     };
     if let Ok(env) = EnvSpec::parse(&ds.meta().env).and_then(|spec| spec.build()) {

@@ -19,6 +19,9 @@ pub struct Scores {
     pub reason: Vec<Option<String>>,
     /// Why the detector had nothing to say, when it could not apply (e.g. MAD = 0).
     pub skipped: Option<String>,
+    /// What the detector measured beyond per-row scores, for reports (e.g. `replay`: the
+    /// model that replayed the data, unreplayable rows by reason, residual quantiles).
+    pub details: Option<serde_json::Value>,
 }
 
 impl Scores {
@@ -30,6 +33,7 @@ impl Scores {
             p_value: vec![1.0; rows],
             reason: vec![None; rows],
             skipped: None,
+            details: None,
         }
     }
 

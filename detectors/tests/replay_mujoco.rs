@@ -1,0 +1,224 @@
+//! Env-replay of the MuJoCo locomotion tasks on data the tool collects.
+
+use o2o_datasets::{Column, Columns, Dataset, Provenance};
+use o2o_detectors::{Detector, EnvReplay, benjamini_hochberg, replayed_rewards};
+use o2o_rl::collect::{CollectConfig, collect};
+use o2o_rl::env::{Env, Locomotion, Task, TimeLimit};
+use o2o_rl::policy::PolicySpec;
+
+fn collect_with(env: &mut dyn Env, episodes: u32, seed: u64) -> Dataset {
+    let cfg = CollectConfig {
+        episodes,
+        successful_only: false,
+        max_attempts: None,
+        seed,
+        policy: PolicySpec::Random,
+    };
+    collect(env, &cfg, Provenance::default(), &mut |_| true)
+        .unwrap()
+        .dataset
+}
+
+fn random_data(task: Task, episodes: u32, seed: u64) -> Dataset {
+    let mut env = TimeLimit::new(Locomotion::new(task).unwrap(), 1000);
+    collect_with(&mut env, episodes, seed)
+}
+
+/// The columns of `ds` with `edit` applied (state columns kept).
+fn edited(ds: &Dataset, edit: impl FnOnce(&mut Columns)) -> Dataset {
+    let mut c = Columns::with_capacity(&ds.meta().observation_space, &ds.meta().action_space, 0);
+    c.episode = ds.episode().to_vec();
+    c.step = ds.step().to_vec();
+    c.observation = ds.observation().clone();
+    c.action = ds.action().clone();
+    c.reward = ds.reward().to_vec();
+    c.next_observation = ds.next_observation().clone();
+    c.terminal = ds.terminal().to_vec();
+    c.timeout = ds.timeout().to_vec();
+    edit(&mut c);
+    Dataset::from_columns(c, ds.meta().clone())
+        .unwrap()
+        .with_state(ds.state().cloned())
+        .unwrap()
+}
+
+fn set(col: &mut Column, row: usize, j: usize, v: f32) {
+    if let Column::Box { width, values } = col {
+        values[row * *width + j] = v;
+    }
+}
+
+#[test]
+fn replay_agrees_with_the_tools_own_stepping_on_all_three_tasks() {
+    for (k, task) in Task::ALL.into_iter().enumerate() {
+        let ds = random_data(task, 4, 10 + k as u64);
+        assert!(ds.state().is_some(), "{task:?}: collect writes qpos/qvel");
+        for (from, data) in [
+            ("state", ds.clone()),
+            ("observations", ds.clone().with_state(None).unwrap()),
+        ] {
+            let s = EnvReplay.score(&data).unwrap();
+            assert!(s.skipped.is_none(), "{task:?} {from}: {:?}", s.skipped);
+            assert!(
+                benjamini_hochberg(&s.p_value, 0.01).is_empty(),
+                "{task:?} {from}: flagged clean rows"
+            );
+            let d = s.details.clone().unwrap();
+            assert_eq!(d["model"].as_str().unwrap().split(' ').next(), Some(task.id()));
+            // Only observed velocities at the ±10 clip stop a replay of clean data.
+            let clipped = d["unreplayable"]["velocity_at_clip"].as_u64().unwrap_or(0);
+            assert_eq!(d["replayed"].as_u64(), Some(ds.len() as u64 - clipped), "{d}");
+            assert_eq!(d["unreplayable"].as_object().unwrap().len(), (clipped > 0) as usize);
+            let rmax = d["reward_residual"]["max"].as_f64().unwrap();
+            let nmax = d["next_observation_residual"]["max"].as_f64().unwrap();
+            let big = ds.reward().iter().fold(1f32, |m, r| m.max(r.abs())) as f64;
+            if from == "state" {
+                // From the exact state: the float32 rounding of the stored values.
+                assert_eq!(clipped, 0);
+                assert!(rmax <= 4.0 * f32::EPSILON as f64 * big, "{task:?}: {d}");
+                assert!(nmax <= 2e-6, "{task:?}: {d}");
+            } else {
+                // From the rounded observation, through contacts.
+                assert!(rmax <= 1e-5 && nmax <= 1e-3, "{task:?}: {d}");
+            }
+            assert!(d["reward_residual"]["noise_scale_f32_units"].as_f64().unwrap() <= 1.0);
+            // The replayed rewards are the stored ones up to that noise.
+            let rep = replayed_rewards(&data).unwrap();
+            assert_eq!(rep.iter().filter(|r| r.is_none()).count() as u64, clipped);
+            for (a, b) in rep.iter().zip(ds.reward()) {
+                if let Some(a) = a {
+                    assert!((a - b).abs() as f64 <= rmax + 1e-7, "{task:?}");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn a_poisoned_reward_and_a_tampered_next_observation_are_separate_reasons() {
+    let ds = random_data(Task::Hopper, 3, 1).with_state(None).unwrap();
+    let bad = edited(&ds, |c| {
+        c.reward[5] += 1e-3;
+        if let Column::Box { width, values } = &mut c.next_observation {
+            values[9 * *width + 3] += 1e-3;
+        }
+    });
+    let s = EnvReplay.score(&bad).unwrap();
+    let flagged = benjamini_hochberg(&s.p_value, 0.01);
+    assert_eq!(flagged, vec![5, 9]);
+    let r5 = s.reason[5].as_deref().unwrap();
+    let r9 = s.reason[9].as_deref().unwrap();
+    assert!(r5.starts_with("reward off the replay") && !r5.contains("next_observation"), "{r5}");
+    assert!(r9.starts_with("next_observation off the replay") && r9.contains("entry 3"), "{r9}");
+}
+
+#[test]
+fn unreplayable_rows_are_counted_and_never_flagged() {
+    let ds = random_data(Task::Walker2d, 3, 2).with_state(None).unwrap();
+    let before = EnvReplay.score(&ds).unwrap().details.unwrap();
+    let clipped = before["unreplayable"]["velocity_at_clip"].as_u64().unwrap_or(0);
+    // Three rows that replay as collected (no observed velocity at the clip).
+    let Column::Box { width, values } = ds.observation() else {
+        unreachable!()
+    };
+    let free: Vec<usize> = (0..ds.len())
+        .filter(|&i| values[i * width + 8..(i + 1) * width].iter().all(|v| v.abs() < 10.0))
+        .take(3)
+        .collect();
+    let (a, b, c) = (free[0], free[1], free[2]);
+    let bad = edited(&ds, |cols| {
+        // A velocity at the clip, an action outside the box, a NaN: each with a reward
+        // that no replay could explain.
+        set(&mut cols.observation, a, 12, 10.0);
+        set(&mut cols.action, b, 0, 1.5);
+        set(&mut cols.observation, c, 0, f32::NAN);
+        for i in [a, b, c] {
+            cols.reward[i] += 100.0;
+        }
+    });
+    let s = EnvReplay.score(&bad).unwrap();
+    for i in [a, b, c] {
+        assert_eq!(s.p_value[i], 1.0, "row {i}");
+        assert!(s.reason[i].is_none(), "row {i}");
+    }
+    assert!(benjamini_hochberg(&s.p_value, 0.01).is_empty());
+    let d = s.details.unwrap();
+    assert_eq!(d["unreplayable"]["velocity_at_clip"], clipped + 1, "{d}");
+    assert_eq!(d["unreplayable"]["action_outside_box"], 1, "{d}");
+    assert_eq!(d["unreplayable"]["non_finite"], 1, "{d}");
+    assert_eq!(d["replayed"], before["replayed"].as_u64().unwrap() - 3, "{d}");
+    // With the state columns, a clipped observed velocity is no obstacle.
+    let full = random_data(Task::Walker2d, 3, 2);
+    let clipped = edited(&full, |c| set(&mut c.observation, 3, 12, 10.0));
+    let d = EnvReplay.score(&clipped).unwrap().details.unwrap();
+    assert!(d["unreplayable"].get("velocity_at_clip").is_none(), "{d}");
+}
+
+#[test]
+fn a_d4rl_family_id_replays_with_the_v5_model_and_a_heavier_torso_widens_the_null() {
+    // Data from a simulator whose torso is 2 % heavier, labelled as D4RL data would be.
+    let mut hop = Locomotion::new(Task::Hopper).unwrap();
+    hop.scale_body_mass("torso", 1.02).unwrap();
+    let mut env = TimeLimit::new(hop, 1000);
+    let mut ds = collect_with(&mut env, 20, 4).with_state(None).unwrap();
+    ds.meta_mut().env = "hopper-random-v2".into();
+    let s = EnvReplay.score(&ds).unwrap();
+    let d = s.details.clone().unwrap();
+    assert_eq!(d["model_matches_env_id"], false);
+    assert!(d["model"].as_str().unwrap().starts_with("Hopper-v5"));
+    // The fitted noise is far above float rounding, and no clean row is flagged.
+    let scale = d["reward_residual"]["noise_scale_f32_units"].as_f64().unwrap();
+    assert!(scale > 100.0, "{d}");
+    assert!(benjamini_hochberg(&s.p_value, 0.01).is_empty(), "{d}");
+    // A shift of 0.05 on 2 % of the rows still stands out.
+    let rows: Vec<usize> = (0..ds.len()).step_by(50).collect();
+    let bad = edited(&ds, |c| {
+        for &i in &rows {
+            c.reward[i] += 0.05;
+        }
+    });
+    let s = EnvReplay.score(&bad).unwrap();
+    assert_eq!(benjamini_hochberg(&s.p_value, 0.01), rows);
+}
+
+/// Speed of replay (not a timed test; run with `cargo test --release -p o2o-detectors
+/// --test replay_mujoco -- --ignored --nocapture`): 1 M Hopper rows, from observations,
+/// one simulator per thread. Prints rows per second.
+#[test]
+#[ignore]
+fn replay_speed_on_a_million_hopper_rows() {
+    let base = random_data(Task::Hopper, 500, 0).with_state(None).unwrap();
+    let copies = 1_000_000usize.div_ceil(base.len());
+    let big = edited(&base, |c| {
+        let n = c.reward.len();
+        let tile = |v: &Column| match v {
+            Column::Box { width, values } => Column::Box {
+                width: *width,
+                values: values.repeat(copies),
+            },
+            Column::Discrete(v) => Column::Discrete(v.repeat(copies)),
+        };
+        c.episode = (0..copies as u32)
+            .flat_map(|k| base.episode().iter().map(move |e| e + k * 1000))
+            .collect();
+        c.step = base.step().repeat(copies);
+        c.observation = tile(&c.observation);
+        c.action = tile(&c.action);
+        c.next_observation = tile(&c.next_observation);
+        c.reward = base.reward().repeat(copies);
+        c.terminal = base.terminal().repeat(copies);
+        c.timeout = base.timeout().repeat(copies);
+        assert_eq!(c.reward.len(), n * copies);
+    });
+    let threads = std::thread::available_parallelism().map_or(1, |t| t.get());
+    let t0 = std::time::Instant::now();
+    let s = EnvReplay.score(&big).unwrap();
+    let secs = t0.elapsed().as_secs_f64();
+    let flagged = benjamini_hochberg(&s.p_value, 0.01).len();
+    println!(
+        "replay: {} Hopper-v5 rows in {secs:.1} s on {threads} threads ({:.0} rows/s), {flagged} flagged; {}",
+        big.len(),
+        big.len() as f64 / secs,
+        s.details.unwrap()
+    );
+}
