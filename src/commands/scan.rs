@@ -100,7 +100,7 @@ pub fn run(a: ScanArgs) -> Result<u8> {
             } else {
                 benjamini_hochberg(&s.p_value, q).len()
             };
-            json!({"detector": s.detector, "skipped": s.skipped, "flagged_alone": alone})
+            json!({"detector": s.detector, "skipped": s.skipped, "flagged_alone": alone, "details": s.details})
         })
         .collect();
     let flagged: Vec<serde_json::Value> = verdict
@@ -129,7 +129,11 @@ pub fn run(a: ScanArgs) -> Result<u8> {
             use o2o_detectors::metrics::{at_threshold, auroc, average_precision};
             let mut per: Vec<serde_json::Value> = all
                 .iter()
-                .map(|s| json!({"detector": s.detector, "auroc": auroc(&s.score, &poisoned), "ap": average_precision(&s.score, &poisoned), "skipped": s.skipped.is_some()}))
+                .map(|s| {
+                    // The detector alone at the scan's FDR (BH on its own p-values).
+                    let alone = at_threshold(&benjamini_hochberg(&s.p_value, q), &poisoned);
+                    json!({"detector": s.detector, "auroc": auroc(&s.score, &poisoned), "ap": average_precision(&s.score, &poisoned), "skipped": s.skipped.is_some(), "alone": alone})
+                })
                 .collect();
             let combined_score: Vec<f64> = verdict
                 .p_value
@@ -195,6 +199,7 @@ fn render(r: &serde_json::Value) -> String {
                 d["flagged_alone"]
             )),
         }
+        out.push_str(&replay_details(&d["details"]));
     }
     let flagged = r["flagged"].as_array().cloned().unwrap_or_default();
     out.push_str(&format!(
@@ -236,8 +241,16 @@ fn render(r: &serde_json::Value) -> String {
                 .unwrap_or_else(|| "-".into())
         };
         for d in per {
+            let alone = match d["alone"].is_object() {
+                true => format!(
+                    "  alone: recall {} precision {}",
+                    f(&d["alone"]["recall"]),
+                    f(&d["alone"]["precision"])
+                ),
+                false => String::new(),
+            };
             out.push_str(&format!(
-                "  {:<9} AUROC {}  AP {}\n",
+                "  {:<9} AUROC {}  AP {}{alone}\n",
                 d["detector"].as_str().unwrap_or(""),
                 f(&d["auroc"]),
                 f(&d["ap"])
@@ -251,6 +264,46 @@ fn render(r: &serde_json::Value) -> String {
             f(&t["f1"]),
             f(&t["clean_lost"])
         ));
+    }
+    out
+}
+
+/// The lines `replay` adds under its row in the text output: the model that replayed
+/// the data, unreplayable rows by reason and the residual quantiles.
+fn replay_details(d: &serde_json::Value) -> String {
+    let Some(model) = d["model"].as_str() else {
+        return String::new();
+    };
+    let mut out = format!(
+        "           replayed by {model} from {}: {} rows",
+        d["replayed_from"].as_str().unwrap_or(""),
+        d["replayed"]
+    );
+    let skipped: Vec<String> = d["unreplayable"]
+        .as_object()
+        .into_iter()
+        .flatten()
+        .map(|(why, k)| format!("{k} {}", why.replace('_', " ")))
+        .collect();
+    if skipped.is_empty() {
+        out.push_str(", none unreplayable\n");
+    } else {
+        out.push_str(&format!("; unreplayable (no evidence): {}\n", skipped.join(", ")));
+    }
+    for (key, label) in [
+        ("reward_residual", "reward"),
+        ("next_observation_residual", "next_observation"),
+    ] {
+        let q = &d[key];
+        if q.is_object() {
+            let g = |k: &str| q[k].as_f64().map_or("-".into(), |x| format!("{x:.2e}"));
+            out.push_str(&format!(
+                "           {label} residual |Δ|: p50 {}  p99 {}  max {}\n",
+                g("p50"),
+                g("p99"),
+                g("max")
+            ));
+        }
     }
     out
 }
