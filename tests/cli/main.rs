@@ -9,6 +9,7 @@ mod dataset_import;
 mod dataset_inspect;
 mod dataset_validate;
 mod poison;
+mod replay;
 mod sanitize;
 mod scan;
 mod top_level;
