@@ -127,6 +127,10 @@ pub(super) const EPS32: f64 = f32::EPSILON as f64;
 /// carries into the torso height after one step (≲ 1e-7, see [`super::null`]).
 const HEALTH_EDGE: f64 = 1e-5;
 
+/// Residual, in float32 units, up to which a row's sensitivity to rounding is not
+/// measured (see [`replay_row`]).
+const LAZY_UNITS: f64 = 2.0;
+
 /// Replays every row of `ds` with `model`; `Err` = why the dataset does not fit it.
 pub(super) fn replay_all(ds: &Dataset, model: ReplayModel) -> Result<Vec<Outcome>, String> {
     let probe = Locomotion::new(model.task).map_err(|e| e.to_string())?;
@@ -274,7 +278,20 @@ fn replay_row(env: &mut Locomotion, ds: &Dataset, i: usize) -> Result<Outcome, S
     // same step from a corner of the observation's rounding cell (each entry moved by
     // half its float32 spacing, signs from a hash of the row and entry). Contacts make
     // some states far more sensitive than others (HalfCheetah: 200× the median).
-    let (reward_sens, next_sens) = if from_state {
+    // Only rows off by more than rounding alone explains need it: a row within
+    // `LAZY_UNITS` of its floor has no evidence either way (t₃ p ≥ 0.18), and the second
+    // replay would only shrink its residual further. Most clean rows are such rows, so
+    // this halves the cost of a scan.
+    let floor_units = {
+        let ru = (ds.reward()[i] as f64 - reward).abs() / reward_unit(ds.reward()[i], 0.0);
+        let nu = next
+            .iter()
+            .zip(&raw.observation)
+            .map(|(&s, &p)| (s as f64 - p).abs() / (EPS32 * (1.0 + (s as f64).abs())))
+            .fold(0.0f64, f64::max);
+        ru.max(nu)
+    };
+    let (reward_sens, next_sens) = if from_state || floor_units <= LAZY_UNITS {
         (0.0, vec![0.0; next.len()])
     } else {
         let (qp, qv) = rounding_corner(&qpos, &qvel, i);
