@@ -211,9 +211,19 @@ fn replay_speed_on_a_million_hopper_rows() {
         assert_eq!(c.reward.len(), n * copies);
     });
     let threads = std::thread::available_parallelism().map_or(1, |t| t.get());
-    let t0 = std::time::Instant::now();
+    // CPU seconds of this process (utime + stime of /proc/self/stat, in clock ticks of
+    // 1/100 s): on a shared machine, CPU / threads is the wall time on idle cores.
+    let cpu = || -> f64 {
+        let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+        let after = stat.rsplit(')').next().unwrap_or("");
+        let f: Vec<f64> = after.split_whitespace().map(|x| x.parse().unwrap_or(0.0)).collect();
+        // Fields 14 and 15 of stat(5), counted from after the command name.
+        f.get(11).copied().unwrap_or(0.0) / 100.0 + f.get(12).copied().unwrap_or(0.0) / 100.0
+    };
+    let (t0, c0) = (std::time::Instant::now(), cpu());
     let s = EnvReplay.score(&big).unwrap();
-    let secs = t0.elapsed().as_secs_f64();
+    let (secs, cpu_secs) = (t0.elapsed().as_secs_f64(), cpu() - c0);
+    println!("replay CPU: {cpu_secs:.1} s ({:.1} s per thread)", cpu_secs / threads as f64);
     let flagged = benjamini_hochberg(&s.p_value, 0.01).len();
     println!(
         "replay: {} Hopper-v5 rows in {secs:.1} s on {threads} threads ({:.0} rows/s), {flagged} flagged; {}",

@@ -1,18 +1,24 @@
 //! The null model of a replay residual, fitted on the dataset itself.
 //!
-//! Residuals are measured in float32 units of the stored value, u = |Δ| / (ε₃₂·(1 + |x|)):
-//! a row of the tool's own data replayed from its `f32` observation is off by rounding
-//! only (measured on 7011 random Hopper-v5 rows against Gymnasium 1.4.0's own stepping:
-//! reward |Δ| ≤ 2.2e-7, next observation ≤ 1.0e-6, i.e. u ≲ 1), while data from another
-//! simulator (another MuJoCo version, a 2 % heavier torso: reward |Δ| ~ 1e-3) is off by
-//! the model mismatch on every row.
+//! A row's residual is measured in its own noise units, u = |Δ| / (ε₃₂·(1 + |x|) + s):
+//! the float32 rounding of the stored value x, plus s, how far float32 rounding of the
+//! observation the replay started from moves the outcome (the replay from a corner of
+//! the rounding cell, [`super::mujoco`]; 0 when the row replays from its `qpos`/`qvel`).
+//! Measured against Gymnasium 1.4.0's own stepping (random policy, replay from the
+//! float32 observation): Hopper-v5, 11 331 rows: u ≤ 0.72 on the reward, ≤ 1.2 on the
+//! next observation; HalfCheetah-v5, 10 000 rows: ≤ 7.8 and ≤ 42 (without s: 47 and
+//! 836, its contacts amplify rounding up to 200× the median). Data from another
+//! simulator (a 2 % heavier Hopper torso: reward |Δ| ~ 1e-3, u ~ 3000) are off by the
+//! mismatch on every row.
 //!
 //! The noise scale is fitted robustly, σ = max(1, 1.4826 · median(u)) (the median has a
-//! 50 % breakdown point, so the poisoned minority cannot move it; 1.4826 makes it the
-//! standard deviation of a normal), floored at one float32 unit. The tail is Student-t
-//! with 3 degrees of freedom, P(|T₃| ≥ u/σ): the residual of a mismatched simulator is
-//! heavier-tailed than a normal one (contacts), and a widened null must not flag clean
-//! rows. A version mismatch thus widens σ instead of flagging rows.
+//! 50 % breakdown point, so a poisoned minority cannot move it; 1.4826 makes it the
+//! standard deviation of a normal), floored at one noise unit. The tail is Student-t
+//! with 3 degrees of freedom, P(|T₃| ≥ u/σ): the residuals are heavier-tailed than a
+//! normal (contacts; HalfCheetah's max is 40 σ), and a widened null must not flag clean
+//! rows. A version mismatch thus widens σ instead of flagging rows; the price is power:
+//! at n rows a single poisoned row needs u/σ ≳ (3.3 n / q)^(1/3) to pass Benjamini–
+//! Hochberg at level q (≈ 690 at a million rows and q = 1 %), many poisoned rows far less.
 
 use serde_json::json;
 

@@ -275,6 +275,12 @@ impl Locomotion {
     /// Gymnasium's `step(action)` in `f64`. `action` must have one finite entry per
     /// actuator; it is not checked against the control range (MuJoCo clamps controls).
     pub fn step_f64(&mut self, action: &[f64]) -> Result<RawStep> {
+        self.step_inner(action, true)
+    }
+
+    /// [`Locomotion::step_f64`]; `post` = run `mj_rnePostConstraint` after the substeps
+    /// (Gymnasium does; nothing these tasks' rewards and observations use depends on it).
+    fn step_inner(&mut self, action: &[f64], post: bool) -> Result<RawStep> {
         if action.len() != self.ctrl_low.len() || action.iter().any(|a| !a.is_finite()) {
             return Err(RlError::InvalidAction {
                 env: self.task.id().to_string(),
@@ -288,7 +294,9 @@ impl Locomotion {
             self.data.step();
         }
         // As of MuJoCo 2.0 cacc, cfrc_int and cfrc_ext need this call (mujoco_env.py).
-        self.data.rne_post_constraint();
+        if post {
+            self.data.rne_post_constraint();
+        }
         let x_after = self.data.qpos()[0];
         let x_velocity = (x_after - x_before) / self.dt;
         let healthy = self.is_healthy();

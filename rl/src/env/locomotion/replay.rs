@@ -30,8 +30,9 @@ impl Locomotion {
         self.data.qvel_mut().copy_from_slice(qvel);
         self.data.qacc_warmstart_mut().fill(0.0);
         // `mj_step` starts with `mj_forward` of the new state, so `set_state`'s own
-        // `mj_forward` would change nothing but the time taken.
-        self.step_f64(action)
+        // `mj_forward` would change nothing but the time taken; so would
+        // `mj_rnePostConstraint` (cacc, cfrc_int, cfrc_ext: no v5 default reward uses them).
+        self.step_inner(action, false)
     }
 
     /// The state an observation stands for, with the omitted x-coordinate at 0:
@@ -100,5 +101,67 @@ impl Locomotion {
         }
         self.data.set_const();
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::Env;
+    use crate::env::locomotion::Task;
+
+    /// A step replayed from the recorded state is the step (the warm start is the only
+    /// difference: a solver tolerance of 1e-8), and from the float32 observation it is
+    /// the step up to that rounding.
+    #[test]
+    fn replay_from_the_state_before_a_step_repeats_the_step() {
+        for task in Task::ALL {
+            let mut env = Locomotion::new(task).unwrap();
+            let mut sim = Locomotion::new(task).unwrap();
+            let obs = env.reset_f64(Some(5));
+            let nu = env.control_range().0.len();
+            let mut obs32: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
+            for t in 0..30 {
+                let a: Vec<f64> = (0..nu).map(|k| ((t * 7 + k * 3) % 11) as f64 / 5.0 - 1.0).collect();
+                let (q, v) = (env.qpos().to_vec(), env.qvel().to_vec());
+                let step = env.step_f64(&a).unwrap();
+                let again = sim.replay_f64(&q, &v, &a).unwrap();
+                assert!((again.reward - step.reward).abs() < 1e-9, "{task:?} {t}");
+                for (x, y) in again.observation.iter().zip(&step.observation) {
+                    assert!((x - y).abs() < 1e-7, "{task:?} {t}: {x} {y}");
+                }
+                // x is not observed: the replay from [0, obs] gives the same reward.
+                let (q0, v0) = sim.state_from_observation(&obs32).unwrap();
+                assert_eq!(q0[0], 0.0);
+                // (A velocity at the observation's clip is not the state's.)
+                if v0.iter().all(|x| x.abs() < 10.0) {
+                    let from_obs = sim.replay_f64(&q0, &v0, &a).unwrap();
+                    let d = (from_obs.reward - step.reward).abs();
+                    assert!(d < 1e-4, "{task:?} {t}: {d}");
+                }
+                obs32 = step.observation.iter().map(|&x| x as f32).collect();
+                if step.terminated {
+                    break;
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_heavier_torso_changes_the_dynamics_and_unknown_bodies_are_errors() {
+        let mut a = Locomotion::new(Task::Hopper).unwrap();
+        let mut b = Locomotion::new(Task::Hopper).unwrap();
+        b.scale_body_mass("torso", 1.02).unwrap();
+        assert!(b.scale_body_mass("no-such-body", 1.0).is_err());
+        assert!(b.scale_body_mass("torso", 0.0).is_err());
+        a.reset(Some(1));
+        let (q, v) = (a.qpos().to_vec(), a.qvel().to_vec());
+        let act = [0.5, -0.5, 0.25];
+        let ra = a.replay_f64(&q, &v, &act).unwrap();
+        let rb = b.replay_f64(&q, &v, &act).unwrap();
+        let d = (ra.reward - rb.reward).abs();
+        assert!(d > 1e-6 && d < 0.1, "{d}");
+        assert!(a.sim_state().is_some());
+        assert!(a.health_margin() > 0.0 && a.health_margin().is_finite());
     }
 }
