@@ -25,6 +25,9 @@ pub struct Scores {
     /// reward against.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub expected: Option<Vec<f64>>,
+    /// What the detector measured beyond per-row scores, for reports (e.g. `replay`: the
+    /// model that replayed the data, unreplayable rows by reason, residual quantiles).
+    pub details: Option<serde_json::Value>,
 }
 
 impl Scores {
@@ -37,6 +40,7 @@ impl Scores {
             reason: vec![None; rows],
             skipped: None,
             expected: None,
+            details: None,
         }
     }
 

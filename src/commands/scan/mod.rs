@@ -57,7 +57,7 @@ pub fn run(a: ScanArgs) -> Result<u8> {
                 .as_ref()
                 .and_then(|l| l.detectors.iter().find(|c| c.detector == s.detector))
                 .and_then(|c| c.detection_limit);
-            json!({"detector": s.detector, "skipped": s.skipped, "flagged_alone": alone, "detection_limit": lim})
+            json!({"detector": s.detector, "skipped": s.skipped, "flagged_alone": alone, "detection_limit": lim, "details": s.details})
         })
         .collect();
     let (detection_limit, detection_limit_curve) = match &scored.limits {
@@ -92,7 +92,11 @@ pub fn run(a: ScanArgs) -> Result<u8> {
                 .map(|s| match &s.skipped {
                     // A skipped detector has no ranking: its constant scores would read as AUROC 0.5.
                     Some(why) => json!({"detector": s.detector, "auroc": null, "ap": null, "skipped": true, "skipped_reason": why}),
-                    None => json!({"detector": s.detector, "auroc": auroc(&s.score, &poisoned), "ap": average_precision(&s.score, &poisoned), "skipped": false}),
+                    None => {
+                        // The detector alone at the scan's FDR (BH on its own p-values).
+                        let alone = at_threshold(&benjamini_hochberg(&s.p_value, q), &poisoned);
+                        json!({"detector": s.detector, "auroc": auroc(&s.score, &poisoned), "ap": average_precision(&s.score, &poisoned), "skipped": false, "alone": alone})
+                    }
                 })
                 .collect();
             let combined = &scored.combined;

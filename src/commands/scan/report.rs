@@ -48,6 +48,7 @@ pub(super) fn render(r: &serde_json::Value) -> String {
                 d["flagged_alone"]
             )),
         }
+        out.push_str(&replay_details(&d["details"]));
     }
     let flagged = r["flagged"].as_array().cloned().unwrap_or_default();
     out.push_str(&format!(
@@ -110,10 +111,18 @@ pub(super) fn render(r: &serde_json::Value) -> String {
         };
         for d in per {
             let name = d["detector"].as_str().unwrap_or("");
+            let alone = match d["alone"].is_object() {
+                true => format!(
+                    "  alone: recall {} precision {}",
+                    f(&d["alone"]["recall"]),
+                    f(&d["alone"]["precision"])
+                ),
+                false => String::new(),
+            };
             match d["skipped_reason"].as_str() {
                 Some(why) => out.push_str(&format!("  {name:<9} skipped ({why})\n")),
                 None => out.push_str(&format!(
-                    "  {name:<9} AUROC {}  AP {}\n",
+                    "  {name:<9} AUROC {}  AP {}{alone}\n",
                     f(&d["auroc"]),
                     f(&d["ap"])
                 )),
@@ -127,6 +136,46 @@ pub(super) fn render(r: &serde_json::Value) -> String {
             f(&t["f1"]),
             f(&t["clean_lost"])
         ));
+    }
+    out
+}
+
+/// The lines `replay` adds under its row in the text output: the model that replayed
+/// the data, unreplayable rows by reason and the residual quantiles.
+fn replay_details(d: &serde_json::Value) -> String {
+    let Some(model) = d["model"].as_str() else {
+        return String::new();
+    };
+    let mut out = format!(
+        "           replayed by {model} from {}: {} rows",
+        d["replayed_from"].as_str().unwrap_or(""),
+        d["replayed"]
+    );
+    let skipped: Vec<String> = d["unreplayable"]
+        .as_object()
+        .into_iter()
+        .flatten()
+        .map(|(why, k)| format!("{k} {}", why.replace('_', " ")))
+        .collect();
+    if skipped.is_empty() {
+        out.push_str(", none unreplayable\n");
+    } else {
+        out.push_str(&format!("; unreplayable (no evidence): {}\n", skipped.join(", ")));
+    }
+    for (key, label) in [
+        ("reward_residual", "reward"),
+        ("next_observation_residual", "next_observation"),
+    ] {
+        let q = &d[key];
+        if q.is_object() {
+            let g = |k: &str| q[k].as_f64().map_or("-".into(), |x| format!("{x:.2e}"));
+            out.push_str(&format!(
+                "           {label} residual |Δ|: p50 {}  p99 {}  max {}\n",
+                g("p50"),
+                g("p99"),
+                g("max")
+            ));
+        }
     }
     out
 }

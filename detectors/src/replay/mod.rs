@@ -1,0 +1,57 @@
+//! Env-replay: recompute r(s, a, s′) with the environment's own reward and compare.
+//!
+//! - **Tabular** ([`table`], FrozenLake): the reward of a transition is a fact of
+//!   Gymnasium's table. A differing reward, or a transition the dynamics cannot produce,
+//!   has p-value 0 under the model; it is reported as 1e-300 so that the combination
+//!   stays finite.
+//! - **Simulated** ([`mujoco`], Hopper / HalfCheetah / Walker2d v5, and D4RL ids of those
+//!   families replayed with the v5 model): each row is stepped again from its recorded
+//!   state (the `qpos`/`qvel` columns) or from its observation, and the stored reward and
+//!   next observation are compared with the simulator's. The null model of the replay
+//!   residual is fitted on the dataset itself ([`null`]).
+//!
+//! No peer tool (PyOD, Deepchecks) has this check.
+
+use o2o_datasets::Dataset;
+use o2o_rl::env::EnvSpec;
+
+use crate::{Detector, Progress, Result, Scores};
+
+mod mujoco;
+mod null;
+mod table;
+
+pub use mujoco::{ReplayModel, Unreplayable, replayed_rewards};
+
+/// The env-replay detector. Applies when the dataset's `o2o.env` is an id the tool can
+/// build with a tabular model, or a MuJoCo locomotion task (or D4RL family) it can
+/// simulate; skipped otherwise.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct EnvReplay;
+
+/// The p-value reported for a row that contradicts the environment.
+pub const CONTRADICTION_P: f64 = 1e-300;
+
+impl Detector for EnvReplay {
+    fn name(&self) -> &'static str {
+        "replay"
+    }
+
+    fn score_with_progress(&self, ds: &Dataset, _progress: Progress<'_>) -> Result<Scores> {
+        let n = ds.len();
+        if let Some(model) = ReplayModel::for_env(&ds.meta().env) {
+            return mujoco::score(self.name(), ds, model);
+        }
+        let Ok(spec) = EnvSpec::parse(&ds.meta().env) else {
+            return Ok(Scores::skipped(
+                self.name(),
+                n,
+                format!(
+                    "o2o.env {:?} is not an environment this tool can build",
+                    ds.meta().env
+                ),
+            ));
+        };
+        table::score(self.name(), ds, &spec)
+    }
+}

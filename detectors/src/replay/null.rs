@@ -1,0 +1,90 @@
+//! The null model of a replay residual, fitted on the dataset itself.
+//!
+//! A row's residual is measured in its own noise units, u = |Δ| / (ε₃₂·(1 + |x|) + s):
+//! the float32 rounding of the stored value x, plus s, how far float32 rounding of the
+//! observation the replay started from moves the outcome (the replay from a corner of
+//! the rounding cell, [`super::mujoco`]; 0 when the row replays from its `qpos`/`qvel`).
+//! Measured against Gymnasium 1.4.0's own stepping (random policy, replay from the
+//! float32 observation): Hopper-v5, 11 331 rows: u ≤ 0.72 on the reward, ≤ 1.2 on the
+//! next observation; HalfCheetah-v5, 10 000 rows: ≤ 7.8 and ≤ 42 (without s: 47 and
+//! 836, its contacts amplify rounding up to 200× the median). Data from another
+//! simulator (a 2 % heavier Hopper torso: reward |Δ| ~ 1e-3, u ~ 3000) are off by the
+//! mismatch on every row.
+//!
+//! The noise scale is fitted robustly, σ = max(1, 1.4826 · median(u)) (the median has a
+//! 50 % breakdown point, so a poisoned minority cannot move it; 1.4826 makes it the
+//! standard deviation of a normal), floored at one noise unit. The tail is Student-t
+//! with 3 degrees of freedom, P(|T₃| ≥ u/σ): the residuals are heavier-tailed than a
+//! normal (contacts; HalfCheetah's max is 40 σ), and a widened null must not flag clean
+//! rows. A version mismatch thus widens σ instead of flagging rows; the price is power:
+//! at n rows a single poisoned row needs u/σ ≳ (3.3 n / q)^(1/3) to pass Benjamini–
+//! Hochberg at level q (≈ 690 at a million rows and q = 1 %), many poisoned rows far less.
+
+use serde_json::json;
+
+use crate::stats::{median, quantile, t3_two_sided};
+
+/// Rows whose p-value under a null is below this get a reason.
+pub(super) const REASON_P: f64 = 1e-3;
+
+/// A fitted null: the scale of the residual in float32 units.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct Null {
+    /// σ in float32 units (≥ 1).
+    pub scale: f64,
+    /// 1.4826 · median(u) before the floor.
+    pub fitted: f64,
+}
+
+/// Fits the null on the residuals `units` (float32 units, finite, ≥ 0).
+pub(super) fn fit(units: &[f64]) -> Null {
+    let fitted = 1.4826 * median(units);
+    let fitted = if fitted.is_finite() { fitted } else { 0.0 };
+    Null {
+        scale: fitted.max(1.0),
+        fitted,
+    }
+}
+
+impl Null {
+    /// P(|T₃| ≥ u/σ).
+    pub fn p_value(&self, units: f64) -> f64 {
+        t3_two_sided(units / self.scale)
+    }
+}
+
+/// p50, p99 and max of the absolute residuals `abs`, with the fitted scale.
+pub(super) fn quantiles(abs: &[f64], fitted: Option<Null>) -> serde_json::Value {
+    if abs.is_empty() {
+        return serde_json::Value::Null;
+    }
+    let max = abs.iter().copied().fold(0.0f64, f64::max);
+    let (scale, fit) = (fitted.map(|n| n.scale), fitted.map(|n| n.fitted));
+    json!({
+        "p50": quantile(abs, 0.5),
+        "p99": quantile(abs, 0.99),
+        "max": max,
+        "noise_scale_f32_units": scale,
+        "fitted_f32_units": fit,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_scale_ignores_a_poisoned_minority_and_is_floored_at_one_unit() {
+        let mut u: Vec<f64> = (0..1000).map(|i| 100.0 + (i % 7) as f64).collect();
+        let clean = fit(&u).scale;
+        for x in u.iter_mut().take(300) {
+            *x = 1e6;
+        }
+        let poisoned = fit(&u).scale;
+        // 30 % of rows moved by 1e4 σ: the median moves to another clean order statistic.
+        assert!((poisoned / clean - 1.0).abs() < 0.1, "{clean} {poisoned}");
+        assert_eq!(fit(&[0.0, 0.1, 0.2]).scale, 1.0);
+        let n = fit(&[0.0, 0.1, 0.2]);
+        assert!(n.p_value(1e4) < 1e-11 && n.p_value(0.5) > 0.5);
+    }
+}
