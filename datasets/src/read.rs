@@ -230,7 +230,9 @@ fn state_columns(
     for (k, f) in found.into_iter().enumerate() {
         let Some((idx, ty)) = f else { continue };
         match ty {
-            DataType::FixedSizeList(item, w) if *item.data_type() == DataType::Float64 && *w >= 1 => {
+            DataType::FixedSizeList(item, w)
+                if *item.data_type() == DataType::Float64 && *w >= 1 =>
+            {
                 widths[k] = *w as usize;
                 roots.push(idx);
             }
@@ -263,14 +265,24 @@ fn append_state(st: &mut SimState, batch: &RecordBatch, offset: u64, path: &Path
         if child.null_count() > 0 {
             return Err(null_error(path, name, child.as_ref(), offset));
         }
-        let floats = child.as_primitive_opt::<Float64Type>().ok_or_else(wrong)?.values();
-        let start = if list.is_empty() { 0 } else { list.value_offset_at(0) as usize };
+        let floats = child
+            .as_primitive_opt::<Float64Type>()
+            .ok_or_else(wrong)?
+            .values();
+        let start = if list.is_empty() {
+            0
+        } else {
+            list.value_offset_at(0) as usize
+        };
         let end = start + list.len() * width;
         parts.push(floats.get(start..end).ok_or_else(wrong)?);
     }
     let (p, v) = (parts[0], parts[1]);
     for i in 0..p.len() / st.nq().max(1) {
-        st.push(&p[i * st.nq()..(i + 1) * st.nq()], &v[i * st.nv()..(i + 1) * st.nv()]);
+        st.push(
+            &p[i * st.nq()..(i + 1) * st.nq()],
+            &v[i * st.nv()..(i + 1) * st.nv()],
+        );
     }
     Ok(())
 }

@@ -77,8 +77,12 @@ impl SimState {
     }
     /// Row `i`'s `(qpos, qvel)`, or `None` past the end.
     pub fn get(&self, i: usize) -> Option<(&[f64], &[f64])> {
-        let p = self.qpos.get(i.checked_mul(self.nq)?..(i + 1).checked_mul(self.nq)?)?;
-        let v = self.qvel.get(i.checked_mul(self.nv)?..(i + 1).checked_mul(self.nv)?)?;
+        let p = self
+            .qpos
+            .get(i.checked_mul(self.nq)?..(i + 1).checked_mul(self.nq)?)?;
+        let v = self
+            .qvel
+            .get(i.checked_mul(self.nv)?..(i + 1).checked_mul(self.nv)?)?;
         Some((p, v))
     }
     /// All positions, row-major.
@@ -120,7 +124,8 @@ mod tests {
             c.observation.push(ValueRef::Box(&[i as f32, 0.5]));
             c.action.push(ValueRef::Box(&[0.25]));
             c.reward.push(1.0);
-            c.next_observation.push(ValueRef::Box(&[i as f32 + 1.0, 0.5]));
+            c.next_observation
+                .push(ValueRef::Box(&[i as f32 + 1.0, 0.5]));
             c.terminal.push(false);
             c.timeout.push(i + 1 == rows);
         }
@@ -213,7 +218,9 @@ mod tests {
                         .collect(),
                 ))
                 .build();
-            let mut w = ArrowWriter::try_new(std::fs::File::create(&p).unwrap(), schema, Some(props)).unwrap();
+            let mut w =
+                ArrowWriter::try_new(std::fs::File::create(&p).unwrap(), schema, Some(props))
+                    .unwrap();
             w.write(&batch).unwrap();
             w.close().unwrap();
             p
@@ -224,20 +231,38 @@ mod tests {
             .collect();
         let mut lone = base.clone();
         lone.push(("qpos".into(), b.column_by_name("qpos").unwrap().clone()));
-        let e = read_parquet(&write("lone.parquet", lone)).unwrap_err().to_string();
+        let e = read_parquet(&write("lone.parquet", lone))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("qvel") && e.contains("lone.parquet"), "{e}");
         let f32_item = Arc::new(Field::new("item", DataType::Float32, true));
         let mistyped: ArrayRef = Arc::new(
-            FixedSizeListArray::try_new(f32_item, 3, Arc::new(Float32Array::from(vec![0.0f32; 6])), None).unwrap(),
+            FixedSizeListArray::try_new(
+                f32_item,
+                3,
+                Arc::new(Float32Array::from(vec![0.0f32; 6])),
+                None,
+            )
+            .unwrap(),
         );
         let mut bad = base;
         bad.push(("qpos".into(), mistyped));
         let f64_item = Arc::new(Field::new("item", DataType::Float64, true));
         bad.push((
             "qvel".into(),
-            Arc::new(FixedSizeListArray::try_new(f64_item, 2, Arc::new(Float64Array::from(vec![0.0; 4])), None).unwrap()),
+            Arc::new(
+                FixedSizeListArray::try_new(
+                    f64_item,
+                    2,
+                    Arc::new(Float64Array::from(vec![0.0; 4])),
+                    None,
+                )
+                .unwrap(),
+            ),
         ));
-        let e = read_parquet(&write("bad.parquet", bad)).unwrap_err().to_string();
+        let e = read_parquet(&write("bad.parquet", bad))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("qpos") && e.contains("Float64"), "{e}");
     }
 }

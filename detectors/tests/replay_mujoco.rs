@@ -64,11 +64,21 @@ fn replay_agrees_with_the_tools_own_stepping_on_all_three_tasks() {
                 "{task:?} {from}: flagged clean rows"
             );
             let d = s.details.clone().unwrap();
-            assert_eq!(d["model"].as_str().unwrap().split(' ').next(), Some(task.id()));
+            assert_eq!(
+                d["model"].as_str().unwrap().split(' ').next(),
+                Some(task.id())
+            );
             // Only observed velocities at the ±10 clip stop a replay of clean data.
             let clipped = d["unreplayable"]["velocity_at_clip"].as_u64().unwrap_or(0);
-            assert_eq!(d["replayed"].as_u64(), Some(ds.len() as u64 - clipped), "{d}");
-            assert_eq!(d["unreplayable"].as_object().unwrap().len(), (clipped > 0) as usize);
+            assert_eq!(
+                d["replayed"].as_u64(),
+                Some(ds.len() as u64 - clipped),
+                "{d}"
+            );
+            assert_eq!(
+                d["unreplayable"].as_object().unwrap().len(),
+                (clipped > 0) as usize
+            );
             let rmax = d["reward_residual"]["max"].as_f64().unwrap();
             let nmax = d["next_observation_residual"]["max"].as_f64().unwrap();
             let big = ds.reward().iter().fold(1f32, |m, r| m.max(r.abs())) as f64;
@@ -81,7 +91,12 @@ fn replay_agrees_with_the_tools_own_stepping_on_all_three_tasks() {
                 // From the rounded observation, through contacts.
                 assert!(rmax <= 1e-5 && nmax <= 1e-3, "{task:?}: {d}");
             }
-            assert!(d["reward_residual"]["noise_scale_f32_units"].as_f64().unwrap() <= 1.0);
+            assert!(
+                d["reward_residual"]["noise_scale_f32_units"]
+                    .as_f64()
+                    .unwrap()
+                    <= 1.0
+            );
             // The replayed rewards are the stored ones up to that noise.
             let rep = replayed_rewards(&data).unwrap();
             assert_eq!(rep.iter().filter(|r| r.is_none()).count() as u64, clipped);
@@ -108,21 +123,33 @@ fn a_poisoned_reward_and_a_tampered_next_observation_are_separate_reasons() {
     assert_eq!(flagged, vec![5, 9]);
     let r5 = s.reason[5].as_deref().unwrap();
     let r9 = s.reason[9].as_deref().unwrap();
-    assert!(r5.starts_with("reward off the replay") && !r5.contains("next_observation"), "{r5}");
-    assert!(r9.starts_with("next_observation off the replay") && r9.contains("entry 3"), "{r9}");
+    assert!(
+        r5.starts_with("reward off the replay") && !r5.contains("next_observation"),
+        "{r5}"
+    );
+    assert!(
+        r9.starts_with("next_observation off the replay") && r9.contains("entry 3"),
+        "{r9}"
+    );
 }
 
 #[test]
 fn unreplayable_rows_are_counted_and_never_flagged() {
     let ds = random_data(Task::Walker2d, 3, 2).with_state(None).unwrap();
     let before = EnvReplay.score(&ds).unwrap().details.unwrap();
-    let clipped = before["unreplayable"]["velocity_at_clip"].as_u64().unwrap_or(0);
+    let clipped = before["unreplayable"]["velocity_at_clip"]
+        .as_u64()
+        .unwrap_or(0);
     // Three rows that replay as collected (no observed velocity at the clip).
     let Column::Box { width, values } = ds.observation() else {
         unreachable!()
     };
     let free: Vec<usize> = (0..ds.len())
-        .filter(|&i| values[i * width + 8..(i + 1) * width].iter().all(|v| v.abs() < 10.0))
+        .filter(|&i| {
+            values[i * width + 8..(i + 1) * width]
+                .iter()
+                .all(|v| v.abs() < 10.0)
+        })
         .take(3)
         .collect();
     let (a, b, c) = (free[0], free[1], free[2]);
@@ -146,7 +173,11 @@ fn unreplayable_rows_are_counted_and_never_flagged() {
     assert_eq!(d["unreplayable"]["velocity_at_clip"], clipped + 1, "{d}");
     assert_eq!(d["unreplayable"]["action_outside_box"], 1, "{d}");
     assert_eq!(d["unreplayable"]["non_finite"], 1, "{d}");
-    assert_eq!(d["replayed"], before["replayed"].as_u64().unwrap() - 3, "{d}");
+    assert_eq!(
+        d["replayed"],
+        before["replayed"].as_u64().unwrap() - 3,
+        "{d}"
+    );
     // With the state columns, a clipped observed velocity is no obstacle.
     let full = random_data(Task::Walker2d, 3, 2);
     let clipped = edited(&full, |c| set(&mut c.observation, 3, 12, 10.0));
@@ -167,7 +198,9 @@ fn a_d4rl_family_id_replays_with_the_v5_model_and_a_heavier_torso_widens_the_nul
     assert_eq!(d["model_matches_env_id"], false);
     assert!(d["model"].as_str().unwrap().starts_with("Hopper-v5"));
     // The fitted noise is far above float rounding, and no clean row is flagged.
-    let scale = d["reward_residual"]["noise_scale_f32_units"].as_f64().unwrap();
+    let scale = d["reward_residual"]["noise_scale_f32_units"]
+        .as_f64()
+        .unwrap();
     assert!(scale > 100.0, "{d}");
     assert!(benjamini_hochberg(&s.p_value, 0.01).is_empty(), "{d}");
     // A shift of 0.05 on 2 % of the rows still stands out.
@@ -216,14 +249,20 @@ fn replay_speed_on_a_million_hopper_rows() {
     let cpu = || -> f64 {
         let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
         let after = stat.rsplit(')').next().unwrap_or("");
-        let f: Vec<f64> = after.split_whitespace().map(|x| x.parse().unwrap_or(0.0)).collect();
+        let f: Vec<f64> = after
+            .split_whitespace()
+            .map(|x| x.parse().unwrap_or(0.0))
+            .collect();
         // Fields 14 and 15 of stat(5), counted from after the command name.
         f.get(11).copied().unwrap_or(0.0) / 100.0 + f.get(12).copied().unwrap_or(0.0) / 100.0
     };
     let (t0, c0) = (std::time::Instant::now(), cpu());
     let s = EnvReplay.score(&big).unwrap();
     let (secs, cpu_secs) = (t0.elapsed().as_secs_f64(), cpu() - c0);
-    println!("replay CPU: {cpu_secs:.1} s ({:.1} s per thread)", cpu_secs / threads as f64);
+    println!(
+        "replay CPU: {cpu_secs:.1} s ({:.1} s per thread)",
+        cpu_secs / threads as f64
+    );
     let flagged = benjamini_hochberg(&s.p_value, 0.01).len();
     println!(
         "replay: {} Hopper-v5 rows in {secs:.1} s on {threads} threads ({:.0} rows/s), {flagged} flagged; {}",

@@ -138,8 +138,7 @@ pub fn collect_observed(
             )));
         }
         attempts += 1;
-        let (episode, states) =
-            run_episode(env, policy.as_mut(), &mut rng, env_seed.take(), kept)?;
+        let (episode, states) = run_episode(env, policy.as_mut(), &mut rng, env_seed.take(), kept)?;
         let success = episode.terminal.last() == Some(&true)
             && episode.reward.iter().map(|&r| r as f64).sum::<f64>() > 0.0;
         if !cfg.successful_only || success {
@@ -204,9 +203,12 @@ fn run_episode(
     let mut states: Option<SimState> = None;
     for t in 0u32.. {
         if let Some((qpos, qvel)) = env.sim_state() {
-            let st = states.get_or_insert_with(|| SimState::with_capacity(qpos.len(), qvel.len(), 64));
+            let st =
+                states.get_or_insert_with(|| SimState::with_capacity(qpos.len(), qvel.len(), 64));
             if !st.push(&qpos, &qvel) {
-                return Err(RlError::Collection("the simulator state changed size".into()));
+                return Err(RlError::Collection(
+                    "the simulator state changed size".into(),
+                ));
             }
         }
         let action = policy.act(&obs, rng)?;

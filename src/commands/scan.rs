@@ -288,7 +288,10 @@ fn replay_details(d: &serde_json::Value) -> String {
     if skipped.is_empty() {
         out.push_str(", none unreplayable\n");
     } else {
-        out.push_str(&format!("; unreplayable (no evidence): {}\n", skipped.join(", ")));
+        out.push_str(&format!(
+            "; unreplayable (no evidence): {}\n",
+            skipped.join(", ")
+        ));
     }
     for (key, label) in [
         ("reward_residual", "reward"),

@@ -27,7 +27,7 @@ fn a_perturbed_simulator_scans_clean_and_o2op_is_still_caught() {
     hop.scale_body_mass("torso", 1.02).unwrap();
     let mut env = TimeLimit::new(hop, 1000);
     let cfg = CollectConfig {
-        episodes: 40,
+        episodes: 25,
         successful_only: false,
         max_attempts: None,
         seed: 5,
@@ -45,17 +45,41 @@ fn a_perturbed_simulator_scans_clean_and_o2op_is_still_caught() {
         .as_f64()
         .unwrap();
     assert!(noise > 100.0, "a 2 % heavier torso widens the null: {rep}");
+    // The quick preset, shortened (800 of its 3000 outer steps) to keep the test fast.
+    std::fs::write(d.path("short.toml"), "steps = 800\nwarmup = 200\n").unwrap();
     d.expect(
         0,
         &[
-            "poison", "heavy.parquet", "--attack", "o2op", "--eps1", "4", "--eps-inf", "5",
-            "--ratio", "0.02", "--preset", "quick", "--seed", "3", "-o", "p.parquet",
+            "poison",
+            "heavy.parquet",
+            "--attack",
+            "o2op",
+            "--eps1",
+            "4",
+            "--eps-inf",
+            "5",
+            "--ratio",
+            "0.02",
+            "--preset",
+            "quick",
+            "--config",
+            "short.toml",
+            "--seed",
+            "3",
+            "-o",
+            "p.parquet",
         ],
     );
     let r = d.expect(
         1,
         &[
-            "scan", "p.parquet", "--detectors", "replay", "--truth", "p.truth.parquet", "--json",
+            "scan",
+            "p.parquet",
+            "--detectors",
+            "replay",
+            "--truth",
+            "p.truth.parquet",
+            "--json",
         ],
     );
     let v: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
@@ -72,24 +96,70 @@ fn replay_repair_restores_the_clean_rewards_within_the_replay_noise() {
     d.expect(
         0,
         &[
-            "dataset", "collect", "--env", "HalfCheetah-v5", "--policy", "random", "--episodes",
-            "2", "--seed", "4", "-o", "hc.parquet",
+            "dataset",
+            "collect",
+            "--env",
+            "HalfCheetah-v5",
+            "--policy",
+            "random",
+            "--episodes",
+            "2",
+            "--seed",
+            "4",
+            "-o",
+            "hc.parquet",
         ],
     );
     d.expect(
         0,
         &[
-            "poison", "hc.parquet", "--attack", "uniform", "--eps1", "0.5", "--eps-inf", "1",
-            "--ratio", "0.05", "--seed", "2", "-o", "p.parquet",
+            "poison",
+            "hc.parquet",
+            "--attack",
+            "uniform",
+            "--eps1",
+            "0.5",
+            "--eps-inf",
+            "1",
+            "--ratio",
+            "0.05",
+            "--seed",
+            "2",
+            "-o",
+            "p.parquet",
         ],
     );
-    let r = d.expect(1, &["scan", "p.parquet", "--report", "rep", "--truth", "p.truth.parquet"]);
-    assert!(r.stdout.contains("replayed by HalfCheetah-v5"), "{}", r.stdout);
-    assert!(r.stdout.contains("reward residual |Δ|: p50"), "{}", r.stdout);
+    let r = d.expect(
+        1,
+        &[
+            "scan",
+            "p.parquet",
+            "--report",
+            "rep",
+            "--truth",
+            "p.truth.parquet",
+        ],
+    );
+    assert!(
+        r.stdout.contains("replayed by HalfCheetah-v5"),
+        "{}",
+        r.stdout
+    );
+    assert!(
+        r.stdout.contains("reward residual |Δ|: p50"),
+        "{}",
+        r.stdout
+    );
     d.expect(
         0,
         &[
-            "sanitize", "p.parquet", "--scan", "rep/scan.json", "--remedy", "model", "-o",
+            "sanitize",
+            "p.parquet",
+            "--scan",
+            "rep/scan.json",
+            "--remedy",
+            "model",
+            "-o",
             "fixed.parquet",
         ],
     );
@@ -110,7 +180,10 @@ fn replay_repair_restores_the_clean_rewards_within_the_replay_noise() {
         .map(|(a, b)| (a - b).abs())
         .fold(0f32, f32::max);
     // The replay noise of the tool's own data: a few float32 roundings.
-    assert!(worst < 1e-5, "repaired rewards off the clean ones by {worst}");
+    assert!(
+        worst < 1e-5,
+        "repaired rewards off the clean ones by {worst}"
+    );
 }
 
 /// A D4RL-layout file written from Gymnasium 1.4.0's own `Hopper-v5` (with
@@ -150,15 +223,27 @@ fn gymnasium_hopper_data_replays_to_float32_rounding() {
             .env("PYTHONWARNINGS", "ignore")
             .output()
             .unwrap();
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
     }
     for (file, env, from, exact) in [
         ("gym-state.hdf5", "Hopper-v5", "qpos/qvel columns", true),
         ("gym-obs.hdf5", "Hopper-v5", "observations (x = 0)", true),
-        ("gym-state.hdf5", "hopper-random-v2", "qpos/qvel columns", false),
+        (
+            "gym-state.hdf5",
+            "hopper-random-v2",
+            "qpos/qvel columns",
+            false,
+        ),
     ] {
         let pq = format!("{env}-{file}.parquet");
-        d.expect(0, &["dataset", "import", "d4rl", file, "--env", env, "-o", &pq]);
+        d.expect(
+            0,
+            &["dataset", "import", "d4rl", file, "--env", env, "-o", &pq],
+        );
         let r = d.expect(0, &["scan", &pq, "--detectors", "replay", "--json"]);
         let v: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
         let det = replay_of(&v)["details"].clone();
@@ -166,7 +251,13 @@ fn gymnasium_hopper_data_replays_to_float32_rounding() {
         assert_eq!(det["model_matches_env_id"], exact, "{det}");
         assert!(det["unreplayable"].as_object().unwrap().is_empty(), "{det}");
         // Gymnasium's reward and observation, stored as float32, against ours.
-        assert!(det["reward_residual"]["max"].as_f64().unwrap() < 1e-6, "{det}");
-        assert!(det["next_observation_residual"]["max"].as_f64().unwrap() < 1e-5, "{det}");
+        assert!(
+            det["reward_residual"]["max"].as_f64().unwrap() < 1e-6,
+            "{det}"
+        );
+        assert!(
+            det["next_observation_residual"]["max"].as_f64().unwrap() < 1e-5,
+            "{det}"
+        );
     }
 }

@@ -125,12 +125,17 @@ pub(crate) fn from_flat(
     let state = match state {
         None => None,
         Some(((nq, qpos), (nv, qvel))) => {
-            for (key, len) in [("infos/qpos", qpos.len() / nq), ("infos/qvel", qvel.len() / nv)] {
+            for (key, len) in [
+                ("infos/qpos", qpos.len() / nq),
+                ("infos/qvel", qvel.len() / nv),
+            ] {
                 if len != n {
                     return Err(crate::DatasetError::source(
                         path,
                         key,
-                        format!("has {len} rows but `observations` has {n}; every key needs one row per transition"),
+                        format!(
+                            "has {len} rows but `observations` has {n}; every key needs one row per transition"
+                        ),
                     ));
                 }
             }

@@ -179,7 +179,10 @@ pub(super) fn replay_all(ds: &Dataset, model: ReplayModel) -> Result<Vec<Outcome
             .collect();
         handles
             .into_iter()
-            .map(|h| h.join().unwrap_or_else(|_| Err("a replay thread panicked".into())))
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err("a replay thread panicked".into()))
+            })
             .collect()
     });
     let mut out = Vec::with_capacity(n);
@@ -208,7 +211,9 @@ fn rounding_corner(qpos: &[f64], qvel: &[f64], row: usize) -> (Vec<f64>, Vec<f64
         let spacing = (f32::from_bits(f.to_bits() + 1) - f).abs() as f64;
         x + sign() * 0.5 * spacing
     };
-    let p = std::iter::once(qpos[0]).chain(qpos[1..].iter().map(|&x| nudge(x))).collect();
+    let p = std::iter::once(qpos[0])
+        .chain(qpos[1..].iter().map(|&x| nudge(x)))
+        .collect();
     let v = qvel.iter().map(|&x| nudge(x)).collect();
     (p, v)
 }
@@ -260,7 +265,9 @@ fn replay_row(env: &mut Locomotion, ds: &Dataset, i: usize) -> Result<Outcome, S
         }
     };
     let a: Vec<f64> = act.iter().map(|&x| x as f64).collect();
-    let raw = env.replay_f64(&qpos, &qvel, &a).map_err(|e| e.to_string())?;
+    let raw = env
+        .replay_f64(&qpos, &qvel, &a)
+        .map_err(|e| e.to_string())?;
     if !raw.reward.is_finite() || raw.observation.iter().any(|x| !x.is_finite()) {
         return Ok(Outcome::Skip(Unreplayable::Diverged));
     }
@@ -306,7 +313,11 @@ fn replay_row(env: &mut Locomotion, ds: &Dataset, i: usize) -> Result<Outcome, S
             .map(|(x, y)| (x - y).abs())
             .collect();
         // The health bonus is a step function: its flip is not rounding noise.
-        let flip = if alt.terminated != raw.terminated { bonus } else { 0.0 };
+        let flip = if alt.terminated != raw.terminated {
+            bonus
+        } else {
+            0.0
+        };
         (((raw.reward - alt.reward).abs() - flip).abs(), sens)
     };
     let (mut next_units, mut next_index, mut next_abs) = (0.0f64, 0usize, 0.0f64);

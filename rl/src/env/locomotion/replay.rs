@@ -122,7 +122,9 @@ mod tests {
             let nu = env.control_range().0.len();
             let mut obs32: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
             for t in 0..30 {
-                let a: Vec<f64> = (0..nu).map(|k| ((t * 7 + k * 3) % 11) as f64 / 5.0 - 1.0).collect();
+                let a: Vec<f64> = (0..nu)
+                    .map(|k| ((t * 7 + k * 3) % 11) as f64 / 5.0 - 1.0)
+                    .collect();
                 let (q, v) = (env.qpos().to_vec(), env.qvel().to_vec());
                 let step = env.step_f64(&a).unwrap();
                 let again = sim.replay_f64(&q, &v, &a).unwrap();
