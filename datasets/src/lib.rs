@@ -34,6 +34,7 @@ mod column;
 mod dataset;
 mod error;
 pub mod export;
+pub mod fuzz;
 mod hash;
 pub mod import;
 mod read;
