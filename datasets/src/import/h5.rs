@@ -12,6 +12,13 @@ use hdf5_pure::{AttrValue, DType, Error as H5Error, FormatError};
 use crate::import::flat::Matrix;
 use crate::{DatasetError, MAX_EXPANSION, MEMORY_FLOOR, Result};
 
+/// Deepest group nesting [`H5::all_datasets`] follows (D4RL files nest 2 deep:
+/// `infos/qpos`, `metadata/...`).
+const MAX_DEPTH: usize = 32;
+
+/// Most groups [`H5::all_datasets`] visits (D4RL files hold a handful).
+const MAX_GROUPS: usize = 10_000;
+
 /// An open HDF5 file and the decoded bytes it may still claim.
 pub(crate) struct H5 {
     file: hdf5_pure::File,
@@ -113,11 +120,24 @@ impl H5 {
         })
     }
 
-    /// Every dataset path under `group`, recursively ("" for the whole file).
+    /// Every dataset path under `group`, recursively ("" for the whole file), visiting at
+    /// most [`MAX_GROUPS`] groups at most [`MAX_DEPTH`] deep: a hard link from a group to
+    /// itself or an ancestor (legal HDF5) would otherwise make the walk endless.
     pub fn all_datasets(&self, group: &str) -> Result<Vec<String>> {
         let mut out = Vec::new();
-        let mut stack = vec![group.to_string()];
-        while let Some(g) = stack.pop() {
+        let mut stack = vec![(group.to_string(), 0usize)];
+        let mut visited = 0usize;
+        while let Some((g, depth)) = stack.pop() {
+            visited += 1;
+            if depth > MAX_DEPTH || visited > MAX_GROUPS {
+                return Err(self.err(
+                    &g,
+                    format!(
+                        "groups nested more than {MAX_DEPTH} deep or more than {MAX_GROUPS} of \
+                         them (a link cycle?); D4RL files hold a few flat arrays"
+                    ),
+                ));
+            }
             let (datasets, groups) = self.members(&g)?;
             let join = |name: &str| {
                 if g.is_empty() {
@@ -127,7 +147,7 @@ impl H5 {
                 }
             };
             out.extend(datasets.iter().map(|d| join(d)));
-            stack.extend(groups.iter().map(|s| join(s)));
+            stack.extend(groups.iter().map(|s| (join(s), depth + 1)));
             if out.len() + stack.len() > 1_000_000 {
                 return Err(self.err(group, "more than a million objects"));
             }

@@ -11,6 +11,10 @@ use crate::import::h5::H5;
 use crate::import::{Notes, Raw, choose_env, need};
 use crate::{Column, Columns, DatasetError, Result, Space};
 
+/// Most entries a Box space may have: its bounds alone would fill the memory floor
+/// ([`crate::MEMORY_FLOOR`], 4 bytes each); MuJoCo's largest observation (Humanoid) has 376.
+const MAX_BOX_ENTRIES: u64 = crate::MEMORY_FLOOR / 4;
+
 /// The episode members this importer maps to the schema.
 const EPISODE_KEYS: [&str; 5] = [
     "observations",
@@ -354,6 +358,13 @@ pub(crate) fn parse_space(v: &Value) -> std::result::Result<Space, String> {
                 .iter()
                 .try_fold(1usize, |a, &d| a.checked_mul(d))
                 .ok_or("Box shape overflows")?;
+            // A scalar bound is repeated `width` times below: a shape no observation could
+            // have must not become that allocation (bounds alone past the memory floor).
+            if width as u64 > MAX_BOX_ENTRIES {
+                return Err(format!(
+                    "Box shape {shape:?} has {width} entries; at most {MAX_BOX_ENTRIES} are supported"
+                ));
+            }
             let bounds = |k: &str| -> std::result::Result<Vec<f32>, String> {
                 let b = obj.get(k).ok_or(format!("Box without `{k}`"))?;
                 let list: Vec<f32> = match b {
