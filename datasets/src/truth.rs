@@ -82,9 +82,22 @@ pub fn write_truth(truth: &Truth, path: &Path) -> Result<()> {
 
 /// Reads a sidecar: (candidate, poisoned, delta, clean_reward, attack), checking columns,
 /// that `index` is 0, 1, 2, … and that the file's claimed size is plausible.
-pub fn read_truth(
-    path: &Path,
-) -> Result<(Vec<bool>, Vec<bool>, Vec<f32>, Vec<f32>, serde_json::Value)> {
+pub fn read_truth(path: &Path) -> Result<TruthColumns> {
+    // As for datasets (`read_parquet_unvalidated`): a panic inside the Parquet decoder on
+    // a hostile file is a "corrupt file" error, not a crash.
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| read_truth_file(path))) {
+        Ok(result) => result,
+        Err(panic) => Err(DatasetError::Corrupt {
+            path: path.to_path_buf(),
+            detail: crate::error::panic_message(panic.as_ref()),
+        }),
+    }
+}
+
+/// What [`read_truth`] returns: (candidate, poisoned, delta, clean_reward, attack).
+pub type TruthColumns = (Vec<bool>, Vec<bool>, Vec<f32>, Vec<f32>, serde_json::Value);
+
+fn read_truth_file(path: &Path) -> Result<TruthColumns> {
     let corrupt = |detail: String| DatasetError::Corrupt {
         path: path.to_path_buf(),
         detail,
@@ -94,6 +107,7 @@ pub fn read_truth(
         .metadata()
         .map_err(|e| DatasetError::io(path, e))?
         .len();
+    let mut pages = file.try_clone().map_err(|e| DatasetError::io(path, e))?;
     let b = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| corrupt(e.to_string()))?;
     let rows = b.metadata().file_metadata().num_rows().max(0) as u64;
     if rows.saturating_mul(17) > MEMORY_FLOOR.saturating_add(size.saturating_mul(MAX_EXPANSION)) {
@@ -101,6 +115,17 @@ pub fn read_truth(
             path: path.to_path_buf(),
             message: format!("the footer declares {rows} rows for {size} bytes"),
         });
+    }
+    for g in b.metadata().row_groups() {
+        if g.num_rows() < 0 || g.num_rows() as u64 > rows {
+            return Err(corrupt(format!(
+                "a row group declares {} rows of the footer's {rows}",
+                g.num_rows()
+            )));
+        }
+        for c in g.columns() {
+            crate::pages::check_chunk(&mut pages, size, c, g.num_rows() as u64, 1, path)?;
+        }
     }
     let attack = b
         .metadata()
