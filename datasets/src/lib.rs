@@ -37,6 +37,7 @@ pub mod export;
 pub mod fuzz;
 mod hash;
 pub mod import;
+mod pages;
 mod read;
 pub mod schema;
 mod space;

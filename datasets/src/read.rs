@@ -73,6 +73,7 @@ fn read_file(file: File, size: u64, path: &Path) -> Result<Dataset> {
         path: path.to_path_buf(),
         detail: e.to_string(),
     };
+    let mut pages = file.try_clone().map_err(|e| DatasetError::io(path, e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(corrupt)?;
     let pq_meta = builder.metadata().clone();
     let kv: BTreeMap<String, String> = pq_meta
@@ -151,6 +152,26 @@ fn read_file(file: File, size: u64, path: &Path) -> Result<Dataset> {
                     ),
                 });
             }
+        }
+    }
+
+    // Every page of the columns to be decoded, against its chunk and row group.
+    for g in pq_meta.row_groups() {
+        let group_rows = g.num_rows().max(0) as u64;
+        for c in g.columns() {
+            let per_row = match c.column_path().parts().first().map(String::as_str) {
+                Some(name @ ("observation" | "next_observation" | "action")) => {
+                    let space = if name == "action" {
+                        &meta.action_space
+                    } else {
+                        &meta.observation_space
+                    };
+                    if space.is_discrete() { 1 } else { space.width() as u64 }
+                }
+                Some(name) if COLUMNS.contains(&name) => 1,
+                _ => continue,
+            };
+            crate::pages::check_chunk(&mut pages, size, c, group_rows, per_row, path)?;
         }
     }
 
