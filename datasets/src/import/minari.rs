@@ -275,7 +275,10 @@ fn values(h5: &H5, path: &Path, key: &str, space: &Space) -> Result<Column> {
 }
 
 fn read_metadata(path: &Path) -> Result<serde_json::Map<String, Value>> {
-    let text = std::fs::read_to_string(path).map_err(|e| DatasetError::io(path, e))?;
+    let bytes = std::fs::read(path).map_err(|e| DatasetError::io(path, e))?;
+    let text = String::from_utf8(bytes).map_err(|e| {
+        DatasetError::source(path, "", format!("not UTF-8 text (JSON is UTF-8): {e}"))
+    })?;
     let v: Value = serde_json::from_str(&python_json(&text))
         .map_err(|e| DatasetError::source(path, "", format!("not valid JSON: {e}")))?;
     match v {
@@ -297,41 +300,39 @@ fn env_spec_id(v: &Value) -> Option<String> {
 /// Python's `json.dumps` writes `Infinity`, `-Infinity` and `NaN`, which JSON has not:
 /// outside strings they become the strings `"inf"`, `"-inf"` and `"nan"`.
 pub(crate) fn python_json(text: &str) -> String {
+    const WORDS: [(&str, &str); 3] = [
+        ("-Infinity", "\"-inf\""),
+        ("Infinity", "\"inf\""),
+        ("NaN", "\"nan\""),
+    ];
+    // Byte by byte (every delimiter and word is ASCII, so every cut is a char boundary),
+    // copying the unchanged runs whole: linear in the text, however it is made.
+    let b = text.as_bytes();
     let mut out = String::with_capacity(text.len());
-    let mut in_string = false;
-    let mut escaped = false;
-    let mut rest = text;
-    while let Some(c) = rest.chars().next() {
+    let (mut i, mut copied) = (0, 0);
+    let (mut in_string, mut escaped) = (false, false);
+    while i < b.len() {
+        let c = b[i];
         if in_string {
-            out.push(c);
             if escaped {
                 escaped = false;
-            } else if c == '\\' {
+            } else if c == b'\\' {
                 escaped = true;
-            } else if c == '"' {
+            } else if c == b'"' {
                 in_string = false;
             }
-            rest = &rest[c.len_utf8()..];
-            continue;
-        }
-        let replaced = [
-            ("-Infinity", "\"-inf\""),
-            ("Infinity", "\"inf\""),
-            ("NaN", "\"nan\""),
-        ]
-        .into_iter()
-        .find(|(from, _)| rest.starts_with(from));
-        if let Some((from, to)) = replaced {
-            out.push_str(to);
-            rest = &rest[from.len()..];
-            continue;
-        }
-        if c == '"' {
+        } else if c == b'"' {
             in_string = true;
+        } else if let Some((from, to)) = WORDS.iter().find(|(f, _)| b[i..].starts_with(f.as_bytes())) {
+            out.push_str(&text[copied..i]);
+            out.push_str(to);
+            i += from.len();
+            copied = i;
+            continue;
         }
-        out.push(c);
-        rest = &rest[c.len_utf8()..];
+        i += 1;
     }
+    out.push_str(&text[copied..]);
     out
 }
 
