@@ -16,13 +16,14 @@ RESULTS_DIR ?= results
 JOBS ?= 2
 BIN := $(CARGO_TARGET_DIR)/release/o2o-audit
 
-.PHONY: help bootstrap build test demo reproduce clean-demo
+.PHONY: help bootstrap build test demo reproduce clean-demo fuzz
 
 help:
 	@echo "make demo       the built-in FrozenLake benchmark (minutes; report in $(DEMO_DIR)/report/)"
 	@echo "make reproduce  the paper's FrozenLake experiment (hours on 2 cores; reports/frozenlake-paper/)"
 	@echo "make test   build and run every test (release profile)"
 	@echo "make build  build the o2o-audit binary into $(BIN)"
+	@echo "make fuzz   fuzz every reader for FUZZ_S seconds each (nightly + cargo-fuzz; fuzz/README.md)"
 
 bootstrap:
 	@scripts/bootstrap.sh
@@ -53,6 +54,22 @@ reproduce: build
 	echo "$$(date -u +%FT%TZ) $$($(BIN) --version) on $$(nproc) cores: make reproduce JOBS=$(JOBS) ran $$wall s (exit $$code)" \
 	  >> reports/frozenlake-paper/runs.log; \
 	echo "make reproduce: $$wall s wall (exit $$code)"; exit $$code
+
+# Coverage-guided fuzzing of every reader (fuzz/README.md): each target for FUZZ_S seconds,
+# from its committed corpus (fuzz/corpus/T, read only); new inputs go to fuzz/work/T, and a
+# crash, hang (> 1 s) or allocation past the limits to fuzz/artifacts/T and fails the run.
+# Not in CI (it needs nightly); `make test` replays the corpus and the artifacts on stable.
+FUZZ_S ?= 60
+FUZZ_TARGETS ?= parquet truth d4rl minari npz npy
+FUZZ_FLAGS ?= -timeout=1 -rss_limit_mb=2048 -malloc_limit_mb=1024 -max_len=262144
+fuzz:
+	@command -v cargo-fuzz >/dev/null || { echo "make fuzz needs cargo-fuzz: cargo +nightly install cargo-fuzz"; exit 2; }
+	cd fuzz && for t in $(FUZZ_TARGETS); do \
+	  mkdir -p work/$$t artifacts/$$t && \
+	  cargo +nightly fuzz run -O -a --target-dir $(CARGO_TARGET_DIR)/fuzz $$t work/$$t corpus/$$t -- \
+	    -max_total_time=$(FUZZ_S) $(FUZZ_FLAGS) -artifact_prefix=artifacts/$$t/ -print_final_stats=1 \
+	    || exit 1; \
+	done
 
 clean-demo:
 	rm -rf $(DEMO_DIR)
