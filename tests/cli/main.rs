@@ -8,6 +8,7 @@ mod dataset_collect;
 mod dataset_import;
 mod dataset_inspect;
 mod dataset_validate;
+mod hostile;
 mod poison;
 mod sanitize;
 mod scan;
