@@ -10,6 +10,7 @@ pub mod bench;
 pub mod commands;
 pub mod exit;
 pub mod interrupt;
+pub mod results_lock;
 
 use std::ffi::OsString;
 use std::process::ExitCode;

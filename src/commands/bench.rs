@@ -95,6 +95,11 @@ pub fn run(a: BenchArgs, command_line: &[String]) -> Result<u8> {
     let shard = a.shard.as_deref().map(parse_shard).transpose()?;
     let fresh = !res.root.join("bench.toml").exists();
     prepare(&bench, &res, a.resume || shard.is_some())?;
+    // One bench per results folder; shards run side by side (src/results_lock.rs).
+    let _lock = match shard {
+        None => Some(crate::results_lock::ResultsLock::acquire(&res.root)?),
+        Some(_) => None,
+    };
     if fresh {
         // A new folder whose data cannot be made (a missing or mismatched dataset file)
         // is removed again: bad input leaves no partial output.

@@ -10,6 +10,7 @@ mod dataset_inspect;
 mod dataset_validate;
 mod hostile;
 mod poison;
+mod results_lock;
 mod sanitize;
 mod scan;
 mod top_level;
