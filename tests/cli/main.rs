@@ -9,6 +9,7 @@ mod dataset_import;
 mod dataset_inspect;
 mod dataset_validate;
 mod hostile;
+mod interrupt;
 mod poison;
 mod results_lock;
 mod sanitize;
