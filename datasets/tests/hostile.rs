@@ -52,14 +52,29 @@ fn manifest() -> Vec<Entry> {
 
 #[test]
 fn every_hostile_file_gets_its_error_class_naming_the_file() {
-    let entries = manifest();
-    assert!(entries.len() >= 40, "only {} hostile files", entries.len());
+    // The TOML files are the binary's (tests/cli/hostile.rs).
+    let entries: Vec<Entry> = manifest()
+        .into_iter()
+        .filter(|e| e.format != "toml")
+        .collect();
+    assert!(
+        entries.len() >= 40,
+        "only {} hostile dataset files",
+        entries.len()
+    );
     let mut wrong = Vec::new();
     for e in &entries {
         let path = hostile().join(&e.file);
-        assert!(path.exists(), "{} is in the manifest but not on disk", e.file);
+        assert!(
+            path.exists(),
+            "{} is in the manifest but not on disk",
+            e.file
+        );
         match read(&e.format, &path) {
-            Ok(()) => wrong.push(format!("{} ({}): loaded; expected {}", e.file, e.why, e.class)),
+            Ok(()) => wrong.push(format!(
+                "{} ({}): loaded; expected {}",
+                e.file, e.why, e.class
+            )),
             Err(err) => {
                 let msg = err.to_string();
                 let named = path.file_name().unwrap().to_string_lossy().into_owned();
@@ -75,7 +90,13 @@ fn every_hostile_file_gets_its_error_class_naming_the_file() {
             }
         }
     }
-    assert!(wrong.is_empty(), "{} of {}:\n{}", wrong.len(), entries.len(), wrong.join("\n"));
+    assert!(
+        wrong.is_empty(),
+        "{} of {}:\n{}",
+        wrong.len(),
+        entries.len(),
+        wrong.join("\n")
+    );
 }
 
 #[test]

@@ -7,7 +7,8 @@
 //! Parquet files go through `dataset validate`, `dataset inspect`, `scan --report` and
 //! `sanitize`, all of them; `train` and `poison` (which load libtorch's trainers) through
 //! one file of each error class. D4RL, Minari and `.npz` sources go through
-//! `dataset import`.
+//! `dataset import`; the TOML files through `bench` (as the bench config) and `train` and
+//! `poison` (as `--config`, with `--print-config`).
 
 use std::collections::BTreeSet;
 use std::ffi::OsString;
@@ -55,7 +56,12 @@ fn run_measured(cwd: &Path, logs: &Path, args: &[OsString]) -> Measured {
     // which nothing else waits for (the `Child` handle is dropped without waiting).
     let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
     let waited = unsafe { libc::wait4(pid, &mut status, 0, &mut usage) };
-    assert_eq!(waited, pid, "wait4 failed: {}", std::io::Error::last_os_error());
+    assert_eq!(
+        waited,
+        pid,
+        "wait4 failed: {}",
+        std::io::Error::last_os_error()
+    );
     drop(child);
     let code = if libc::WIFEXITED(status) {
         libc::WEXITSTATUS(status)
@@ -108,16 +114,50 @@ fn commands(e: &Entry, path: &Path, heavy: bool) -> Vec<Vec<OsString>> {
                 v(&["dataset", "inspect", "@", "--json"]),
                 v(&["scan", "@", "--report", "report"]),
                 v(&[
-                    "sanitize", "@", "--scan", "scan.json", "--remedy", "drop", "-o", "clean.parquet",
+                    "sanitize",
+                    "@",
+                    "--scan",
+                    "scan.json",
+                    "--remedy",
+                    "drop",
+                    "-o",
+                    "clean.parquet",
                 ]),
             ];
             if heavy {
                 c.push(v(&["train", "@", "--preset", "quick", "-o", "run"]));
-                c.push(v(&["poison", "@", "--attack", "uniform", "-o", "poisoned.parquet"]));
+                c.push(v(&[
+                    "poison",
+                    "@",
+                    "--attack",
+                    "uniform",
+                    "-o",
+                    "poisoned.parquet",
+                ]));
             }
             c
         }
-        fmt => vec![v(&["dataset", "import", fmt, "@", "-o", "imported.parquet"])],
+        "toml" => vec![
+            v(&["bench", "@", "-o", "results"]),
+            v(&["train", "x.parquet", "--config", "@", "--print-config"]),
+            v(&[
+                "poison",
+                "x.parquet",
+                "--attack",
+                "o2op",
+                "--config",
+                "@",
+                "--print-config",
+            ]),
+        ],
+        fmt => vec![v(&[
+            "dataset",
+            "import",
+            fmt,
+            "@",
+            "-o",
+            "imported.parquet",
+        ])],
     }
 }
 
@@ -141,7 +181,10 @@ fn every_dataset_command_refuses_every_hostile_file_cleanly() {
             runs += 1;
             let shown = args
                 .iter()
-                .map(|a| a.to_string_lossy().replace(&*hostile().to_string_lossy(), "…"))
+                .map(|a| {
+                    a.to_string_lossy()
+                        .replace(&*hostile().to_string_lossy(), "…")
+                })
                 .collect::<Vec<_>>()
                 .join(" ");
             let left: Vec<_> = std::fs::read_dir(cwd.path())
@@ -153,12 +196,19 @@ fn every_dataset_command_refuses_every_hostile_file_cleanly() {
                 peak = (m.max_rss, shown.clone());
             }
             if m.code != 2 {
-                failures.push(format!("{shown}: exit {} (want 2): {}", m.code, m.stderr.trim()));
+                failures.push(format!(
+                    "{shown}: exit {} (want 2): {}",
+                    m.code,
+                    m.stderr.trim()
+                ));
             } else if !(m.stderr.contains(&named)
                 // `dataset validate` reports a dataset's rule breaks on stdout: that is its output.
                 || (args[1] == "validate" && m.stdout.contains(&named)))
             {
-                failures.push(format!("{shown}: stderr does not name {named}: {}", m.stderr.trim()));
+                failures.push(format!(
+                    "{shown}: stderr does not name {named}: {}",
+                    m.stderr.trim()
+                ));
             }
             if !left.is_empty() {
                 failures.push(format!("{shown}: wrote {left:?}"));
@@ -178,5 +228,10 @@ fn every_dataset_command_refuses_every_hostile_file_cleanly() {
         peak.0 >> 20,
         peak.1
     );
-    assert!(failures.is_empty(), "{} failures:\n{}", failures.len(), failures.join("\n"));
+    assert!(
+        failures.is_empty(),
+        "{} failures:\n{}",
+        failures.len(),
+        failures.join("\n")
+    );
 }
