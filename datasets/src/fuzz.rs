@@ -134,10 +134,7 @@ mod tests {
         let joined = join_minari(b"{\"a\": 1}", b"\x89HDF");
         assert_eq!(split_minari(&joined), (&b"{\"a\": 1}"[..], &b"\x89HDF"[..]));
         assert_eq!(split_minari(b"ab"), (&b"ab"[..], &b""[..]));
-        assert_eq!(
-            split_minari(b"\xff\0\0\0xyz"),
-            (&b"xyz"[..], &b""[..])
-        );
+        assert_eq!(split_minari(b"\xff\0\0\0xyz"), (&b"xyz"[..], &b""[..]));
     }
 
     #[test]

@@ -273,7 +273,9 @@ impl Compact<'_> {
             let ty = h & 0x0f;
             id = match h >> 4 {
                 0 => i16::try_from(self.zigzag()?).map_err(|_| "field id out of range")?,
-                d => id.checked_add(i16::from(d)).ok_or("field id out of range")?,
+                d => id
+                    .checked_add(i16::from(d))
+                    .ok_or("field id out of range")?,
             };
             if !field(self, id, ty)? {
                 self.skip(ty, depth)?;

@@ -166,7 +166,11 @@ fn read_file(file: File, size: u64, path: &Path) -> Result<Dataset> {
                     } else {
                         &meta.observation_space
                     };
-                    if space.is_discrete() { 1 } else { space.width() as u64 }
+                    if space.is_discrete() {
+                        1
+                    } else {
+                        space.width() as u64
+                    }
                 }
                 Some(name) if COLUMNS.contains(&name) => 1,
                 _ => continue,

@@ -34,14 +34,28 @@ fn signal_after(mut child: Child, signal: libc::c_int, after: Duration) -> i32 {
     loop {
         if let Some(status) = child.try_wait().expect("try_wait") {
             use std::os::unix::process::ExitStatusExt;
-            return status.code().unwrap_or_else(|| -status.signal().unwrap_or(0));
+            return status
+                .code()
+                .unwrap_or_else(|| -status.signal().unwrap_or(0));
         }
-        assert!(start.elapsed() < Duration::from_secs(60), "no exit a minute after the signal");
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "no exit a minute after the signal"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
 }
 
-const POISON: [&str; 8] = ["poison", "fl.parquet", "--attack", "o2op", "--preset", "paper", "-o", "out.parquet"];
+const POISON: [&str; 8] = [
+    "poison",
+    "fl.parquet",
+    "--attack",
+    "o2op",
+    "--preset",
+    "paper",
+    "-o",
+    "out.parquet",
+];
 const TRAIN: [&str; 6] = ["train", "fl.parquet", "--preset", "paper", "-o", "run"];
 
 /// The run folder of an interrupted `train` holds finished files only: its config (valid
@@ -57,7 +71,10 @@ fn assert_run_folder_whole(d: &Dir) {
     let cfg = std::fs::read_to_string(run.join("config.json")).expect("config.json");
     serde_json::from_str::<serde_json::Value>(&cfg).expect("config.json is whole JSON");
     if let Ok(b) = std::fs::read(run.join("curves.parquet")) {
-        assert!(b.starts_with(b"PAR1") && b.ends_with(b"PAR1"), "curves.parquet is partial");
+        assert!(
+            b.starts_with(b"PAR1") && b.ends_with(b"PAR1"),
+            "curves.parquet is partial"
+        );
     }
 }
 
@@ -100,13 +117,30 @@ fn an_output_that_cannot_be_written_is_exit_2_and_keeps_the_old_file() {
     std::fs::create_dir(d.path("out.parquet")).unwrap();
     std::fs::write(d.path("out.parquet/keep"), "old").unwrap();
     let before = d.entries();
-    let r = d.run(&["poison", "fl.parquet", "--attack", "uniform", "-o", "out.parquet"]);
+    let r = d.run(&[
+        "poison",
+        "fl.parquet",
+        "--attack",
+        "uniform",
+        "-o",
+        "out.parquet",
+    ]);
     assert_eq!(r.code, 2, "{}", r.stderr);
     assert!(r.stderr.contains("out.parquet"), "{}", r.stderr);
     assert_eq!(d.entries(), before, "a temp file was left behind");
-    assert_eq!(std::fs::read_to_string(d.path("out.parquet/keep")).unwrap(), "old");
+    assert_eq!(
+        std::fs::read_to_string(d.path("out.parquet/keep")).unwrap(),
+        "old"
+    );
     // A parent that is a file.
-    let r = d.run(&["dataset", "export", "d4rl", "fl.parquet", "-o", "fl.parquet/x.hdf5"]);
+    let r = d.run(&[
+        "dataset",
+        "export",
+        "d4rl",
+        "fl.parquet",
+        "-o",
+        "fl.parquet/x.hdf5",
+    ]);
     assert_eq!(r.code, 2, "{}", r.stderr);
     assert_eq!(d.entries(), before);
 }

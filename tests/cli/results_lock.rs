@@ -20,7 +20,8 @@ fn a_second_bench_on_a_folder_in_use_is_refused_and_writes_nothing() {
     ] {
         let r = d.expect(2, args);
         assert!(
-            r.stderr.contains("in use by another bench") && r.stderr.contains(&format!("process {pid}")),
+            r.stderr.contains("in use by another bench")
+                && r.stderr.contains(&format!("process {pid}")),
             "{}",
             r.stderr
         );

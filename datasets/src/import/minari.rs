@@ -323,7 +323,9 @@ pub(crate) fn python_json(text: &str) -> String {
             }
         } else if c == b'"' {
             in_string = true;
-        } else if let Some((from, to)) = WORDS.iter().find(|(f, _)| b[i..].starts_with(f.as_bytes())) {
+        } else if let Some((from, to)) =
+            WORDS.iter().find(|(f, _)| b[i..].starts_with(f.as_bytes()))
+        {
             out.push_str(&text[copied..i]);
             out.push_str(to);
             i += from.len();
