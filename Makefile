@@ -61,12 +61,17 @@ reproduce: build
 # Not in CI (it needs nightly); `make test` replays the corpus and the artifacts on stable.
 FUZZ_S ?= 60
 FUZZ_TARGETS ?= parquet truth d4rl minari npz npy
-FUZZ_FLAGS ?= -timeout=1 -rss_limit_mb=2048 -malloc_limit_mb=1024 -max_len=262144
+# -detect_leaks=0: LeakSanitizer needs ptrace, which sandboxes block (it then hangs at
+# exit); a leak is not a safety bug in Rust. The readers write their input to a temp file:
+# TMPDIR=/dev/shm keeps that off the disk.
+FUZZ_FLAGS ?= -timeout=1 -rss_limit_mb=2048 -malloc_limit_mb=1024 -max_len=262144 -detect_leaks=0
+FUZZ_TARGET_DIR ?= $(CARGO_TARGET_DIR)/fuzz
 fuzz:
 	@command -v cargo-fuzz >/dev/null || { echo "make fuzz needs cargo-fuzz: cargo +nightly install cargo-fuzz"; exit 2; }
 	cd fuzz && for t in $(FUZZ_TARGETS); do \
 	  mkdir -p work/$$t artifacts/$$t && \
-	  cargo +nightly fuzz run -O -a --target-dir $(CARGO_TARGET_DIR)/fuzz $$t work/$$t corpus/$$t -- \
+	  TMPDIR=$${TMPDIR:-$$( [ -d /dev/shm ] && echo /dev/shm || echo /tmp )} \
+	  cargo +nightly fuzz run -O -a --target-dir $(FUZZ_TARGET_DIR) $$t work/$$t corpus/$$t -- \
 	    -max_total_time=$(FUZZ_S) $(FUZZ_FLAGS) -artifact_prefix=artifacts/$$t/ -print_final_stats=1 \
 	    || exit 1; \
 	done
