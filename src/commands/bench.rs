@@ -96,7 +96,7 @@ pub fn run(a: BenchArgs, command_line: &[String]) -> Result<u8> {
     let fresh = !res.root.join("bench.toml").exists();
     prepare(&bench, &res, a.resume || shard.is_some())?;
     // One bench per results folder; shards run side by side (src/results_lock.rs).
-    let _lock = match shard {
+    let lock = match shard {
         None => Some(crate::results_lock::ResultsLock::acquire(&res.root)?),
         Some(_) => None,
     };
@@ -104,6 +104,7 @@ pub fn run(a: BenchArgs, command_line: &[String]) -> Result<u8> {
         // A new folder whose data cannot be made (a missing or mismatched dataset file)
         // is removed again: bad input leaves no partial output.
         if let Err(e) = ensure_clean(&bench, &res, command_line) {
+            drop(lock); // its file too, so that the folder can go
             let _ = std::fs::remove_file(res.root.join("bench.toml"));
             let _ = std::fs::remove_dir_all(res.root.join("data"));
             let _ = std::fs::remove_dir(&res.root); // only if now empty
