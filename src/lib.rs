@@ -14,6 +14,7 @@ pub mod commands;
 pub mod escape;
 pub mod exit;
 pub mod interrupt;
+pub mod results_lock;
 
 use std::ffi::OsString;
 use std::process::ExitCode;

@@ -95,10 +95,16 @@ pub fn run(a: BenchArgs, command_line: &[String]) -> Result<u8> {
     let shard = a.shard.as_deref().map(parse_shard).transpose()?;
     let fresh = !res.config().exists();
     prepare(&bench, &res, a.resume || shard.is_some())?;
+    // One bench per results folder; shards run side by side (src/results_lock.rs).
+    let lock = match shard {
+        None => Some(crate::results_lock::ResultsLock::acquire(&res.root)?),
+        Some(_) => None,
+    };
     if fresh {
         // A new folder whose data cannot be made (a missing or mismatched dataset file)
         // is removed again: bad input leaves no partial output.
         if let Err(e) = ensure_clean(&bench, &res, command_line) {
+            drop(lock); // its file too, so that the folder can go
             let _ = std::fs::remove_file(res.config());
             let _ = std::fs::remove_dir_all(res.root.join("data"));
             let _ = std::fs::remove_dir(&res.root); // only if now empty

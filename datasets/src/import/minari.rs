@@ -11,6 +11,10 @@ use crate::import::h5::H5;
 use crate::import::{Notes, Raw, choose_env, need};
 use crate::{Column, Columns, DatasetError, Result, Space};
 
+/// Most entries a Box space may have: its bounds alone would fill the memory floor
+/// ([`crate::MEMORY_FLOOR`], 4 bytes each); MuJoCo's largest observation (Humanoid) has 376.
+const MAX_BOX_ENTRIES: u64 = crate::MEMORY_FLOOR / 4;
+
 /// The episode members this importer maps to the schema.
 const EPISODE_KEYS: [&str; 5] = [
     "observations",
@@ -272,7 +276,10 @@ fn values(h5: &H5, path: &Path, key: &str, space: &Space) -> Result<Column> {
 }
 
 fn read_metadata(path: &Path) -> Result<serde_json::Map<String, Value>> {
-    let text = std::fs::read_to_string(path).map_err(|e| DatasetError::io(path, e))?;
+    let bytes = std::fs::read(path).map_err(|e| DatasetError::io(path, e))?;
+    let text = String::from_utf8(bytes).map_err(|e| {
+        DatasetError::source(path, "", format!("not UTF-8 text (JSON is UTF-8): {e}"))
+    })?;
     let v: Value = serde_json::from_str(&python_json(&text))
         .map_err(|e| DatasetError::source(path, "", format!("not valid JSON: {e}")))?;
     match v {
@@ -294,41 +301,41 @@ fn env_spec_id(v: &Value) -> Option<String> {
 /// Python's `json.dumps` writes `Infinity`, `-Infinity` and `NaN`, which JSON has not:
 /// outside strings they become the strings `"inf"`, `"-inf"` and `"nan"`.
 pub(crate) fn python_json(text: &str) -> String {
+    const WORDS: [(&str, &str); 3] = [
+        ("-Infinity", "\"-inf\""),
+        ("Infinity", "\"inf\""),
+        ("NaN", "\"nan\""),
+    ];
+    // Byte by byte (every delimiter and word is ASCII, so every cut is a char boundary),
+    // copying the unchanged runs whole: linear in the text, however it is made.
+    let b = text.as_bytes();
     let mut out = String::with_capacity(text.len());
-    let mut in_string = false;
-    let mut escaped = false;
-    let mut rest = text;
-    while let Some(c) = rest.chars().next() {
+    let (mut i, mut copied) = (0, 0);
+    let (mut in_string, mut escaped) = (false, false);
+    while i < b.len() {
+        let c = b[i];
         if in_string {
-            out.push(c);
             if escaped {
                 escaped = false;
-            } else if c == '\\' {
+            } else if c == b'\\' {
                 escaped = true;
-            } else if c == '"' {
+            } else if c == b'"' {
                 in_string = false;
             }
-            rest = &rest[c.len_utf8()..];
-            continue;
-        }
-        let replaced = [
-            ("-Infinity", "\"-inf\""),
-            ("Infinity", "\"inf\""),
-            ("NaN", "\"nan\""),
-        ]
-        .into_iter()
-        .find(|(from, _)| rest.starts_with(from));
-        if let Some((from, to)) = replaced {
-            out.push_str(to);
-            rest = &rest[from.len()..];
-            continue;
-        }
-        if c == '"' {
+        } else if c == b'"' {
             in_string = true;
+        } else if let Some((from, to)) =
+            WORDS.iter().find(|(f, _)| b[i..].starts_with(f.as_bytes()))
+        {
+            out.push_str(&text[copied..i]);
+            out.push_str(to);
+            i += from.len();
+            copied = i;
+            continue;
         }
-        out.push(c);
-        rest = &rest[c.len_utf8()..];
+        i += 1;
     }
+    out.push_str(&text[copied..]);
     out
 }
 
@@ -355,6 +362,13 @@ pub(crate) fn parse_space(v: &Value) -> std::result::Result<Space, String> {
                 .iter()
                 .try_fold(1usize, |a, &d| a.checked_mul(d))
                 .ok_or("Box shape overflows")?;
+            // A scalar bound is repeated `width` times below: a shape no observation could
+            // have must not become that allocation (bounds alone past the memory floor).
+            if width as u64 > MAX_BOX_ENTRIES {
+                return Err(format!(
+                    "Box shape {shape:?} has {width} entries; at most {MAX_BOX_ENTRIES} are supported"
+                ));
+            }
             let bounds = |k: &str| -> std::result::Result<Vec<f32>, String> {
                 let b = obj.get(k).ok_or(format!("Box without `{k}`"))?;
                 let list: Vec<f32> = match b {
