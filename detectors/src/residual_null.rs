@@ -219,7 +219,7 @@ fn gpd_pwm(y: &[f64]) -> (f64, f64) {
         .sum::<f64>()
         / m as f64;
     let den = a0 - 2.0 * a1;
-    if !(den > 0.0) {
+    if den.is_nan() || den <= 0.0 {
         return (0.0, a0.max(1e-12));
     }
     let xi = (2.0 - a0 / den).clamp(0.0, 0.9);

@@ -169,7 +169,8 @@ impl RewardModel {
             || !(self.lr > 0.0)
             || !(self.huber > 0.0)
             || self.min_region == 0
-            || !(self.resolution >= 0.0)
+            || self.resolution.is_nan()
+            || self.resolution < 0.0
             || !(self.trim_fdr > 0.0 && self.trim_fdr < 1.0)
         {
             return Err(DetectorError::Config(
@@ -451,7 +452,8 @@ pub(crate) fn regions(ds: &Dataset) -> Vec<u8> {
             let column = || values.iter().skip(j).step_by(w);
             let lo = column().copied().fold(f32::INFINITY, f32::min);
             let hi = column().copied().fold(f32::NEG_INFINITY, f32::max);
-            if !(hi > lo) {
+            // Observations are finite (the reader checks), so this is not a NaN test.
+            if hi <= lo {
                 continue;
             }
             let nlo = column().filter(|&&v| v == lo).count();

@@ -191,7 +191,7 @@ pub fn svg_expected(
     let (mut lo, mut hi) = vals.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
         (a.min(v), b.max(v))
     });
-    if !(hi > lo) {
+    if hi <= lo {
         lo -= 0.5;
         hi += 0.5;
     }
