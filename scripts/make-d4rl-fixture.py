@@ -7,7 +7,7 @@
 
 D4RL layout (h5py, as D4RL's `-v2` files): float32 `observations`, `actions`,
 `next_observations`, `rewards`; bool `terminals`, `timeouts`; plus `infos/qpos`,
-`infos/qvel` and `metadata/algorithm`, which an importer should report as ignored;
+`infos/qvel` (imported as the state columns) and `metadata/algorithm`, which an importer should report as ignored;
 --gzip stores the arrays chunked and gzip-compressed.
 Episodes end by a terminal (the hopper falls, probability --p-terminal per step) or by
 the 1000-step time limit (a timeout). Inside an episode next_observations[i] equals

@@ -84,13 +84,16 @@ fn d4rl_file_from_h5py_imports_validates_and_exports_back_equal() {
     let v = json(&r.stdout);
     assert_eq!(v["rows"], 3000);
     assert_eq!(v["env"], "hopper-medium-v2");
+    // `infos/qpos` and `infos/qvel` become the state columns `qpos`, `qvel`.
     assert_eq!(
         v["notes"]["ignored"],
-        serde_json::json!(["infos/qpos", "infos/qvel", "metadata/algorithm"])
+        serde_json::json!(["metadata/algorithm"])
     );
-    assert!(r.stderr.contains("ignored: infos/qpos"), "{}", r.stderr);
+    assert!(r.stderr.contains("ignored: metadata/algorithm"), "{}", r.stderr);
 
     let ds = read_parquet(&d.path("h.parquet")).unwrap().dataset;
+    let st = ds.state().expect("qpos/qvel imported");
+    assert_eq!((st.nq(), st.nv(), st.len()), (6, 6, 3000));
     let m = ds.meta();
     assert_eq!(m.extra["o2o.ref_min_score"], "-20.272305");
     assert_eq!(m.extra["o2o.ref_max_score"], "3234.3");
