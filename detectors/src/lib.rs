@@ -47,6 +47,6 @@ pub use limit::{Injection, LimitConfig, LimitCurve, Limits, Plant};
 pub use ocsvm::OneClassSvm;
 pub use replay::{CONTRADICTION_P, EnvReplay, ReplayModel, Unreplayable, replayed_rewards};
 pub use reward_model::RewardModel;
-pub use scores::{Detector, Progress, Scores};
+pub use scores::{Detector, Progress, Scores, score_with_substituted_plants};
 pub use support::RewardSupport;
 pub use zscore::RobustZ;

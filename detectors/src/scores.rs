@@ -93,7 +93,7 @@ pub trait Detector {
     /// the real rows' scores, and one p-value per plant (`None` when this detector cannot
     /// score plants). Plants never change the real rows' scores. The default rescores
     /// copies of the dataset with the plants in place of their rows
-    /// ([`crate::limit::rescore_substituted`]); detectors with a fitted model override it
+    /// ([`score_with_substituted_plants`]); detectors with a fitted model override it
     /// to score plants with that model.
     fn score_with_plants(
         &self,
@@ -101,11 +101,23 @@ pub trait Detector {
         plants: &[Plant],
         progress: Progress<'_>,
     ) -> Result<(Scores, Option<Vec<f64>>)> {
-        let real = self.score_with_progress(ds, progress)?;
-        if real.skipped.is_some() || plants.is_empty() {
-            return Ok((real, Some(vec![1.0; plants.len()])));
-        }
-        let planted = crate::limit::rescore_substituted(self, ds, plants)?;
-        Ok((real, Some(planted)))
+        score_with_substituted_plants(self, ds, plants, progress)
     }
+}
+
+/// [`Detector::score_with_plants`]'s default: the real rows' scores, and the plants
+/// scored by rescoring copies of the dataset with the plants in place of their rows
+/// ([`crate::limit::rescore_substituted`]); p = 1 for every plant of a skipped detector.
+pub fn score_with_substituted_plants<D: Detector + ?Sized>(
+    detector: &D,
+    ds: &Dataset,
+    plants: &[Plant],
+    progress: Progress<'_>,
+) -> Result<(Scores, Option<Vec<f64>>)> {
+    let real = detector.score_with_progress(ds, progress)?;
+    if real.skipped.is_some() || plants.is_empty() {
+        return Ok((real, Some(vec![1.0; plants.len()])));
+    }
+    let planted = crate::limit::rescore_substituted(detector, ds, plants)?;
+    Ok((real, Some(planted)))
 }

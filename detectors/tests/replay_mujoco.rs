@@ -271,3 +271,47 @@ fn replay_speed_on_a_million_hopper_rows() {
         s.details.unwrap()
     );
 }
+
+/// The MuJoCo replay scores a plant with its row's replay and the nulls fitted on the
+/// real rows; the trait's default rescores substituted copies of the dataset, which
+/// replays every row again. Both must recover the same plants (the substituted copy's
+/// refitted null moves by at most one median order statistic), and the real rows'
+/// scores must be those of a plain scan.
+#[test]
+fn replay_scores_plants_as_rescoring_substituted_copies_does() {
+    use o2o_detectors::limit::Plant;
+    use o2o_detectors::score_with_substituted_plants;
+    let ds = random_data(Task::Hopper, 3, 21);
+    let n = ds.len();
+    let r = ds.reward();
+    let mut plants = Vec::new();
+    for (k, d) in [1e-7f32, 1e-5, 1e-3, 1e-1].into_iter().enumerate() {
+        for j in 0..6 {
+            let row = (j * 37 + k * 11) % n;
+            let sign = if j % 2 == 0 { 1.0 } else { -1.0 };
+            plants.push(Plant {
+                row,
+                reward: r[row] + sign * d,
+            });
+        }
+    }
+    let (real, fast) = EnvReplay
+        .score_with_plants(&ds, &plants, &|_, _| {})
+        .unwrap();
+    let (_, slow) = score_with_substituted_plants(&EnvReplay, &ds, &plants, &|_, _| {}).unwrap();
+    let (fast, slow) = (fast.unwrap(), slow.unwrap());
+    assert_eq!(real.p_value, EnvReplay.score(&ds).unwrap().p_value);
+    let cut = 0.01 / (n as f64 + 1.0);
+    for (k, pl) in plants.iter().enumerate() {
+        assert_eq!(
+            fast[k] <= cut,
+            slow[k] <= cut,
+            "plant {k} {pl:?}: {} vs {}",
+            fast[k],
+            slow[k]
+        );
+    }
+    // The largest plants are caught, the float-noise ones are not.
+    assert!(fast[18..].iter().all(|&p| p <= cut), "{fast:?}");
+    assert!(fast[..6].iter().all(|&p| p > cut), "{fast:?}");
+}

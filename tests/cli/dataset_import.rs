@@ -89,7 +89,11 @@ fn d4rl_file_from_h5py_imports_validates_and_exports_back_equal() {
         v["notes"]["ignored"],
         serde_json::json!(["metadata/algorithm"])
     );
-    assert!(r.stderr.contains("ignored: metadata/algorithm"), "{}", r.stderr);
+    assert!(
+        r.stderr.contains("ignored: metadata/algorithm"),
+        "{}",
+        r.stderr
+    );
 
     let ds = read_parquet(&d.path("h.parquet")).unwrap().dataset;
     let st = ds.state().expect("qpos/qvel imported");

@@ -15,6 +15,7 @@
 use o2o_datasets::Dataset;
 use o2o_rl::env::EnvSpec;
 
+use crate::limit::Plant;
 use crate::{Detector, Progress, Result, Scores};
 
 mod mujoco;
@@ -53,5 +54,23 @@ impl Detector for EnvReplay {
             ));
         };
         table::score(self.name(), ds, &spec)
+    }
+
+    /// MuJoCo rows score their plants with the row's own replay and the fitted nulls
+    /// ([`mujoco::score_with_plants`]); the tabular replay, which costs a table lookup,
+    /// rescores substituted copies (the trait's default).
+    fn score_with_plants(
+        &self,
+        ds: &Dataset,
+        plants: &[Plant],
+        progress: Progress<'_>,
+    ) -> Result<(Scores, Option<Vec<f64>>)> {
+        match ReplayModel::for_env(&ds.meta().env) {
+            Some(model) => {
+                let (real, p) = mujoco::score_with_plants(self.name(), ds, model, plants)?;
+                Ok((real, Some(p)))
+            }
+            None => crate::scores::score_with_substituted_plants(self, ds, plants, progress),
+        }
     }
 }

@@ -23,7 +23,8 @@ use o2o_rl::env::{Locomotion, Task};
 use serde::Serialize;
 
 use super::null::{self, Null};
-use crate::{Result, Scores};
+use crate::limit::Plant;
+use crate::{DetectorError, Result, Scores};
 
 /// Which simulator replays a dataset.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -360,10 +361,57 @@ fn reward_unit(stored: f32, sens: f64) -> f64 {
 
 /// The detector's scores for a MuJoCo dataset.
 pub(super) fn score(name: &str, ds: &Dataset, model: ReplayModel) -> Result<Scores> {
+    Ok(score_fitted(name, ds, model)?.0)
+}
+
+/// The scores of a MuJoCo dataset and, under the same replay and fitted nulls, the
+/// planted copies `plants` (the detection limit, [`crate::limit`]). A plant copies its
+/// row's transition with another reward, so its replay is its row's: only the reward
+/// residual changes, and nothing is simulated twice. Unreplayable rows give their plants
+/// no evidence (p = 1), as they give the rows themselves.
+pub(super) fn score_with_plants(
+    name: &str,
+    ds: &Dataset,
+    model: ReplayModel,
+    plants: &[Plant],
+) -> Result<(Scores, Vec<f64>)> {
+    let (real, fitted) = score_fitted(name, ds, model)?;
+    let Some((rows, reward_null, next_null)) = fitted else {
+        return Ok((real, vec![1.0; plants.len()]));
+    };
+    let mut p = Vec::with_capacity(plants.len());
+    for pl in plants {
+        let Some(o) = rows.get(pl.row) else {
+            return Err(DetectorError::Config(format!(
+                "replay: planted row {} of a dataset of {} rows",
+                pl.row,
+                ds.len()
+            )));
+        };
+        p.push(match *o {
+            Outcome::Row {
+                reward,
+                reward_sens,
+                next_units,
+                ..
+            } => {
+                let ru = (pl.reward as f64 - reward).abs() / reward_unit(pl.reward, reward_sens);
+                (2.0 * reward_null.p_value(ru).min(next_null.p_value(next_units))).min(1.0)
+            }
+            Outcome::Skip(_) => 1.0,
+        });
+    }
+    Ok((real, p))
+}
+
+/// What [`score_fitted`] keeps for plants: every row's outcome and the two fitted nulls.
+type Fitted = (Vec<Outcome>, Null, Null);
+
+fn score_fitted(name: &str, ds: &Dataset, model: ReplayModel) -> Result<(Scores, Option<Fitted>)> {
     let n = ds.len();
     let rows = match replay_all(ds, model) {
         Ok(rows) => rows,
-        Err(why) => return Ok(Scores::skipped(name, n, why)),
+        Err(why) => return Ok((Scores::skipped(name, n, why), None)),
     };
     let r = ds.reward();
     // Residuals of the replayed rows, in float32 units of the stored value.
@@ -394,7 +442,7 @@ pub(super) fn score(name: &str, ds: &Dataset, model: ReplayModel) -> Result<Scor
     if replayed == 0 {
         let mut s = Scores::skipped(name, n, "no row could be replayed");
         s.details = Some(details(model, ds, &skipped, 0, None, None, &[], &[]));
-        return Ok(s);
+        return Ok((s, None));
     }
     let reward_null = null::fit(&reward_units);
     let next_null = null::fit(&next_units);
@@ -448,7 +496,7 @@ pub(super) fn score(name: &str, ds: &Dataset, model: ReplayModel) -> Result<Scor
         &reward_abs,
         &next_abs,
     ));
-    Ok(out)
+    Ok((out, Some((rows, reward_null, next_null))))
 }
 
 #[allow(clippy::too_many_arguments)]
