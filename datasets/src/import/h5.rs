@@ -222,40 +222,30 @@ impl H5 {
     /// A float array with one row per transition: shape `(n, d…)` (or `(n,)`, read as
     /// width 1), float32 or float64 (converted to float32).
     pub fn matrix(&self, key: &str) -> Result<Option<Matrix>> {
-        guard(&self.path, key, || {
-            let Some((ds, shape, dtype)) = self.dataset(key)? else {
-                return Ok(None);
-            };
-            if !matches!(dtype, DType::F32 | DType::F64) {
-                return Err(self.err(
-                    key,
-                    format!("expected a float32 or float64 array, found dtype {dtype}"),
-                ));
-            }
-            let (rows, row_shape) = row_shape(&shape)
-                .ok_or_else(|| self.err(key, "is a scalar; expected one row per transition"))?;
-            let width: usize = row_shape.iter().product();
-            if width == 0 {
-                return Err(self.err(key, format!("shape {shape:?} has empty rows")));
-            }
-            let values = ds.read_f32().map_err(|e| self.h5_err(key, e))?;
-            if values.len() as u64 != rows.saturating_mul(width as u64) {
-                return Err(self.err(
-                    key,
-                    format!("decoded {} values for shape {shape:?}", values.len()),
-                ));
-            }
-            Ok(Some(Matrix {
+        Ok(self
+            .float_rows(key, |ds| ds.read_f32())?
+            .map(|(width, row_shape, values)| Matrix {
                 width,
                 row_shape,
                 values,
             }))
-        })
     }
 
     /// A float array with one row per transition, kept in `f64` (D4RL's `infos/qpos`,
     /// `infos/qvel`): `(width, values)`.
     pub fn matrix_f64(&self, key: &str) -> Result<Option<(usize, Vec<f64>)>> {
+        Ok(self
+            .float_rows(key, |ds| ds.read_f64())?
+            .map(|(width, _, values)| (width, values)))
+    }
+
+    /// The float32 or float64 array `key` with one row per transition, decoded by `read`
+    /// and checked against its shape: `(width, row shape, values)`.
+    fn float_rows<T>(
+        &self,
+        key: &str,
+        read: impl FnOnce(&hdf5_pure::Dataset) -> std::result::Result<Vec<T>, H5Error>,
+    ) -> Result<Option<(usize, Vec<usize>, Vec<T>)>> {
         guard(&self.path, key, || {
             let Some((ds, shape, dtype)) = self.dataset(key)? else {
                 return Ok(None);
@@ -272,14 +262,14 @@ impl H5 {
             if width == 0 {
                 return Err(self.err(key, format!("shape {shape:?} has empty rows")));
             }
-            let values = ds.read_f64().map_err(|e| self.h5_err(key, e))?;
+            let values = read(&ds).map_err(|e| self.h5_err(key, e))?;
             if values.len() as u64 != rows.saturating_mul(width as u64) {
                 return Err(self.err(
                     key,
                     format!("decoded {} values for shape {shape:?}", values.len()),
                 ));
             }
-            Ok(Some((width, values)))
+            Ok(Some((width, row_shape, values)))
         })
     }
 
