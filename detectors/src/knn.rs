@@ -22,7 +22,7 @@ use o2o_datasets::{Column, Dataset};
 use serde::{Deserialize, Serialize};
 
 use crate::crossfit::cross_fit;
-use crate::limit::Plant;
+use crate::limit::{Plant, score_plants};
 use crate::ocsvm::{push_values, standardize};
 use crate::stats::{median, reward_spread};
 use crate::{Detector, DetectorError, Progress, Result, Scores};
@@ -80,18 +80,11 @@ impl Detector for KnnResidual {
             Err(skipped) => (skipped, Some(vec![1.0; plants.len()])),
             Ok(f) => {
                 let term = ds.terminal();
-                let mut p = Vec::with_capacity(plants.len());
-                for pl in plants {
+                let p = score_plants("knn", ds.len(), plants, |pl| {
                     let i = pl.row;
-                    if i >= ds.len() {
-                        return Err(DetectorError::Config(format!(
-                            "knn: planted row {i} of a dataset of {} rows",
-                            ds.len()
-                        )));
-                    }
                     let z = (pl.reward as f64 - f.pred[i]) / f.scale(i, term[i]);
-                    p.push(crate::stats::normal_two_sided(z));
-                }
+                    crate::stats::normal_two_sided(z)
+                })?;
                 (f.scores(self, ds), Some(p))
             }
         })

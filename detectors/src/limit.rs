@@ -220,6 +220,27 @@ pub struct Limits {
     pub combined: LimitCurve,
 }
 
+/// The p-value of every plant from `p_of(plant)`, for a detector that scores a plant by its
+/// row's fitted model (a plant copies its row's transition, only the reward differs).
+/// A plant whose row is not in the dataset of `rows` rows is an error naming `detector`.
+pub fn score_plants(
+    detector: &str,
+    rows: usize,
+    plants: &[Plant],
+    mut p_of: impl FnMut(&Plant) -> f64,
+) -> Result<Vec<f64>> {
+    plants
+        .iter()
+        .map(|pl| match pl.row < rows {
+            true => Ok(p_of(pl)),
+            false => Err(DetectorError::Config(format!(
+                "{detector}: planted row {} of a dataset of {rows} rows",
+                pl.row
+            ))),
+        })
+        .collect()
+}
+
 /// The largest p-value that one more flagged row would need under `threshold`, given the
 /// real rows' p-values `p` (see the module doc); negative when nothing can be flagged.
 pub fn plant_cut(p: &[f64], threshold: Threshold) -> f64 {

@@ -42,7 +42,7 @@ use tch::{Device, Tensor, nn, nn::Module, nn::OptimizerConfig};
 
 use crate::crossfit::cross_fit;
 use crate::huber::{basis, huber_linear};
-use crate::limit::Plant;
+use crate::limit::{Plant, score_plants};
 use crate::ocsvm::reward_features_f32;
 use crate::residual_null::{CLIPPED, REGULAR, ResidualNull, TERMINAL};
 use crate::stats::{median, quantile, reward_spread};
@@ -496,23 +496,15 @@ impl Detector for RewardModel {
         }
         let fitted = self.fit_null(ds, progress)?;
         let real = self.scores(ds, &fitted);
-        let mut p = Vec::with_capacity(plants.len());
-        for pl in plants {
+        let p = score_plants("model", ds.len(), plants, |pl| {
             let i = pl.row;
-            if i >= ds.len() {
-                return Err(DetectorError::Config(format!(
-                    "model: planted row {i} of a dataset of {} rows",
-                    ds.len()
-                )));
-            }
-            p.push(if fitted.unseen[i] {
-                1.0
-            } else {
-                fitted
+            match fitted.unseen[i] {
+                true => 1.0,
+                false => fitted
                     .null
-                    .p_value(pl.reward as f64 - fitted.pred[i], fitted.region[i])
-            });
-        }
+                    .p_value(pl.reward as f64 - fitted.pred[i], fitted.region[i]),
+            }
+        })?;
         Ok((real, Some(p)))
     }
 }

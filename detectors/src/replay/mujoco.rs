@@ -23,8 +23,8 @@ use o2o_rl::env::{Locomotion, Task};
 use serde::Serialize;
 
 use super::null::{self, Null};
-use crate::limit::Plant;
-use crate::{DetectorError, Result, Scores};
+use crate::limit::{Plant, score_plants};
+use crate::{Result, Scores};
 
 /// Which simulator replays a dataset.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -379,28 +379,18 @@ pub(super) fn score_with_plants(
     let Some((rows, reward_null, next_null)) = fitted else {
         return Ok((real, vec![1.0; plants.len()]));
     };
-    let mut p = Vec::with_capacity(plants.len());
-    for pl in plants {
-        let Some(o) = rows.get(pl.row) else {
-            return Err(DetectorError::Config(format!(
-                "replay: planted row {} of a dataset of {} rows",
-                pl.row,
-                ds.len()
-            )));
-        };
-        p.push(match *o {
-            Outcome::Row {
-                reward,
-                reward_sens,
-                next_units,
-                ..
-            } => {
-                let ru = (pl.reward as f64 - reward).abs() / reward_unit(pl.reward, reward_sens);
-                (2.0 * reward_null.p_value(ru).min(next_null.p_value(next_units))).min(1.0)
-            }
-            Outcome::Skip(_) => 1.0,
-        });
-    }
+    let p = score_plants(name, rows.len(), plants, |pl| match rows[pl.row] {
+        Outcome::Row {
+            reward,
+            reward_sens,
+            next_units,
+            ..
+        } => {
+            let ru = (pl.reward as f64 - reward).abs() / reward_unit(pl.reward, reward_sens);
+            (2.0 * reward_null.p_value(ru).min(next_null.p_value(next_units))).min(1.0)
+        }
+        Outcome::Skip(_) => 1.0,
+    })?;
     Ok((real, p))
 }
 
