@@ -56,8 +56,8 @@ pub enum Command {
     /// junit.xml and figures; exit 1 when a gate of the config failed.
     #[cfg(feature = "train")]
     Report(ReportArgs),
-    /// The built-in FrozenLake benchmark (clean, poison-uniform, poison-wb, O2OP × no
-    /// defense and env-replay, quick preset, 2 seeds): minutes on 2 cores.
+    /// The built-in FrozenLake benchmark (clean and O2OP × no defense and env-replay, paper
+    /// networks, a shortened schedule, 4 seeds): minutes on 2 cores.
     #[cfg(feature = "train")]
     Demo(DemoArgs),
 }
@@ -342,7 +342,7 @@ pub enum PresetName {
     /// The paper's schedule: 100 offline epochs × 500 steps, 50 online epochs × 500 steps
     /// (FrozenLake; 600 × 500 and 100 online epochs for Box actions), 256-256 networks.
     Paper,
-    /// A small schedule for tests and the demo (seconds on 2 cores).
+    /// A small schedule for tests (seconds on 2 cores).
     Quick,
 }
 
