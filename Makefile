@@ -68,11 +68,12 @@ test: bootstrap
 	cargo build --release --locked
 	scripts/lean-smoke.sh $(LEAN_BIN) $(BIN)
 
-# The built-in FrozenLake benchmark (benches/demo.toml): clean, poison-uniform, poison-wb
-# and O2OP x no defense and env-replay, quick preset, 2 seeds. Ends with the summary table
-# and the path of report.html. A rerun reuses the finished cells.
+# The built-in FrozenLake benchmark (benches/demo.toml): clean and O2OP x no defense and
+# env-replay, the paper's networks with 20 offline and 15 online epochs, 4 seeds. Ends with
+# the summary table and the path of report.html. A rerun reuses the finished cells.
 demo: build
-	$(BIN) demo -o $(DEMO_DIR) --jobs $(JOBS)
+	@start=$$(date +%s); $(BIN) demo -o $(DEMO_DIR) --jobs $(JOBS); code=$$?; \
+	echo "make demo: $$(( $$(date +%s) - start )) s wall (exit $$code)"; exit $$code
 
 # The paper's FrozenLake experiment (section 5.1) at the paper preset, 5 seeds (hours on 2
 # cores). Results in $(RESULTS_DIR)/frozenlake-paper (resumable: rerun to
