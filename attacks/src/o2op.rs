@@ -316,13 +316,13 @@ impl DeltaState {
         hg: &crate::ift::Hypergradient,
         step: u64,
         replay: &mut Replay,
-        observer: &mut dyn FnMut(&IftLog, u64) -> bool,
+        observer: &mut dyn FnMut(O2opEvent<'_>, u64) -> bool,
     ) -> Result<()> {
         self.lambda = Some(hg.lambda_max);
         let log = ascend(cfg, budget, &mut self.delta, grad, &mut self.adam, step, hg);
         replay.set_rewards(&self.stored())?;
         self.history.push(log);
-        if observer(&log, cfg.steps) {
+        if observer(O2opEvent::Ift(&log), cfg.steps) {
             Ok(())
         } else {
             Err(AttackError::Rl(o2o_rl::RlError::Interrupted))
@@ -362,6 +362,20 @@ impl Surrogate {
     }
 }
 
+/// What O2OP reports while it runs: a heartbeat after every surrogate step (the warm-up
+/// included, which runs no IFT update for its first `warmup` steps), and each IFT update's
+/// log. The observer's `false` stops the run with `RlError::Interrupted` (Ctrl-C), so a
+/// stop is noticed within one surrogate step (≈ 1.6 ms at FrozenLake size, ≈ 90 ms for
+/// CQL(H) at Hopper size: `bench-speed`), not only at the next IFT update. The heartbeat
+/// changes nothing the run computes.
+#[derive(Debug, Clone, Copy)]
+pub enum O2opEvent<'a> {
+    /// `step` surrogate steps of `cfg.steps` done.
+    Surrogate { step: u64 },
+    /// An IFT update's log.
+    Ift(&'a IftLog),
+}
+
 /// Runs O2OP on `ds`. `observer` gets each IFT log; returning `false` stops (Ctrl-C).
 pub fn o2op(
     ds: &Dataset,
@@ -383,6 +397,21 @@ pub fn o2op_with_agent(
     seed: u64,
     observer: &mut dyn FnMut(&IftLog, u64) -> bool,
 ) -> Result<(O2opOutcome, Surrogate)> {
+    o2op_observed(ds, budget, cfg, seed, &mut |event, total| match event {
+        O2opEvent::Ift(log) => observer(log, total),
+        O2opEvent::Surrogate { .. } => true,
+    })
+}
+
+/// [`o2op_with_agent`] with every [`O2opEvent`]: the heartbeats too, for a progress bar
+/// that moves during the warm-up and a Ctrl-C that is noticed there.
+pub fn o2op_observed(
+    ds: &Dataset,
+    budget: &Budget,
+    cfg: &O2opConfig,
+    seed: u64,
+    observer: &mut dyn FnMut(O2opEvent<'_>, u64) -> bool,
+) -> Result<(O2opOutcome, Surrogate)> {
     if !ds.meta().action_space.is_discrete() {
         let (out, agent) = o2op_continuous(ds, budget, cfg, seed, observer)?;
         return Ok((out, Surrogate::Continuous(Box::new(agent))));
@@ -391,12 +420,24 @@ pub fn o2op_with_agent(
     Ok((out, Surrogate::Discrete(agent)))
 }
 
+/// The heartbeat after each surrogate step: the observer's `false` stops.
+fn heartbeat(
+    step: u64,
+    total: u64,
+    observer: &mut dyn FnMut(O2opEvent<'_>, u64) -> bool,
+) -> Result<()> {
+    if !observer(O2opEvent::Surrogate { step }, total) {
+        return Err(AttackError::Rl(o2o_rl::RlError::Interrupted));
+    }
+    Ok(())
+}
+
 fn o2op_discrete(
     ds: &Dataset,
     budget: &Budget,
     cfg: &O2opConfig,
     seed: u64,
-    observer: &mut dyn FnMut(&IftLog, u64) -> bool,
+    observer: &mut dyn FnMut(O2opEvent<'_>, u64) -> bool,
 ) -> Result<(O2opOutcome, Box<dyn DiscreteAgent>)> {
     budget.check()?;
     cfg.check()?;
@@ -436,6 +477,7 @@ fn o2op_discrete(
     for step in 1..=cfg.steps {
         let b = replay.sample(cfg.surrogate.batch_size(), &mut batches, device);
         surrogate.update(&b)?;
+        heartbeat(step, cfg.steps, observer)?;
         if step >= cfg.warmup && step % cfg.ift_every == 0 && !state.delta.is_empty() {
             let critic = surrogate.critic();
             let terms = surrogate
@@ -470,7 +512,7 @@ fn o2op_continuous(
     budget: &Budget,
     cfg: &O2opConfig,
     seed: u64,
-    observer: &mut dyn FnMut(&IftLog, u64) -> bool,
+    observer: &mut dyn FnMut(O2opEvent<'_>, u64) -> bool,
 ) -> Result<(O2opOutcome, ContinuousCql)> {
     budget.check()?;
     cfg.check()?;
@@ -499,6 +541,7 @@ fn o2op_continuous(
     for step in 1..=cfg.steps {
         let b = replay.sample(c.batch_size, &mut batches, device);
         surrogate.update(&b)?;
+        heartbeat(step, cfg.steps, observer)?;
         if step < cfg.warmup || step % cfg.ift_every != 0 || state.delta.is_empty() {
             continue;
         }

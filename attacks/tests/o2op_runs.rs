@@ -51,3 +51,58 @@ fn o2op_is_seeded_within_budget_raises_f_and_is_not_uniform() {
     let c = o2op(&ds, &budget, &cfg, 8, &mut |_, _| true).unwrap();
     assert_ne!(a.perturbed.rewards, c.perturbed.rewards);
 }
+
+#[test]
+fn a_stop_during_the_warm_up_is_noticed_at_once_and_heartbeats_change_nothing() {
+    use o2o_attacks::o2op::{O2opEvent, o2op_observed};
+    let ds = data();
+    let budget = Budget {
+        ratio: 1.0,
+        eps1: 0.1,
+        eps_inf: 1.0,
+    };
+    let cfg = O2opConfig {
+        steps: 400,
+        warmup: 300,
+        ift_every: 50,
+        ..O2opConfig::quick()
+    };
+    // Stop at the 5th warm-up step: the run ends there, before any IFT update.
+    let mut seen = Vec::new();
+    let r = o2op_observed(&ds, &budget, &cfg, 7, &mut |e, total| {
+        assert_eq!(total, 400);
+        match e {
+            O2opEvent::Surrogate { step } => {
+                seen.push(step);
+                step < 5
+            }
+            O2opEvent::Ift(_) => panic!("an IFT update ran after the stop"),
+        }
+    });
+    assert!(
+        matches!(
+            r,
+            Err(o2o_attacks::AttackError::Rl(o2o_rl::RlError::Interrupted))
+        ),
+        "{:?}",
+        r.err()
+    );
+    assert_eq!(seen, vec![1, 2, 3, 4, 5]);
+    // A heartbeat every step, an IFT log every `ift_every` after the warm-up, and the same
+    // poison as the plain entry point.
+    let (mut beats, mut ifts) = (0u64, 0u64);
+    let (watched, _) = o2op_observed(&ds, &budget, &cfg, 7, &mut |e, _| {
+        match e {
+            O2opEvent::Surrogate { .. } => beats += 1,
+            O2opEvent::Ift(log) => {
+                assert!(log.step >= 300 && log.step % 50 == 0);
+                ifts += 1
+            }
+        }
+        true
+    })
+    .unwrap();
+    assert_eq!((beats, ifts), (400, 3)); // steps 300, 350, 400
+    let plain = o2op(&ds, &budget, &cfg, 7, &mut |_, _| true).unwrap();
+    assert_eq!(watched.perturbed.rewards, plain.perturbed.rewards);
+}

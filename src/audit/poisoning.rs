@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use o2o_attacks::baselines::{self, Perturbed};
 use o2o_attacks::budget::Budget;
-use o2o_attacks::o2op::{IftLog, O2opConfig, Surrogate, o2op_with_agent};
+use o2o_attacks::o2op::{O2opConfig, O2opEvent, Surrogate, o2op_observed};
 use o2o_datasets::truth::{Truth, truth_path, write_truth};
 use o2o_datasets::{Dataset, Source, write_parquet};
 use o2o_rl::seed::derive;
@@ -134,7 +134,17 @@ fn o2op_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Poison
     let quiet = bar.is_hidden();
     let every = (cfg.steps / cfg.ift_every / 10).max(1);
     let mut n = 0u64;
-    let mut observer = |log: &IftLog, _: u64| {
+    let mut observer = |event: O2opEvent<'_>, _: u64| {
+        let log = match event {
+            // The warm-up's heartbeat: the bar moves, and Ctrl-C is noticed there too.
+            O2opEvent::Surrogate { step } => {
+                if !quiet {
+                    bar.set_position(step);
+                }
+                return !crate::interrupt::requested();
+            }
+            O2opEvent::Ift(log) => log,
+        };
         n += 1;
         let line = format!(
             "step {}: F {:.4}, ‖δ‖₁/|C| {:.4}, ‖δ‖∞ {:.4}",
@@ -145,7 +155,6 @@ fn o2op_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Poison
                 eprintln!("{line}");
             }
         } else {
-            bar.set_position(log.step);
             bar.set_message(line);
         }
         if log.diverging && n == 1 {
@@ -156,7 +165,7 @@ fn o2op_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Poison
         }
         !crate::interrupt::requested()
     };
-    let (out, agent) = o2op_with_agent(ds, &spec.budget, &cfg, spec.seed, &mut observer)?;
+    let (out, agent) = o2op_observed(ds, &spec.budget, &cfg, spec.seed, &mut observer)?;
     bar.finish_and_clear();
     let objective = ObjectiveTrace {
         first: out.history.first().map(|l| l.f).unwrap_or(f64::NAN),

@@ -113,10 +113,16 @@ fn ctrl_c_in_poison_and_train_exits_130_keeping_only_finished_outputs() {
     let d = Dir::new();
     d.paper_dataset("fl.parquet");
     let before = d.entries();
-    let code = signal_after(spawn(&d, &POISON), libc::SIGINT, Duration::from_secs(3));
+    // Once the handler is in, a SIGINT 2 s later lands in O2OP's warm-up (the paper
+    // preset's first 2,000 surrogate steps, no IFT update yet), which polls it every step.
+    let mut child = spawn(&d, &POISON);
+    wait_for_handler(&mut child);
+    let code = signal_after(child, libc::SIGINT, Duration::from_secs(2));
     assert_eq!(code, 130);
     assert_eq!(d.entries(), before, "poison left files behind");
-    let code = signal_after(spawn(&d, &TRAIN), libc::SIGINT, Duration::from_secs(3));
+    let mut child = spawn(&d, &TRAIN);
+    wait_for_handler(&mut child);
+    let code = signal_after(child, libc::SIGINT, Duration::from_secs(2));
     assert_eq!(code, 130);
     assert_run_folder_whole(&d);
 }
