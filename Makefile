@@ -28,7 +28,7 @@ help:
 	@echo "make test   build and run every test (release profile)"
 	@echo "make build  build the o2o-audit binary into $(BIN)"
 	@echo "make build-lean  the scan-only build (no libtorch, no Python) into $(LEAN_BIN)"
-	@echo "make wheel  the pip wheel of the scan build into target/wheels/ (needs maturin)"
+	@echo "make wheel  the pip wheel of the scan build into target/wheels/ (installs a pinned maturin)"
 	@echo "make fuzz   fuzz every reader for FUZZ_S seconds each (nightly + cargo-fuzz; fuzz/README.md)"
 
 bootstrap:
@@ -50,10 +50,13 @@ build-lean: bootstrap-lean
 # the Arrow/Parquet crates compile once.
 # `pip install o2o-audit`: the scan build without MuJoCo (no library to bundle) as a
 # maturin `bindings = "bin"` wheel with the o2o_audit module (pyproject.toml, python/).
-MATURIN ?= maturin
+# maturin: MATURIN=/path/to/maturin to use your own; otherwise the pinned one that
+# scripts/bootstrap-maturin.sh installs into a venv of the user cache on first use.
+MATURIN ?=
 wheel:
-	@command -v $(MATURIN) >/dev/null || { echo "make wheel needs maturin: pip install 'maturin>=1.7,<2'"; exit 2; }
-	$(MATURIN) build --release --locked --out target/wheels
+	@m="$(MATURIN)"; [ -n "$$m" ] || m=$$(scripts/bootstrap-maturin.sh) || exit 2; \
+	  echo "$$m build --release --locked --out target/wheels"; \
+	  "$$m" build --release --locked --out target/wheels
 
 wheel-test: wheel
 	scripts/wheel-test.sh
