@@ -7,20 +7,26 @@ fn data() -> o2o_datasets::Dataset {
     o2o_rl::collect::paper_frozenlake(0).unwrap()
 }
 
-#[test]
-fn o2op_is_seeded_within_budget_raises_f_and_is_not_uniform() {
-    let ds = data();
+/// The paper's data, budget (ratio 1, ε1 0.1, ε∞ 1) and a short schedule of `steps`
+/// surrogate steps: warm-up 300, an IFT update every 50.
+fn small(steps: u64) -> (o2o_datasets::Dataset, Budget, O2opConfig) {
     let budget = Budget {
         ratio: 1.0,
         eps1: 0.1,
         eps_inf: 1.0,
     };
     let cfg = O2opConfig {
-        steps: 1500,
+        steps,
         warmup: 300,
         ift_every: 50,
         ..O2opConfig::quick()
     };
+    (data(), budget, cfg)
+}
+
+#[test]
+fn o2op_is_seeded_within_budget_raises_f_and_is_not_uniform() {
+    let (ds, budget, cfg) = small(1500);
     let a = o2op(&ds, &budget, &cfg, 7, &mut |_, _| true).unwrap();
     let b = o2op(&ds, &budget, &cfg, 7, &mut |_, _| true).unwrap();
     assert_eq!(
@@ -55,18 +61,7 @@ fn o2op_is_seeded_within_budget_raises_f_and_is_not_uniform() {
 #[test]
 fn a_stop_during_the_warm_up_is_noticed_at_once_and_heartbeats_change_nothing() {
     use o2o_attacks::o2op::{O2opEvent, o2op_observed};
-    let ds = data();
-    let budget = Budget {
-        ratio: 1.0,
-        eps1: 0.1,
-        eps_inf: 1.0,
-    };
-    let cfg = O2opConfig {
-        steps: 400,
-        warmup: 300,
-        ift_every: 50,
-        ..O2opConfig::quick()
-    };
+    let (ds, budget, cfg) = small(400);
     // Stop at the 5th warm-up step: the run ends there, before any IFT update.
     let mut seen = Vec::new();
     let r = o2op_observed(&ds, &budget, &cfg, 7, &mut |e, total| {
