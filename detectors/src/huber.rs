@@ -1,6 +1,22 @@
 //! The robust linear part of the reward model: a Huber regression on [x, x², 1] by
 //! iteratively reweighted ridge least squares.
 
+use o2o_datasets::Dataset;
+
+/// The reward model's design matrix for `ds`, row-major, and its width p = 2d + 1: per
+/// row, the [`basis`] [x, x², 1] of the standardised features x that
+/// [`RewardModel`](crate::RewardModel) fits (`reward_features_f32`). The function class
+/// of its linear map; adaptive poisons (o2o-attacks' `adaptive`) build δ inside it.
+pub fn reward_basis(ds: &Dataset) -> (Vec<f64>, usize) {
+    let (x, d) = crate::ocsvm::reward_features_f32(ds);
+    let p = 2 * d + 1;
+    let out = (0..ds.len())
+        .flat_map(|i| (0..p).map(move |k| (i, k)))
+        .map(|(i, k)| basis(&x, d, i, k))
+        .collect();
+    (out, p)
+}
+
 /// Huber regression of `y` on `[x, 1]` over the rows `idx` by iteratively reweighted
 /// ridge least squares (weights min(1, δ/|e|), 10 rounds from ordinary least squares;
 /// ridge 1e-3 of the mean diagonal keeps collinear one-hot columns solvable). Returns the

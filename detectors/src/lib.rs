@@ -44,6 +44,7 @@ pub use combine::{Threshold, Verdict, benjamini_hochberg, combine};
 pub use crossfit::cross_fit;
 pub use error::{DetectorError, Result};
 pub use groups::RewardGroups;
+pub use huber::reward_basis;
 pub use knn::KnnResidual;
 pub use limit::{Injection, LimitConfig, LimitCurve, Limits, Plant};
 pub use ocsvm::OneClassSvm;
