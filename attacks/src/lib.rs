@@ -1,6 +1,7 @@
 //! o2o-audit's reward poisoning: the budget of the paper's eq. 7 and its exact projection,
 //! O2OP (Algorithms 2–3: surrogate CQL, IFT hypergradient, Neumann inverse-HVP),
-//! poison-uniform (Algorithm 4) and RIQL's random and sign-flip corruption.
+//! poison-uniform (Algorithm 4), RIQL's random and sign-flip corruption, and adaptive
+//! O2OP against the detectors ([`adaptive`]).
 //!
 //! ```no_run
 //! # fn main() -> Result<(), o2o_attacks::AttackError> {
@@ -13,6 +14,7 @@
 //! ```
 #![warn(missing_docs)]
 
+pub mod adaptive;
 pub mod baselines;
 pub mod budget;
 mod error;

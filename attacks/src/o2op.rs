@@ -13,6 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
+use crate::adaptive::{InClass, Stealth, project_sparse};
 use crate::baselines::Perturbed;
 use crate::budget::{Budget, sample_rows};
 use crate::ift::{
@@ -226,34 +227,73 @@ fn delta_step(cfg: &O2opConfig, budget: &Budget, grad: &[f64], adam: &mut Adam) 
     }
 }
 
-/// One ascent step of δ along `grad` (under `cfg.optimizer`), projected onto the budget;
-/// returns the step's log.
+/// One ascent step of δ along `grad` (under `cfg.optimizer`), projected onto the budget
+/// in the shape of `shape`; returns the step's log.
+#[allow(clippy::too_many_arguments)]
 fn ascend(
     cfg: &O2opConfig,
     budget: &Budget,
+    shape: &mut Shape,
     delta: &mut Vec<f64>,
     grad: &[f64],
     adam: &mut Adam,
     step: u64,
     hg: &crate::ift::Hypergradient,
-) -> IftLog {
-    let stepv = delta_step(cfg, budget, grad, adam);
-    let moved: Vec<f64> = delta.iter().zip(&stepv).map(|(d, s)| d + s).collect();
-    *delta = budget.project(&moved);
-    let n = delta.len() as f64;
-    IftLog {
+) -> Result<IftLog> {
+    let size = match shape {
+        Shape::Free => {
+            let stepv = delta_step(cfg, budget, grad, adam);
+            let moved: Vec<f64> = delta.iter().zip(&stepv).map(|(d, s)| d + s).collect();
+            *delta = budget.project(&moved);
+            delta.len()
+        }
+        // The normalised step (O2OP's default optimiser) in the class, whatever
+        // `optimizer` says: Adam's per-coordinate scaling has no meaning for φ.
+        Shape::InClass(g) => {
+            *delta = g.step(grad, cfg.eta, budget)?;
+            delta.len()
+        }
+        Shape::Sparse { k, cap, kept } => {
+            let capped = Budget {
+                eps_inf: budget.eps_inf.min(*cap),
+                ..*budget
+            };
+            let stepv = delta_step(cfg, &capped, grad, adam);
+            let moved: Vec<f64> = delta.iter().zip(&stepv).map(|(d, s)| d + s).collect();
+            let (projected, rows) =
+                project_sparse(&moved, *k, budget.eps1 * *k as f64, capped.eps_inf);
+            *delta = projected;
+            *kept = rows;
+            *k
+        }
+    };
+    let n = size.max(1) as f64;
+    Ok(IftLog {
         step,
         f: hg.f,
         l1_mean: delta.iter().map(|x| x.abs()).sum::<f64>() / n,
         linf: delta.iter().fold(0.0, |m: f64, x| m.max(x.abs())),
         diverging: hg.diverging,
-    }
+    })
+}
+
+/// The shape of δ ([`Stealth`] set up for a dataset).
+enum Shape {
+    Free,
+    InClass(Box<InClass>),
+    /// At most `k` nonzero entries (`kept`, the last projection's), each ≤ `cap`.
+    Sparse {
+        k: usize,
+        cap: f64,
+        kept: Vec<usize>,
+    },
 }
 
 /// δ and its bookkeeping, shared by discrete and continuous O2OP: the clean rewards, the
 /// candidate rows C^p (a seeded q-fraction, paper eq. 7), the optimiser state, the λ_max
 /// hint and the log of IFT updates.
 struct DeltaState {
+    shape: Shape,
     clean: Vec<f32>,
     candidates: Vec<usize>,
     delta: Vec<f64>,
@@ -263,15 +303,46 @@ struct DeltaState {
 }
 
 impl DeltaState {
-    fn new(ds: &Dataset, budget: &Budget, seed: u64) -> Self {
+    fn new(ds: &Dataset, budget: &Budget, stealth: &Stealth, seed: u64) -> Result<Self> {
         let clean: Vec<f32> = ds.reward().to_vec();
-        let candidates = sample_rows(
-            clean.len(),
-            budget.ratio,
-            &mut ChaCha8Rng::seed_from_u64(derive(seed, "o2op/candidates")),
-        );
+        let n = clean.len();
+        let (candidates, shape) = match *stealth {
+            Stealth::None => (
+                sample_rows(
+                    n,
+                    budget.ratio,
+                    &mut ChaCha8Rng::seed_from_u64(derive(seed, "o2op/candidates")),
+                ),
+                Shape::Free,
+            ),
+            Stealth::InClass { mode } => {
+                if budget.ratio < 1.0 {
+                    return Err(AttackError::Config(format!(
+                        "ratio {} : the in-class poison must perturb every row (ratio 1.0), since the reward model fits every row",
+                        budget.ratio
+                    )));
+                }
+                let (basis, p) = o2o_detectors::reward_basis(ds);
+                (
+                    (0..n).collect(),
+                    Shape::InClass(Box::new(InClass::new(&basis, p, mode)?)),
+                )
+            }
+            Stealth::UnderLimit { cap } => {
+                if !(cap > 0.0 && cap.is_finite()) {
+                    return Err(AttackError::Config(format!(
+                        "under-limit cap {cap} must be finite and > 0"
+                    )));
+                }
+                // eq. 7's |C^p| = round(ratio·N), as `sample_rows` counts it.
+                let k = ((budget.ratio * n as f64).round() as usize).clamp(usize::from(n > 0), n);
+                let kept = (0..k).collect();
+                ((0..n).collect(), Shape::Sparse { k, cap, kept })
+            }
+        };
         let k = candidates.len();
-        DeltaState {
+        Ok(DeltaState {
+            shape,
             clean,
             candidates,
             delta: vec![0.0; k],
@@ -282,7 +353,7 @@ impl DeltaState {
             },
             history: Vec::new(),
             lambda: None,
-        }
+        })
     }
 
     /// The stored rewards r + δ (in f32, as the dataset holds them).
@@ -319,7 +390,16 @@ impl DeltaState {
         observer: &mut dyn FnMut(&IftLog, u64) -> bool,
     ) -> Result<()> {
         self.lambda = Some(hg.lambda_max);
-        let log = ascend(cfg, budget, &mut self.delta, grad, &mut self.adam, step, hg);
+        let log = ascend(
+            cfg,
+            budget,
+            &mut self.shape,
+            &mut self.delta,
+            grad,
+            &mut self.adam,
+            step,
+            hg,
+        )?;
         replay.set_rewards(&self.stored())?;
         self.history.push(log);
         if observer(&log, cfg.steps) {
@@ -330,10 +410,16 @@ impl DeltaState {
     }
 
     fn finish(self) -> O2opOutcome {
+        let rewards = self.stored();
+        // The under-limit poison's C^p: the ratio·N rows its last projection kept.
+        let candidates = match self.shape {
+            Shape::Sparse { kept, .. } => kept,
+            _ => self.candidates,
+        };
         O2opOutcome {
             perturbed: Perturbed {
-                rewards: self.stored(),
-                candidates: self.candidates,
+                rewards,
+                candidates,
                 notes: vec![],
             },
             history: self.history,
@@ -383,11 +469,23 @@ pub fn o2op_with_agent(
     seed: u64,
     observer: &mut dyn FnMut(&IftLog, u64) -> bool,
 ) -> Result<(O2opOutcome, Surrogate)> {
+    o2op_shaped(ds, budget, cfg, &Stealth::None, seed, observer)
+}
+
+/// [`o2op_with_agent`] with δ shaped by `stealth` (adaptive O2OP, [`crate::adaptive`]).
+pub fn o2op_shaped(
+    ds: &Dataset,
+    budget: &Budget,
+    cfg: &O2opConfig,
+    stealth: &Stealth,
+    seed: u64,
+    observer: &mut dyn FnMut(&IftLog, u64) -> bool,
+) -> Result<(O2opOutcome, Surrogate)> {
     if !ds.meta().action_space.is_discrete() {
-        let (out, agent) = o2op_continuous(ds, budget, cfg, seed, observer)?;
+        let (out, agent) = o2op_continuous(ds, budget, cfg, stealth, seed, observer)?;
         return Ok((out, Surrogate::Continuous(Box::new(agent))));
     }
-    let (out, agent) = o2op_discrete(ds, budget, cfg, seed, observer)?;
+    let (out, agent) = o2op_discrete(ds, budget, cfg, stealth, seed, observer)?;
     Ok((out, Surrogate::Discrete(agent)))
 }
 
@@ -395,6 +493,7 @@ fn o2op_discrete(
     ds: &Dataset,
     budget: &Budget,
     cfg: &O2opConfig,
+    stealth: &Stealth,
     seed: u64,
     observer: &mut dyn FnMut(&IftLog, u64) -> bool,
 ) -> Result<(O2opOutcome, Box<dyn DiscreteAgent>)> {
@@ -403,7 +502,7 @@ fn o2op_discrete(
     tch::set_num_threads(cfg.threads);
     tch::manual_seed(derive(seed, "o2op/torch") as i64);
     let device = o2o_rl::device::default_device();
-    let mut state = DeltaState::new(ds, budget, seed);
+    let mut state = DeltaState::new(ds, budget, stealth, seed)?;
     let mut replay = Replay::from_dataset(ds)?;
     let mut surrogate =
         cfg.surrogate
@@ -469,6 +568,7 @@ fn o2op_continuous(
     ds: &Dataset,
     budget: &Budget,
     cfg: &O2opConfig,
+    stealth: &Stealth,
     seed: u64,
     observer: &mut dyn FnMut(&IftLog, u64) -> bool,
 ) -> Result<(O2opOutcome, ContinuousCql)> {
@@ -483,7 +583,7 @@ fn o2op_continuous(
     tch::set_num_threads(cfg.threads);
     tch::manual_seed(derive(seed, "o2op/torch") as i64);
     let device = o2o_rl::device::default_device();
-    let mut state = DeltaState::new(ds, budget, seed);
+    let mut state = DeltaState::new(ds, budget, stealth, seed)?;
     let n = state.clean.len();
     let mut slot = vec![usize::MAX; n];
     for (j, &i) in state.candidates.iter().enumerate() {

@@ -166,6 +166,56 @@ fn check_against_finite_differences(c: &Critic, data: &InnerData, boot: &IftTerm
     assert!(f_at(c, data) > hg.f, "ascent along dF/dδ must raise F");
 }
 
+/// Adaptive O2OP's chain rule (issue #17): with δ = Φφ, dF/dφ = Φᵀ·dF/dδ agrees with
+/// central finite differences in φ of F at the re-solved inner optimum.
+#[test]
+fn chain_rule_hypergradient_through_g_phi_matches_finite_differences() {
+    use o2o_attacks::adaptive::chain;
+    let (c, data, boot) = setup();
+    // Φ [6 rows, 3 columns]: a feature, its square and 1, as the reward model's basis.
+    let x = [0.3, -1.2, 0.8, 0.0, 1.5, -0.6];
+    let basis: Vec<f64> = x.iter().flat_map(|&v| [v, v * v, 1.0]).collect();
+    let delta_of = |phi: &[f64]| -> Vec<f64> {
+        basis
+            .chunks_exact(3)
+            .map(|r| r.iter().zip(phi).map(|(b, f)| b * f).sum())
+            .collect()
+    };
+    let phi0 = [0.05, -0.03, 0.02];
+    let delta0 = delta_of(&phi0);
+    solve(&c, &data, &boot, &delta0);
+    let at_opt = snapshot(&c);
+    let cfg = NeumannConfig {
+        terms: 20_000,
+        alpha: 10.0,
+        damping: 1e-7,
+        power_iterations: 50,
+    };
+    let hg = hypergradient(&c, &data, &boot, &delta0, &OBJ, &cfg, None).unwrap();
+    let dphi = chain(&basis, 3, &hg.grad);
+    let h = 1e-3;
+    for j in 0..3 {
+        let mut f = [0.0; 2];
+        for (k, sign) in [1.0, -1.0].into_iter().enumerate() {
+            restore(&c, &at_opt);
+            let mut phi = phi0;
+            phi[j] += sign * h;
+            solve(&c, &data, &boot, &delta_of(&phi));
+            f[k] = f_at(&c, &data);
+        }
+        let fd = (f[0] - f[1]) / (2.0 * h);
+        eprintln!(
+            "φ_{j}: chain rule {:+.6} finite difference {fd:+.6}",
+            dphi[j]
+        );
+        assert!(
+            (dphi[j] - fd).abs() <= 0.03 * fd.abs() + 1e-6,
+            "φ_{j}: chain rule {} vs finite difference {fd}",
+            dphi[j]
+        );
+    }
+}
+
 #[test]
 fn zero_neumann_terms_give_alpha_times_v1() {
     let (c, data, boot) = setup();
