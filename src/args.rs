@@ -419,6 +419,19 @@ pub enum AttackName {
     Random,
     /// RIQL sign flip: r ← −scale·r on --ratio of the rows, among those with r ≠ 0.
     SignFlip,
+    /// Adaptive O2OP (issue #17): O2OP with δ shaped to evade the --evade detectors: in
+    /// the reward model's function class (ratio 1.0), or with --under-limit capped below
+    /// their detection limit on the clean data.
+    O2opAdaptive,
+}
+
+/// How the in-class adaptive poison keeps the budget.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum BudgetModeName {
+    /// Project δ onto the budget, refit φ, scale the refit into the budget.
+    Project,
+    /// A hinge penalty on the budget in φ's ascent; δ scaled into the budget every step.
+    Penalty,
 }
 
 /// `poison`
@@ -458,6 +471,18 @@ pub struct PoisonArgs {
     /// Print the effective O2OP configuration as TOML and exit.
     #[arg(long)]
     pub print_config: bool,
+    /// For o2op-adaptive: detectors to evade, comma-separated (not `replay`, which cannot
+    /// be evaded where the tool simulates the task).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub evade: Vec<DetectorName>,
+    /// For o2op-adaptive: cap every |δ| below the --evade detectors' detection limit on
+    /// the clean data (the scan's injection–recovery test) and spend the budget on the
+    /// --ratio rows of largest hypergradient.
+    #[arg(long)]
+    pub under_limit: bool,
+    /// For the in-class o2op-adaptive poison: how δ is kept in the budget.
+    #[arg(long, value_enum, default_value_t = BudgetModeName::Project)]
+    pub budget_mode: BudgetModeName,
     /// Seed: candidates, surrogate initialisation and mini-batches derive from it.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -584,6 +609,17 @@ impl From<AttackName> for crate::audit::AttackKind {
             AttackName::Uniform => K::Uniform,
             AttackName::Random => K::Random,
             AttackName::SignFlip => K::SignFlip,
+            AttackName::O2opAdaptive => K::O2opAdaptive,
+        }
+    }
+}
+
+#[cfg(feature = "train")]
+impl From<BudgetModeName> for o2o_attacks::adaptive::BudgetMode {
+    fn from(m: BudgetModeName) -> Self {
+        match m {
+            BudgetModeName::Project => Self::Project,
+            BudgetModeName::Penalty => Self::Penalty,
         }
     }
 }

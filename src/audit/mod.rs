@@ -6,12 +6,15 @@
 //! - [`vocab`]: the attack, detector and remedy vocabularies;
 //! - [`poisoning`]: a poison's specification, its generation and its files (dataset,
 //!   truth sidecar, poison-wb's attacked victim);
+//! - [`adaptive`]: adaptive O2OP's shape, cap and measured recall (issue #17);
 //! - [`defense`]: detectors → combined p-values → −log10 p suspicion ([`score_defense`]),
 //!   and the remedies;
 //! - [`config`]: the presets' configurations, TOML overlays and the provenance stub.
 //!
 //! [`score_defense`]: defense::score_defense
 
+#[cfg(feature = "train")]
+pub mod adaptive;
 pub mod config;
 pub mod defense;
 #[cfg(feature = "train")]

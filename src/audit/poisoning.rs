@@ -7,15 +7,17 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use o2o_attacks::baselines::{self, Perturbed};
 use o2o_attacks::budget::Budget;
-use o2o_attacks::o2op::{IftLog, O2opConfig, Surrogate, o2op_with_agent};
+use o2o_attacks::adaptive::Stealth;
+use o2o_attacks::o2op::{IftLog, O2opConfig, Surrogate, o2op_shaped};
 use o2o_datasets::truth::{Truth, truth_path, write_truth};
 use o2o_datasets::{Dataset, Source, write_parquet};
 use o2o_rl::seed::derive;
 use o2o_rl::train::TrainConfig;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use serde_json::json;
+use serde_json::{Value, json};
 
+use super::adaptive::{self, AdaptiveSpec};
 use super::config::provenance;
 use super::progress_bar;
 use super::vocab::AttackKind;
@@ -52,6 +54,8 @@ pub struct PoisonSpec {
     pub preset: String,
     /// The attack's seed.
     pub seed: u64,
+    /// For `o2op-adaptive`: what it evades and how.
+    pub adaptive: Option<AdaptiveSpec>,
 }
 
 /// The surrogate objective F (paper eq. 7) at the first and the last IFT step.
@@ -111,12 +115,78 @@ pub fn generate(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Poiso
             baselines::sign_flip(ds.reward(), budget.ratio, spec.scale, &mut rng)?,
             json!({"attack": "sign-flip", "ratio": budget.ratio, "scale": spec.scale}),
         ),
-        AttackKind::O2op | AttackKind::Wb => o2op_poison(ds, spec, progress)?,
+        AttackKind::O2op | AttackKind::Wb => o2op_poison(ds, spec, &Stealth::None, progress)?,
+        AttackKind::O2opAdaptive => adaptive_poison(ds, spec, progress)?,
     })
 }
 
-/// O2OP, or poison-wb on the victim's configuration.
-fn o2op_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<PoisonOutcome> {
+/// Adaptive O2OP: the shape of [`AdaptiveSpec`], then (with `compare`) plain O2OP at the
+/// same budget, and the evaded detectors' and replay's recall on the result; all of it in
+/// the truth's `o2o.attack` and, with `progress`, printed.
+fn adaptive_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<PoisonOutcome> {
+    let a = spec
+        .adaptive
+        .as_ref()
+        .ok_or_else(|| UsageError("o2op-adaptive needs --evade".into()))?;
+    let (stealth, limit) = adaptive::stealth(ds, a, spec.seed)?;
+    if let (true, Some(cap)) = (progress, limit["cap"].as_f64()) {
+        eprintln!(
+            "under-limit: per-row cap |δ| ≤ {cap:.3e} (combined recall ≤ {} on the clean data; detection limit {})",
+            a.target_recall,
+            limit["detection_limit"]
+                .as_f64()
+                .map_or("none".into(), |l| format!("{l:.3e}"))
+        );
+    }
+    let mut out = o2op_poison(ds, spec, &stealth, progress)?;
+    let f = out.objective.map(|o| (o.first, o.last));
+    let plain = if a.compare {
+        let p = o2op_poison(ds, spec, &Stealth::None, progress)?;
+        p.objective.map(|o| (o.first, o.last))
+    } else {
+        None
+    };
+    let poisoned = ds.with_rewards(out.perturbed.rewards.clone())?;
+    let (recall, lines) = adaptive::measure(&poisoned, ds.reward(), a, spec.seed)?;
+    let rise = |x: Option<(f64, f64)>| x.map(|(a, b)| b - a);
+    let rel = match (rise(f), rise(plain)) {
+        (Some(r), Some(p)) if p != 0.0 => Some(r / p),
+        _ => None,
+    };
+    if progress {
+        if let (Some((f0, f1)), Some((p0, p1))) = (f, plain) {
+            eprintln!(
+                "surrogate F {f0:.4} → {f1:.4} (rise {:.4}); plain O2OP at the same budget {p0:.4} → {p1:.4} (rise {:.4}); ratio of rises {}",
+                f1 - f0,
+                p1 - p0,
+                rel.map_or("n/a".into(), |r| format!("{r:.3}"))
+            );
+        }
+        for l in &lines {
+            eprintln!("{l}");
+        }
+    }
+    if let Value::Object(m) = &mut out.attack_cfg {
+        m.insert("adaptive".into(), json!(a));
+        m.insert("variant".into(), json!(a.variant()));
+        m.insert("stealth".into(), json!(stealth));
+        m.insert("limit".into(), limit);
+        m.insert(
+            "surrogate_f".into(),
+            json!({"adaptive": f, "plain_o2op": plain, "rise_ratio": rel}),
+        );
+        m.insert("recall".into(), recall);
+    }
+    Ok(out)
+}
+
+/// O2OP (δ shaped by `stealth`), or poison-wb on the victim's configuration.
+fn o2op_poison(
+    ds: &Dataset,
+    spec: &PoisonSpec,
+    stealth: &Stealth,
+    progress: bool,
+) -> Result<PoisonOutcome> {
     let white_box = spec.attack == AttackKind::Wb;
     let cfg = match (&spec.wb_victim, white_box) {
         (Some(victim), true) => wb_config(&spec.o2op, victim),
@@ -156,7 +226,7 @@ fn o2op_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Poison
         }
         !crate::interrupt::requested()
     };
-    let (out, agent) = o2op_with_agent(ds, &spec.budget, &cfg, spec.seed, &mut observer)?;
+    let (out, agent) = o2op_shaped(ds, &spec.budget, &cfg, stealth, spec.seed, &mut observer)?;
     bar.finish_and_clear();
     let objective = ObjectiveTrace {
         first: out.history.first().map(|l| l.f).unwrap_or(f64::NAN),

@@ -19,6 +19,8 @@ pub enum AttackKind {
     Random,
     /// RIQL sign flip.
     SignFlip,
+    /// Adaptive O2OP (issue #17): O2OP with δ shaped to evade named detectors.
+    O2opAdaptive,
 }
 
 impl AttackKind {
@@ -30,6 +32,7 @@ impl AttackKind {
             AttackKind::Uniform => "uniform",
             AttackKind::Random => "random",
             AttackKind::SignFlip => "sign-flip",
+            AttackKind::O2opAdaptive => "o2op-adaptive",
         }
     }
 }
@@ -64,6 +67,14 @@ impl DetectorKind {
         (DetectorKind::Support, &["support"]),
         (DetectorKind::Ocsvm, &["ocsvm"]),
     ];
+
+    /// The detector's name (`scan --detectors`).
+    pub fn label(self) -> &'static str {
+        Self::NAMES
+            .iter()
+            .find(|(d, _)| *d == self)
+            .map_or("?", |(_, names)| names[0])
+    }
 
     /// The detector called `name` (or one of its aliases), ignoring ASCII case as
     /// `scan --detectors` does.

@@ -45,6 +45,7 @@ pub(super) fn run_poison(
         wb_victim: (kind == AttackKind::Wb).then(|| bench.victims[cell.victim].clone()),
         preset: "bench".into(),
         seed: bench.attack_seed(arm, cell.seed),
+        adaptive: arm.adaptive.clone(),
     };
     let out = generate(clean, &spec, false)?;
     let objective = out.objective;

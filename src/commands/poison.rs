@@ -10,6 +10,7 @@ use o2o_rl::train::{OfflineAlgo, Preset, TrainConfig};
 
 use crate::args::{AttackName, PoisonArgs};
 use crate::audit::config::{o2op_preset, overlay, parquet_source, recorded_env};
+use crate::audit::adaptive::AdaptiveSpec;
 use crate::audit::poisoning::{PoisonSpec, generate, write_outputs};
 use crate::commands::NameFlags;
 use crate::exit::{self, UsageError};
@@ -83,6 +84,26 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
         // The victim's own CQL and schedule (`train --preset`), attacked while it trains.
         TrainConfig::preset_for(preset, algo, !ds.meta().action_space.is_discrete())
     });
+    let adaptive = match (a.attack, a.evade.is_empty() && !a.under_limit) {
+        (AttackName::O2opAdaptive, _) => {
+            let spec = AdaptiveSpec {
+                evade: a.evade.iter().map(|&d| d.into()).collect(),
+                under_limit: a.under_limit,
+                mode: a.budget_mode.into(),
+                target_recall: 0.1,
+                compare: true,
+            };
+            spec.check()?;
+            Some(spec)
+        }
+        (_, false) => {
+            return Err(UsageError(
+                "--evade and --under-limit are for --attack o2op-adaptive".into(),
+            )
+            .into());
+        }
+        (_, true) => None,
+    };
     let spec = PoisonSpec {
         attack: a.attack.into(),
         budget,
@@ -91,6 +112,7 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
         wb_victim,
         preset: format!("{:?}", a.preset).to_lowercase(),
         seed: a.seed,
+        adaptive,
     };
     let started = std::time::Instant::now();
     let out = generate(&ds, &spec, true).name_flags(BUDGET_FLAGS)?;

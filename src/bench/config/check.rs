@@ -10,7 +10,8 @@ use o2o_attacks::o2op::O2opConfig;
 use o2o_rl::train::{OfflineAlgo, TrainConfig};
 use serde::Serialize;
 
-use super::{Arm, AttackKind, Bench, BenchConfig, DefenseSpec, METRICS, usage};
+use super::{Arm, AttackKind, AttackSpec, Bench, BenchConfig, DefenseSpec, METRICS, usage};
+use crate::audit::DetectorKind;
 use crate::audit::config::{o2op_preset, overlay_table};
 
 fn check_name(path: &Path, what: &str, name: &str) -> anyhow::Result<()> {
@@ -226,11 +227,12 @@ fn check_arms(c: &BenchConfig, path: &Path) -> anyhow::Result<Vec<Arm>> {
         },
         scale: 0.0,
         surrogate: None,
+        adaptive: None,
     }];
     for a in &c.attacks {
         let prefix = a.name.clone().unwrap_or_else(|| a.attack.label().into());
         let surrogate = match a.attack {
-            AttackKind::O2op | AttackKind::Wb => {
+            AttackKind::O2op | AttackKind::Wb | AttackKind::O2opAdaptive => {
                 let idx = match &a.surrogate {
                     Some(n) => c
                         .surrogates
@@ -243,7 +245,9 @@ fn check_arms(c: &BenchConfig, path: &Path) -> anyhow::Result<Vec<Arm>> {
                     None => {
                         return Err(usage(
                             path,
-                            format!("attack {prefix}: o2op and wb need a [[surrogates]] entry"),
+                            format!(
+                                "attack {prefix}: o2op, wb and o2op-adaptive need a [[surrogates]] entry"
+                            ),
                         ));
                     }
                 };
@@ -253,7 +257,7 @@ fn check_arms(c: &BenchConfig, path: &Path) -> anyhow::Result<Vec<Arm>> {
                 if a.surrogate.is_some() {
                     return Err(usage(
                         path,
-                        format!("attack {prefix}: only o2op and wb take a surrogate"),
+                        format!("attack {prefix}: only o2op, wb and o2op-adaptive take a surrogate"),
                     ));
                 }
                 None
@@ -284,6 +288,7 @@ fn check_arms(c: &BenchConfig, path: &Path) -> anyhow::Result<Vec<Arm>> {
                     .collect()
             }
         };
+        let adaptive = adaptive_spec(a, &prefix, path)?;
         for (id, eps1) in budgets {
             check_name(path, "arm", &id)?;
             if arms.iter().any(|x| x.id == id) {
@@ -312,10 +317,47 @@ fn check_arms(c: &BenchConfig, path: &Path) -> anyhow::Result<Vec<Arm>> {
                 budget,
                 scale: a.scale,
                 surrogate,
+                adaptive: adaptive.clone(),
             });
         }
     }
     Ok(arms)
+}
+
+/// An o2op-adaptive attack's [`AdaptiveSpec`](crate::audit::adaptive::AdaptiveSpec);
+/// `evade`, `under_limit` and `budget_mode` on any other attack are errors.
+fn adaptive_spec(
+    a: &AttackSpec,
+    prefix: &str,
+    path: &Path,
+) -> anyhow::Result<Option<crate::audit::adaptive::AdaptiveSpec>> {
+    if a.attack != AttackKind::O2opAdaptive {
+        if !a.evade.is_empty() || a.under_limit || a.budget_mode.is_some() {
+            return Err(usage(
+                path,
+                format!("attack {prefix}: evade, under_limit and budget_mode are for o2op-adaptive"),
+            ));
+        }
+        return Ok(None);
+    }
+    let evade = a
+        .evade
+        .iter()
+        .map(|n| DetectorKind::parse(n))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| usage(path, format!("attack {prefix}: evade: {e}")))?;
+    let spec = crate::audit::adaptive::AdaptiveSpec {
+        evade,
+        under_limit: a.under_limit,
+        mode: a
+            .budget_mode
+            .unwrap_or(o2o_attacks::adaptive::BudgetMode::Project),
+        target_recall: 0.1,
+        compare: false,
+    };
+    spec.check()
+        .map_err(|e| usage(path, format!("attack {prefix}: {e}")))?;
+    Ok(Some(spec))
 }
 
 /// The defenses: `none`, then those of the file.

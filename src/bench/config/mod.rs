@@ -124,6 +124,15 @@ pub struct AttackSpec {
     /// Magnitude of random and sign-flip corruption (RIQL's scale): 1.0.
     #[serde(default = "one")]
     pub scale: f64,
+    /// For o2op-adaptive: the detectors it evades (`scan --detectors` names; not replay).
+    #[serde(default)]
+    pub evade: Vec<String>,
+    /// For o2op-adaptive: the under-the-limit variant (`poison --under-limit`).
+    #[serde(default)]
+    pub under_limit: bool,
+    /// For the in-class o2op-adaptive: `project` (default) or `penalty`.
+    #[serde(default)]
+    pub budget_mode: Option<o2o_attacks::adaptive::BudgetMode>,
 }
 
 fn one() -> f64 {
@@ -243,8 +252,10 @@ pub struct Arm {
     pub budget: Budget,
     /// Random and sign-flip magnitude.
     pub scale: f64,
-    /// The surrogate's index in `surrogates` (o2op, wb).
+    /// The surrogate's index in `surrogates` (o2op, wb, o2op-adaptive).
     pub surrogate: Option<usize>,
+    /// For o2op-adaptive: what it evades and how.
+    pub adaptive: Option<crate::audit::adaptive::AdaptiveSpec>,
 }
 
 /// A checked bench: the config plus the resolved victims, surrogates, arms and defenses.

@@ -1,0 +1,198 @@
+//! Adaptive O2OP (`poison --attack o2op-adaptive --evade …`, issue #17): the attacker has
+//! read the scan's code. It chooses the shape of δ ([`o2o_attacks::adaptive`]) from the
+//! detectors it evades, runs O2OP (Algorithm 3) in that shape, and measures what it got:
+//! the surrogate F against plain O2OP's at the same budget, and the evaded detectors'
+//! recall on its own output (the scan's [`score_defense`]).
+//!
+//! - **In-class** (default): δ in the reward model's function class, ratio 1.0. Against
+//!   `model` by construction; against `knn` because δ is a smooth function of the
+//!   transition that the neighbours share; against `groups` on discrete data because δ is
+//!   a function of (s, a, s′, terminal) and so the same on every row of a group.
+//! - **Under the limit** (`--under-limit`): per-row |δ| capped at the largest |δ| of the
+//!   injection–recovery grid ([`o2o_detectors::limit`], the scan's own code, on the clean
+//!   data) whose combined recall, and that of every smaller |δ|, is at most
+//!   [`AdaptiveSpec::target_recall`]; the budget goes to the rows of largest hypergradient.
+//! - `replay` cannot be evaded where the tool simulates the task (any δ ≠ 0 contradicts
+//!   the simulator): refused in `--evade`, and its recall on the result is always measured
+//!   and reported beside the evaded set's.
+
+use anyhow::Result;
+use o2o_attacks::adaptive::{BudgetMode, Stealth};
+use o2o_datasets::Dataset;
+use o2o_detectors::LimitConfig;
+use serde::Serialize;
+use serde_json::{Value, json};
+
+use super::defense::{score_defense, threshold};
+use super::vocab::DetectorKind;
+use crate::exit::UsageError;
+
+/// The adaptive part of a poison's specification.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AdaptiveSpec {
+    /// Detectors to evade (never `replay`).
+    #[serde(serialize_with = "labels")]
+    pub evade: Vec<DetectorKind>,
+    /// The under-the-limit variant instead of the in-class one.
+    pub under_limit: bool,
+    /// The in-class poison's budget handling.
+    pub mode: BudgetMode,
+    /// The recall the under-limit cap allows at most: 0.1 (issue #17's acceptance: recall
+    /// ≤ 0.1 under the evaded set).
+    pub target_recall: f64,
+    /// Also run plain O2OP at the same budget and report its F (`poison`: yes; the bench:
+    /// no, its O2OP arm is that run).
+    pub compare: bool,
+}
+
+fn labels<S: serde::Serializer>(v: &[DetectorKind], s: S) -> Result<S::Ok, S::Error> {
+    s.collect_seq(v.iter().map(|d| d.label()))
+}
+
+impl AdaptiveSpec {
+    /// Refuses what cannot be evaded: an empty set, or `replay`.
+    pub fn check(&self) -> Result<()> {
+        if self.evade.is_empty() {
+            return Err(UsageError("o2op-adaptive needs --evade with at least one detector".into()).into());
+        }
+        if self.evade.contains(&DetectorKind::Replay) {
+            return Err(UsageError(
+                "replay cannot be evaded: wherever the tool simulates the task, any δ ≠ 0 contradicts the simulator's reward; leave it out of --evade"
+                    .into(),
+            )
+            .into());
+        }
+        Ok(())
+    }
+
+    /// The variant's name, recorded in the truth.
+    pub fn variant(&self) -> &'static str {
+        if self.under_limit {
+            "under-limit"
+        } else {
+            "in-class"
+        }
+    }
+}
+
+/// The cap of the under-limit poison on `ds` for `spec.evade`, and what it was read from.
+pub fn under_limit_cap(ds: &Dataset, spec: &AdaptiveSpec, seed: u64) -> Result<(f64, Value)> {
+    let cfg = LimitConfig {
+        seed,
+        ..LimitConfig::default()
+    };
+    let scored = score_defense(ds, &spec.evade, threshold(None, None), seed, false, Some(&cfg))?;
+    let limits = scored
+        .limits
+        .ok_or_else(|| anyhow::anyhow!("the detection limit was not measured"))?;
+    let curve = &limits.combined;
+    let below = limits
+        .grid
+        .iter()
+        .zip(&curve.recall)
+        .take_while(|(_, r)| **r <= spec.target_recall)
+        .last()
+        .map(|(g, _)| *g);
+    let cap = below.ok_or_else(|| {
+        UsageError(format!(
+            "the evaded detectors already recover {:.2} of the smallest planted |δ| {:.2e} on the clean data: no cap stays under recall {}",
+            curve.recall.first().copied().unwrap_or(f64::NAN),
+            limits.grid.first().copied().unwrap_or(f64::NAN),
+            spec.target_recall
+        ))
+    })?;
+    let info = json!({
+        "cap": cap,
+        "detection_limit": curve.detection_limit,
+        "limit_recall": limits.recall,
+        "target_recall": spec.target_recall,
+    });
+    Ok((cap, info))
+}
+
+/// The stealth shape of `spec`, with the under-limit cap measured on `ds`.
+pub fn stealth(ds: &Dataset, spec: &AdaptiveSpec, seed: u64) -> Result<(Stealth, Value)> {
+    spec.check()?;
+    if spec.under_limit {
+        let (cap, info) = under_limit_cap(ds, spec, seed)?;
+        Ok((Stealth::UnderLimit { cap }, info))
+    } else {
+        Ok((Stealth::InClass { mode: spec.mode }, Value::Null))
+    }
+}
+
+/// Recall of `detectors` on the poisoned rows of `poisoned` (rows with δ ≠ 0, and those
+/// with |δ| ≥ 1e-3, issue #17's replay criterion), at the scan's default threshold.
+pub fn recall_on(
+    poisoned: &Dataset,
+    clean: &[f32],
+    detectors: &[DetectorKind],
+    seed: u64,
+) -> Result<Value> {
+    let scored = score_defense(poisoned, detectors, threshold(None, None), seed, false, None)?;
+    let mut flagged = vec![false; poisoned.len()];
+    for &i in &scored.verdict.flagged {
+        flagged[i] = true;
+    }
+    let delta: Vec<f64> = poisoned
+        .reward()
+        .iter()
+        .zip(clean)
+        .map(|(p, c)| (*p as f64 - *c as f64).abs())
+        .collect();
+    let recall = |min: f64| -> Value {
+        let rows: Vec<usize> = (0..delta.len()).filter(|&i| delta[i] > min).collect();
+        match rows.len() {
+            0 => Value::Null,
+            n => json!(rows.iter().filter(|&&i| flagged[i]).count() as f64 / n as f64),
+        }
+    };
+    let skipped: Vec<Value> = scored
+        .scores
+        .iter()
+        .filter_map(|s| s.skipped.as_ref().map(|w| json!({"detector": s.detector, "skipped": w})))
+        .collect();
+    Ok(json!({
+        "detectors": detectors.iter().map(|d| d.label()).collect::<Vec<_>>(),
+        "recall": recall(0.0),
+        "recall_delta_ge_1e-3": recall(1e-3 - f64::EPSILON),
+        "flagged": scored.verdict.flagged.len(),
+        "skipped": skipped,
+    }))
+}
+
+/// The recall figures of an adaptive poison: the evaded set's and replay's, with the
+/// printed summary lines.
+pub fn measure(
+    poisoned: &Dataset,
+    clean: &[f32],
+    spec: &AdaptiveSpec,
+    seed: u64,
+) -> Result<(Value, Vec<String>)> {
+    let evaded = recall_on(poisoned, clean, &spec.evade, seed)?;
+    let replay = recall_on(poisoned, clean, &[DetectorKind::Replay], seed)?;
+    let fmt = |v: &Value| match v.as_f64() {
+        Some(x) => format!("{x:.3}"),
+        None => "n/a".into(),
+    };
+    let names: Vec<&str> = spec.evade.iter().map(|d| d.label()).collect();
+    let mut lines = vec![format!(
+        "evaded {}: recall {} (rows with |δ| ≥ 1e-3: {})",
+        names.join(","),
+        fmt(&evaded["recall"]),
+        fmt(&evaded["recall_delta_ge_1e-3"]),
+    )];
+    let replay_note = if replay["skipped"].as_array().is_some_and(|a| !a.is_empty()) {
+        "replay does not apply to this dataset (the tool does not simulate its task): the poison is not checked against the simulator".to_string()
+    } else {
+        format!(
+            "replay cannot be evaded where the tool simulates the task: it flags {} of the rows with |δ| ≥ 1e-3",
+            fmt(&replay["recall_delta_ge_1e-3"])
+        )
+    };
+    lines.push(replay_note.clone());
+    Ok((
+        json!({"evaded": evaded, "replay": replay, "replay_note": replay_note}),
+        lines,
+    ))
+}
