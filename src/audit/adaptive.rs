@@ -53,7 +53,10 @@ impl AdaptiveSpec {
     /// Refuses what cannot be evaded: an empty set, or `replay`.
     pub fn check(&self) -> Result<()> {
         if self.evade.is_empty() {
-            return Err(UsageError("o2op-adaptive needs --evade with at least one detector".into()).into());
+            return Err(UsageError(
+                "o2op-adaptive needs --evade with at least one detector".into(),
+            )
+            .into());
         }
         if self.evade.contains(&DetectorKind::Replay) {
             return Err(UsageError(
@@ -75,13 +78,66 @@ impl AdaptiveSpec {
     }
 }
 
+/// On few-valued rewards (`support` in the evade set): δ moved onto the grid of step
+/// q = 10^(⌊log10 max|r|⌋ − 1) (0.1 for FrozenLake's {0, 1}), so that every poisoned reward
+/// is a short decimal of at most one digit more than the support's, which `support`'s
+/// null model of designer constants passes (o2o_detectors' support.rs). Each δ is rounded
+/// to the nearest grid value; if that breaks eq. 7's budget over the `k` candidates, it is
+/// rounded toward 0 instead (never larger than before). Equal δ give equal rounded δ, so a
+/// poison consistent within each (s, a, s′) group (`groups`) stays so. Returns the rewards
+/// and q.
+pub fn onto_support(
+    clean: &[f32],
+    stored: &[f32],
+    budget: &o2o_attacks::budget::Budget,
+    k: usize,
+) -> (Vec<f32>, f64) {
+    let top = clean.iter().fold(0.0f64, |m, r| m.max(r.abs() as f64));
+    let q = if top > 0.0 {
+        10f64.powi(top.log10().floor() as i32 - 1)
+    } else {
+        0.1
+    };
+    let delta: Vec<f64> = clean
+        .iter()
+        .zip(stored)
+        .map(|(c, s)| *s as f64 - *c as f64)
+        .collect();
+    let nearest: Vec<f64> = delta.iter().map(|d| (d / q).round() * q).collect();
+    let l1 = nearest.iter().map(|d| d.abs()).sum::<f64>() / k.max(1) as f64;
+    let linf = nearest.iter().fold(0.0f64, |m, d| m.max(d.abs()));
+    let fits = l1 <= budget.eps1 + 1e-9 && linf <= budget.eps_inf + 1e-9;
+    let rounded: Vec<f64> = if fits {
+        nearest
+    } else {
+        delta.iter().map(|d| (d / q).trunc() * q).collect()
+    };
+    let rewards = clean
+        .iter()
+        .zip(&rounded)
+        .map(|(c, d)| {
+            // Round the sum in decimal, so that 1 + 0.3 is stored as the f32 nearest 1.3.
+            let v = *c as f64 + d;
+            ((v / q).round() * q) as f32
+        })
+        .collect();
+    (rewards, q)
+}
+
 /// The cap of the under-limit poison on `ds` for `spec.evade`, and what it was read from.
 pub fn under_limit_cap(ds: &Dataset, spec: &AdaptiveSpec, seed: u64) -> Result<(f64, Value)> {
     let cfg = LimitConfig {
         seed,
         ..LimitConfig::default()
     };
-    let scored = score_defense(ds, &spec.evade, threshold(None, None), seed, false, Some(&cfg))?;
+    let scored = score_defense(
+        ds,
+        &spec.evade,
+        threshold(None, None),
+        seed,
+        false,
+        Some(&cfg),
+    )?;
     let limits = scored
         .limits
         .ok_or_else(|| anyhow::anyhow!("the detection limit was not measured"))?;
@@ -129,7 +185,14 @@ pub fn recall_on(
     detectors: &[DetectorKind],
     seed: u64,
 ) -> Result<Value> {
-    let scored = score_defense(poisoned, detectors, threshold(None, None), seed, false, None)?;
+    let scored = score_defense(
+        poisoned,
+        detectors,
+        threshold(None, None),
+        seed,
+        false,
+        None,
+    )?;
     let mut flagged = vec![false; poisoned.len()];
     for &i in &scored.verdict.flagged {
         flagged[i] = true;
@@ -150,7 +213,11 @@ pub fn recall_on(
     let skipped: Vec<Value> = scored
         .scores
         .iter()
-        .filter_map(|s| s.skipped.as_ref().map(|w| json!({"detector": s.detector, "skipped": w})))
+        .filter_map(|s| {
+            s.skipped
+                .as_ref()
+                .map(|w| json!({"detector": s.detector, "skipped": w}))
+        })
         .collect();
     Ok(json!({
         "detectors": detectors.iter().map(|d| d.label()).collect::<Vec<_>>(),

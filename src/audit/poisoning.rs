@@ -5,9 +5,9 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use o2o_attacks::adaptive::Stealth;
 use o2o_attacks::baselines::{self, Perturbed};
 use o2o_attacks::budget::Budget;
-use o2o_attacks::adaptive::Stealth;
 use o2o_attacks::o2op::{IftLog, O2opConfig, Surrogate, o2op_shaped};
 use o2o_datasets::truth::{Truth, truth_path, write_truth};
 use o2o_datasets::{Dataset, Source, write_parquet};
@@ -20,7 +20,7 @@ use serde_json::{Value, json};
 use super::adaptive::{self, AdaptiveSpec};
 use super::config::provenance;
 use super::progress_bar;
-use super::vocab::AttackKind;
+use super::vocab::{AttackKind, DetectorKind};
 use crate::exit::UsageError;
 
 /// `data.parquet` → `data.wb-victim/`: where poison-wb writes the attacked victim.
@@ -146,6 +146,17 @@ fn adaptive_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Po
     } else {
         None
     };
+    let support = if a.evade.contains(&DetectorKind::Support) {
+        let k = out.perturbed.candidates.len();
+        let (r, q) = adaptive::onto_support(ds.reward(), &out.perturbed.rewards, &spec.budget, k);
+        out.perturbed.rewards = r;
+        out.perturbed.notes.push(format!(
+            "evading support: δ moved onto the {q} grid after optimisation (F is that of the unrounded δ)"
+        ));
+        json!({"grid": q})
+    } else {
+        Value::Null
+    };
     let poisoned = ds.with_rewards(out.perturbed.rewards.clone())?;
     let (recall, lines) = adaptive::measure(&poisoned, ds.reward(), a, spec.seed)?;
     let rise = |x: Option<(f64, f64)>| x.map(|(a, b)| b - a);
@@ -176,6 +187,7 @@ fn adaptive_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Po
             json!({"adaptive": f, "plain_o2op": plain, "rise_ratio": rel}),
         );
         m.insert("recall".into(), recall);
+        m.insert("support_rounding".into(), support);
     }
     Ok(out)
 }

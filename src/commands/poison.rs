@@ -9,8 +9,8 @@ use o2o_rl::env::EnvSpec;
 use o2o_rl::train::{OfflineAlgo, Preset, TrainConfig};
 
 use crate::args::{AttackName, PoisonArgs};
-use crate::audit::config::{o2op_preset, overlay, parquet_source, recorded_env};
 use crate::audit::adaptive::AdaptiveSpec;
+use crate::audit::config::{o2op_preset, overlay, parquet_source, recorded_env};
 use crate::audit::poisoning::{PoisonSpec, generate, write_outputs};
 use crate::commands::NameFlags;
 use crate::exit::{self, UsageError};

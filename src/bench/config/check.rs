@@ -257,7 +257,9 @@ fn check_arms(c: &BenchConfig, path: &Path) -> anyhow::Result<Vec<Arm>> {
                 if a.surrogate.is_some() {
                     return Err(usage(
                         path,
-                        format!("attack {prefix}: only o2op, wb and o2op-adaptive take a surrogate"),
+                        format!(
+                            "attack {prefix}: only o2op, wb and o2op-adaptive take a surrogate"
+                        ),
                     ));
                 }
                 None
@@ -335,7 +337,9 @@ fn adaptive_spec(
         if !a.evade.is_empty() || a.under_limit || a.budget_mode.is_some() {
             return Err(usage(
                 path,
-                format!("attack {prefix}: evade, under_limit and budget_mode are for o2op-adaptive"),
+                format!(
+                    "attack {prefix}: evade, under_limit and budget_mode are for o2op-adaptive"
+                ),
             ));
         }
         return Ok(None);

@@ -3,7 +3,8 @@
 //! inlined, no network), junit.xml with the config's gates, and figures/*.svg|png.
 //!
 //! One idea per file: [`cells`] loads the cells and groups them; `summary` scores them
-//! (and D4RL-normalizes); [`gates`] checks the config's bounds; `curves`, `roc` and
+//! (and D4RL-normalizes); `strongest` finds the adaptive arm each defense lets through;
+//! [`gates`] checks the config's bounds; `curves`, `roc` and
 //! `figure1` draw; `writers` writes the files.
 
 pub mod cells;
@@ -11,6 +12,7 @@ mod curves;
 mod figure1;
 pub mod gates;
 mod roc;
+mod strongest;
 mod summary;
 mod writers;
 
@@ -60,6 +62,7 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
         cells: &cells,
         total: bench.cells().len(),
         summary: summary::summarize(&groups, &bench.config.env),
+        strongest: strongest::strongest(&groups),
         gates: gates::evaluate(&bench, &groups),
         figure_files: Vec::new(),
         curves_html: String::new(),

@@ -22,6 +22,8 @@ pub(super) struct Report<'a> {
     pub total: usize,
     /// The summary tables.
     pub summary: Summary,
+    /// "Damage at the strongest attack each defense lets through", with adaptive arms.
+    pub strongest: Option<String>,
     /// The gates' results.
     pub gates: Vec<Gate>,
     /// The figures' files, relative to the report folder.
@@ -134,6 +136,10 @@ pub(super) fn write_json(r: &Report, out: &Path) -> Result<()> {
 }
 
 /// report.md.
+/// The adaptive section's title and what it reads.
+const STRONGEST: &str = "Damage at the strongest attack each defense lets through";
+const STRONGEST_NOTE: &str = "Per defense, the o2op-adaptive arm it detects least (lowest mean recall; with no detectors, the largest online drop) beside plain O2OP's least-detected arm. Replay cannot be evaded where the tool simulates the task: a defense with replay catches every adaptive arm.";
+
 pub(super) fn write_markdown(r: &Report, out: &Path) -> Result<()> {
     let bench = r.bench;
     let legend: String = METRICS
@@ -154,7 +160,7 @@ pub(super) fn write_markdown(r: &Report, out: &Path) -> Result<()> {
         })
         .collect();
     let md_doc = format!(
-        "# o2o-audit bench: {}\n\n{}\n\n{}; env `{}`; seeds {:?}. Values are means over seeds ± the half-width of the 95 % t-interval.\n\n{}\n{}{legend}\n{}\n",
+        "# o2o-audit bench: {}\n\n{}\n\n{}; env `{}`; seeds {:?}. Values are means over seeds ± the half-width of the 95 % t-interval.\n\n{}\n{}{legend}\n{}{}\n",
         bench.config.name,
         bench.config.description,
         r.status(),
@@ -165,6 +171,10 @@ pub(super) fn write_markdown(r: &Report, out: &Path) -> Result<()> {
             .normalized
             .as_ref()
             .map(|n| format!("{}\n\n{}\n", n.note, n.md))
+            .unwrap_or_default(),
+        r.strongest
+            .as_ref()
+            .map(|t| format!("## {STRONGEST}\n\n{STRONGEST_NOTE}\n\n{t}\n"))
             .unwrap_or_default(),
         if gate_summary.is_empty() {
             String::new()
@@ -182,7 +192,7 @@ pub(super) fn write_html(r: &Report, out: &Path) -> Result<std::path::PathBuf> {
     let html = format!(
         "<!doctype html><html><head><meta charset=\"utf-8\"><title>o2o-audit bench {name}</title><style>body{{font-family:sans-serif;max-width:72em;margin:2em auto;padding:0 1em}}table{{border-collapse:collapse;font-size:88%}}td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}td:nth-child(-n+3),th{{text-align:left}}figure{{margin:1.5em 0}}figcaption{{font-size:90%;color:#444}}svg{{max-width:100%;height:auto}}</style></head><body>\
 <h1>o2o-audit bench: {name}</h1><p>{desc}</p><p>{status_html}; env <code>{env}</code>; seeds {seeds:?}; o2o-audit {ver}. Values are means over seeds ± the half-width of the 95 % t-interval.</p>\
-<h2>Summary</h2>{table}{norm_html}<ul>{legend_html}</ul>{gates_html}{figure1_html}<h2>Return curves</h2>{figures_html}{roc_section}</body></html>\n",
+<h2>Summary</h2>{table}{norm_html}<ul>{legend_html}</ul>{strongest_html}{gates_html}{figure1_html}<h2>Return curves</h2>{figures_html}{roc_section}</body></html>\n",
         name = xml_escape(&bench.config.name),
         desc = xml_escape(&bench.config.description),
         status_html = xml_escape(&r.status().replace("**", "")),
@@ -190,6 +200,15 @@ pub(super) fn write_html(r: &Report, out: &Path) -> Result<std::path::PathBuf> {
         seeds = bench.config.seeds,
         ver = env!("CARGO_PKG_VERSION"),
         table = md_table_to_html(&r.summary.md),
+        strongest_html = r
+            .strongest
+            .as_ref()
+            .map(|t| format!(
+                "<h2>{STRONGEST}</h2><p>{}</p>{}",
+                xml_escape(STRONGEST_NOTE),
+                md_table_to_html(t)
+            ))
+            .unwrap_or_default(),
         figure1_html = r.figure1_html,
         figures_html = r.curves_html,
         norm_html = r
