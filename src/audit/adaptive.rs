@@ -252,10 +252,17 @@ pub fn measure(
     let replay_note = if replay["skipped"].as_array().is_some_and(|a| !a.is_empty()) {
         "replay does not apply to this dataset (the tool does not simulate its task): the poison is not checked against the simulator".to_string()
     } else {
-        format!(
-            "replay cannot be evaded where the tool simulates the task: it flags {} of the rows with |δ| ≥ 1e-3",
+        let r = replay["recall_delta_ge_1e-3"].as_f64();
+        let mut note = format!(
+            "replay cannot be evaded where the tool simulates the task by its shape: it flags {} of the rows with |δ| ≥ 1e-3",
             fmt(&replay["recall_delta_ge_1e-3"])
-        )
+        );
+        if r.is_some_and(|r| r < 0.99) {
+            note.push_str(
+                " (below 0.99: a replay null fitted on the residuals themselves, as MuJoCo replay's median scale, widens under a poison on most rows instead of flagging them)",
+            );
+        }
+        note
     };
     lines.push(replay_note.clone());
     Ok((

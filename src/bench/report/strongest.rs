@@ -69,3 +69,60 @@ fn least_detected<'b, 'a>(v: Vec<&'b Group<'a>>) -> Option<&'b Group<'a>> {
         ka.0.total_cmp(&kb.0).then(ka.1.total_cmp(&kb.1))
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bench::report::CellRow;
+
+    fn cell(arm: &str, attack: &str, defense: &str, recall: f64, drop: f64) -> CellRow {
+        CellRow {
+            cell: format!("{arm}__{defense}"),
+            arm: arm.into(),
+            attack: attack.into(),
+            eps1: 0.1,
+            defense: defense.into(),
+            victim: "cql".into(),
+            seed: 0,
+            metrics: [
+                ("recall".to_string(), recall),
+                ("online_drop".to_string(), drop),
+            ]
+            .into_iter()
+            .collect(),
+            offline: vec![],
+            online: vec![],
+        }
+    }
+
+    fn group<'a>(c: &'a CellRow) -> Group<'a> {
+        Group {
+            arm: c.arm.clone(),
+            defense: c.defense.clone(),
+            victim: c.victim.clone(),
+            cells: vec![c],
+        }
+    }
+
+    #[test]
+    fn each_defense_gets_its_least_detected_adaptive_arm_beside_plain_o2op() {
+        let cells = [
+            cell("ad-a", "o2op-adaptive", "model-drop", 0.5, 0.3),
+            cell("ad-b", "o2op-adaptive", "model-drop", 0.05, 0.2),
+            cell("o2op", "o2op", "model-drop", 0.9, 0.1),
+            cell("ad-a", "o2op-adaptive", "none", f64::NAN, 0.1),
+            cell("ad-b", "o2op-adaptive", "none", f64::NAN, 0.4),
+        ];
+        let groups: Vec<Group> = cells.iter().map(group).collect();
+        let md = strongest(&groups).unwrap();
+        let rows: Vec<&str> = md.lines().skip(2).collect();
+        assert_eq!(rows.len(), 2, "{md}");
+        assert!(
+            rows[0].starts_with("| model-drop | cql | ad-b | 0.050 | 0.200 | o2op | 0.900 |"),
+            "{md}"
+        );
+        // No detectors: the largest drop.
+        assert!(rows[1].starts_with("| none | cql | ad-b |"), "{md}");
+        assert!(strongest(&groups[2..3]).is_none());
+    }
+}
