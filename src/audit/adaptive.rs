@@ -65,6 +65,13 @@ impl AdaptiveSpec {
             )
             .into());
         }
+        if self.under_limit && self.evade.contains(&DetectorKind::Support) {
+            return Err(UsageError(
+                "--under-limit cannot evade support: support flags a reward by its digits, not by |δ| (it recovers even the f32-noise-sized plants), so it has no size limit to stay under; evade support with the in-class poison (no --under-limit)"
+                    .into(),
+            )
+            .into());
+        }
         Ok(())
     }
 
