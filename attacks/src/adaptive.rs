@@ -106,7 +106,7 @@ fn excess(delta: &[f64], budget: &Budget, k: usize) -> f64 {
 impl InClass {
     /// The parametrisation over `basis` (row-major `[k, p]`, one row per candidate), φ = 0.
     pub fn new(basis: &[f64], p: usize, mode: BudgetMode) -> Result<InClass> {
-        if p == 0 || basis.len() % p != 0 || basis.is_empty() {
+        if p == 0 || !basis.len().is_multiple_of(p) || basis.is_empty() {
             return Err(AttackError::Config(
                 "in-class poison: the basis must have rows of p ≥ 1 columns".into(),
             ));
@@ -145,10 +145,11 @@ impl InClass {
     /// ε∞ the largest δ moves, as O2OP's `normalized` optimiser), then the budget;
     /// returns the new δ, which lies in the class and inside `budget`.
     ///
-    /// The direction is the in-class least-squares fit of dF/dδ, (ΦᵀΦ)⁻¹Φᵀ·dF/dδ =
-    /// (ΦᵀΦ)⁻¹·dF/dφ: the steepest ascent of F in δ's Euclidean metric restricted to
-    /// the class (a preconditioned step on φ, so the conditioning of Φ's columns does not
-    /// set the speed of each).
+    /// The direction is the in-class ridge least-squares fit of dF/dδ,
+    /// (ΦᵀΦ + λI)⁻¹Φᵀ·dF/dδ = (ΦᵀΦ + λI)⁻¹·dF/dφ: the steepest ascent of F in δ's
+    /// Euclidean metric restricted to the class (a preconditioned step on φ, so that the
+    /// scaling of Φ's columns does not set the speed of each), damped by the detector's
+    /// own ridge λ along the directions that ridge would not absorb.
     pub fn step(&mut self, grad: &[f64], eta: f64, budget: &Budget) -> Result<Vec<f64>> {
         let k = grad.len();
         let mut dir = self.fit(grad)?;
