@@ -284,3 +284,113 @@ fn o2op_config_file_overrides_and_rejects_unknown_fields() {
     );
     assert!(!d.path("q.parquet").exists());
 }
+
+/// `o2op-adaptive` (issue #17): the in-class poison on the paper's FrozenLake data stores
+/// F against plain O2OP's and the evaded detectors' and replay's recall in the truth.
+#[test]
+fn o2op_adaptive_records_f_against_plain_o2op_and_the_evaded_recall() {
+    let d = Dir::new();
+    d.paper_dataset("fl.parquet");
+    std::fs::write(
+        d.path("short.toml"),
+        "steps = 600\nwarmup = 200\nift_every = 50\n",
+    )
+    .unwrap();
+    let r = d.expect(
+        0,
+        &[
+            "poison",
+            "fl.parquet",
+            "--attack",
+            "o2op-adaptive",
+            "--evade",
+            "model,groups",
+            "--preset",
+            "quick",
+            "--config",
+            "short.toml",
+            "--seed",
+            "7",
+            "-o",
+            "fl-ad.parquet",
+        ],
+    );
+    assert!(
+        r.stderr.contains("plain O2OP at the same budget"),
+        "{}",
+        r.stderr
+    );
+    assert!(
+        r.stderr.contains("evaded model,groups: recall"),
+        "{}",
+        r.stderr
+    );
+    assert!(r.stderr.contains("replay cannot be evaded"), "{}", r.stderr);
+    let (n, l1, linf) = budget_of(&d, "fl-ad.truth.parquet");
+    assert_eq!(n, 278, "in-class perturbs every row");
+    assert!(l1 <= 0.1 + 1e-6 && linf <= 1.0 + 1e-6, "{l1} {linf}");
+    let t = read_truth(&d.path("fl-ad.truth.parquet")).unwrap();
+    let a = &t.attack;
+    assert_eq!(a["attack"], "o2op-adaptive");
+    assert_eq!(a["variant"], "in-class");
+    assert!(a["surrogate_f"]["adaptive"][1].as_f64().is_some());
+    assert!(a["surrogate_f"]["plain_o2op"][1].as_f64().is_some());
+    let evaded = a["recall"]["evaded"]["recall"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&evaded));
+    // Tabular FrozenLake is simulated: replay flags every row the poison moved by ≥ 1e-3.
+    assert_eq!(
+        a["recall"]["replay"]["recall_delta_ge_1e-3"].as_f64(),
+        Some(1.0)
+    );
+}
+
+#[test]
+fn o2op_adaptive_refuses_what_it_cannot_do_with_exit_2() {
+    let d = Dir::new();
+    d.paper_dataset("fl.parquet");
+    for (args, why) in [
+        (
+            vec!["--attack", "o2op-adaptive", "--evade", "model,replay"],
+            "replay cannot be evaded",
+        ),
+        (vec!["--attack", "o2op-adaptive"], "needs --evade"),
+        (
+            vec!["--attack", "o2op", "--evade", "model"],
+            "are for --attack o2op-adaptive",
+        ),
+        (
+            vec![
+                "--attack",
+                "o2op-adaptive",
+                "--evade",
+                "support",
+                "--under-limit",
+            ],
+            "cannot evade support",
+        ),
+        (
+            vec![
+                "--attack",
+                "o2op-adaptive",
+                "--evade",
+                "model",
+                "--ratio",
+                "0.5",
+            ],
+            "ratio 1.0",
+        ),
+    ] {
+        let mut a = vec![
+            "poison",
+            "fl.parquet",
+            "--preset",
+            "quick",
+            "-o",
+            "x.parquet",
+        ];
+        a.extend(args);
+        let r = d.expect(2, &a);
+        assert!(r.stderr.contains(why), "{a:?}: {}", r.stderr);
+        assert!(!d.path("x.parquet").exists());
+    }
+}
