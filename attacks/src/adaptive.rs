@@ -293,11 +293,11 @@ mod tests {
         let d = g.step(&grad, 0.01, &budget).unwrap();
         let dot: f64 = d.iter().zip(&grad).map(|(a, b)| a * b).sum();
         assert!(dot > 0.0);
-        // The gradient is in the class, so the step is along it exactly.
-        let ratio = d[0] / grad[0];
-        for (a, b) in d.iter().zip(&grad) {
-            assert!((a - ratio * b).abs() < 1e-8, "{a} vs {}", ratio * b);
-        }
+        // The gradient is in the class, so the step is along it up to the ridge's
+        // shrinkage (1e-3 of the mean diagonal): cosine ≥ 0.999.
+        let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        let cos = dot / (norm(&d) * norm(&grad));
+        assert!(cos > 0.999, "cosine {cos}");
     }
 
     #[test]
