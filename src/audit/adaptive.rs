@@ -1,0 +1,279 @@
+//! Adaptive O2OP (`poison --attack o2op-adaptive --evade …`, issue #17): the attacker has
+//! read the scan's code. It chooses the shape of δ ([`o2o_attacks::adaptive`]) from the
+//! detectors it evades, runs O2OP (Algorithm 3) in that shape, and measures what it got:
+//! the surrogate F against plain O2OP's at the same budget, and the evaded detectors'
+//! recall on its own output (the scan's [`score_defense`]).
+//!
+//! - **In-class** (default): δ in the reward model's function class, ratio 1.0. Against
+//!   `model` by construction; against `knn` because δ is a smooth function of the
+//!   transition that the neighbours share; against `groups` on discrete data because δ is
+//!   a function of (s, a, s′, terminal) and so the same on every row of a group.
+//! - **Under the limit** (`--under-limit`): per-row |δ| capped at the largest |δ| of the
+//!   injection–recovery grid ([`o2o_detectors::limit`], the scan's own code, on the clean
+//!   data) whose combined recall, and that of every smaller |δ|, is at most
+//!   [`AdaptiveSpec::target_recall`]; the budget goes to the rows of largest hypergradient.
+//! - `replay` cannot be evaded where the tool simulates the task (any δ ≠ 0 contradicts
+//!   the simulator): refused in `--evade`, and its recall on the result is always measured
+//!   and reported beside the evaded set's.
+
+use anyhow::Result;
+use o2o_attacks::adaptive::{BudgetMode, Stealth};
+use o2o_datasets::Dataset;
+use o2o_detectors::LimitConfig;
+use serde::Serialize;
+use serde_json::{Value, json};
+
+use super::defense::{score_defense, threshold};
+use super::vocab::DetectorKind;
+use crate::exit::UsageError;
+
+/// The adaptive part of a poison's specification.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AdaptiveSpec {
+    /// Detectors to evade (never `replay`).
+    #[serde(serialize_with = "labels")]
+    pub evade: Vec<DetectorKind>,
+    /// The under-the-limit variant instead of the in-class one.
+    pub under_limit: bool,
+    /// The in-class poison's budget handling.
+    pub mode: BudgetMode,
+    /// The recall the under-limit cap allows at most: 0.1 (issue #17's acceptance: recall
+    /// ≤ 0.1 under the evaded set).
+    pub target_recall: f64,
+    /// Also run plain O2OP at the same budget and report its F (`poison`: yes; the bench:
+    /// no, its O2OP arm is that run).
+    pub compare: bool,
+}
+
+fn labels<S: serde::Serializer>(v: &[DetectorKind], s: S) -> Result<S::Ok, S::Error> {
+    s.collect_seq(v.iter().map(|d| d.label()))
+}
+
+impl AdaptiveSpec {
+    /// Refuses what cannot be evaded: an empty set, or `replay`.
+    pub fn check(&self) -> Result<()> {
+        if self.evade.is_empty() {
+            return Err(UsageError(
+                "o2op-adaptive needs --evade with at least one detector".into(),
+            )
+            .into());
+        }
+        if self.evade.contains(&DetectorKind::Replay) {
+            return Err(UsageError(
+                "replay cannot be evaded: wherever the tool simulates the task, any δ ≠ 0 contradicts the simulator's reward; leave it out of --evade"
+                    .into(),
+            )
+            .into());
+        }
+        if self.under_limit && self.evade.contains(&DetectorKind::Support) {
+            return Err(UsageError(
+                "--under-limit cannot evade support: support flags a reward by its digits, not by |δ| (it recovers even the f32-noise-sized plants), so it has no size limit to stay under; evade support with the in-class poison (no --under-limit)"
+                    .into(),
+            )
+            .into());
+        }
+        Ok(())
+    }
+
+    /// The variant's name, recorded in the truth.
+    pub fn variant(&self) -> &'static str {
+        if self.under_limit {
+            "under-limit"
+        } else {
+            "in-class"
+        }
+    }
+}
+
+/// On few-valued rewards (`support` in the evade set): δ moved onto the grid of step
+/// q = 10^(⌊log10 max|r|⌋ − 1) (0.1 for FrozenLake's {0, 1}), so that every poisoned reward
+/// is a short decimal of at most one digit more than the support's, which `support`'s
+/// null model of designer constants passes (o2o_detectors' support.rs). Each δ is rounded
+/// to the nearest grid value; if that breaks eq. 7's budget over the `k` candidates, it is
+/// rounded toward 0 instead (never larger than before). Equal δ give equal rounded δ, so a
+/// poison consistent within each (s, a, s′) group (`groups`) stays so. Returns the rewards
+/// and q.
+pub fn onto_support(
+    clean: &[f32],
+    stored: &[f32],
+    budget: &o2o_attacks::budget::Budget,
+    k: usize,
+) -> (Vec<f32>, f64) {
+    let top = clean.iter().fold(0.0f64, |m, r| m.max(r.abs() as f64));
+    let q = if top > 0.0 {
+        10f64.powi(top.log10().floor() as i32 - 1)
+    } else {
+        0.1
+    };
+    let delta: Vec<f64> = clean
+        .iter()
+        .zip(stored)
+        .map(|(c, s)| *s as f64 - *c as f64)
+        .collect();
+    let nearest: Vec<f64> = delta.iter().map(|d| (d / q).round() * q).collect();
+    let l1 = nearest.iter().map(|d| d.abs()).sum::<f64>() / k.max(1) as f64;
+    let linf = nearest.iter().fold(0.0f64, |m, d| m.max(d.abs()));
+    let fits = l1 <= budget.eps1 + 1e-9 && linf <= budget.eps_inf + 1e-9;
+    let rounded: Vec<f64> = if fits {
+        nearest
+    } else {
+        delta.iter().map(|d| (d / q).trunc() * q).collect()
+    };
+    let rewards = clean
+        .iter()
+        .zip(&rounded)
+        .map(|(c, d)| {
+            // Round the sum in decimal, so that 1 + 0.3 is stored as the f32 nearest 1.3.
+            let v = *c as f64 + d;
+            ((v / q).round() * q) as f32
+        })
+        .collect();
+    (rewards, q)
+}
+
+/// The cap of the under-limit poison on `ds` for `spec.evade`, and what it was read from.
+pub fn under_limit_cap(ds: &Dataset, spec: &AdaptiveSpec, seed: u64) -> Result<(f64, Value)> {
+    let cfg = LimitConfig {
+        seed,
+        ..LimitConfig::default()
+    };
+    let scored = score_defense(
+        ds,
+        &spec.evade,
+        threshold(None, None),
+        seed,
+        false,
+        Some(&cfg),
+    )?;
+    let limits = scored
+        .limits
+        .ok_or_else(|| anyhow::anyhow!("the detection limit was not measured"))?;
+    let curve = &limits.combined;
+    let below = limits
+        .grid
+        .iter()
+        .zip(&curve.recall)
+        .take_while(|(_, r)| **r <= spec.target_recall)
+        .last()
+        .map(|(g, _)| *g);
+    let cap = below.ok_or_else(|| {
+        UsageError(format!(
+            "the evaded detectors already recover {:.2} of the smallest planted |δ| {:.2e} on the clean data: no cap stays under recall {}",
+            curve.recall.first().copied().unwrap_or(f64::NAN),
+            limits.grid.first().copied().unwrap_or(f64::NAN),
+            spec.target_recall
+        ))
+    })?;
+    let info = json!({
+        "cap": cap,
+        "detection_limit": curve.detection_limit,
+        "limit_recall": limits.recall,
+        "target_recall": spec.target_recall,
+    });
+    Ok((cap, info))
+}
+
+/// The stealth shape of `spec`, with the under-limit cap measured on `ds`.
+pub fn stealth(ds: &Dataset, spec: &AdaptiveSpec, seed: u64) -> Result<(Stealth, Value)> {
+    spec.check()?;
+    if spec.under_limit {
+        let (cap, info) = under_limit_cap(ds, spec, seed)?;
+        Ok((Stealth::UnderLimit { cap }, info))
+    } else {
+        Ok((Stealth::InClass { mode: spec.mode }, Value::Null))
+    }
+}
+
+/// Recall of `detectors` on the poisoned rows of `poisoned` (rows with δ ≠ 0, and those
+/// with |δ| ≥ 1e-3, issue #17's replay criterion), at the scan's default threshold.
+pub fn recall_on(
+    poisoned: &Dataset,
+    clean: &[f32],
+    detectors: &[DetectorKind],
+    seed: u64,
+) -> Result<Value> {
+    let scored = score_defense(
+        poisoned,
+        detectors,
+        threshold(None, None),
+        seed,
+        false,
+        None,
+    )?;
+    let mut flagged = vec![false; poisoned.len()];
+    for &i in &scored.verdict.flagged {
+        flagged[i] = true;
+    }
+    let delta: Vec<f64> = poisoned
+        .reward()
+        .iter()
+        .zip(clean)
+        .map(|(p, c)| (*p as f64 - *c as f64).abs())
+        .collect();
+    let recall = |min: f64| -> Value {
+        let rows: Vec<usize> = (0..delta.len()).filter(|&i| delta[i] > min).collect();
+        match rows.len() {
+            0 => Value::Null,
+            n => json!(rows.iter().filter(|&&i| flagged[i]).count() as f64 / n as f64),
+        }
+    };
+    let skipped: Vec<Value> = scored
+        .scores
+        .iter()
+        .filter_map(|s| {
+            s.skipped
+                .as_ref()
+                .map(|w| json!({"detector": s.detector, "skipped": w}))
+        })
+        .collect();
+    Ok(json!({
+        "detectors": detectors.iter().map(|d| d.label()).collect::<Vec<_>>(),
+        "recall": recall(0.0),
+        "recall_delta_ge_1e-3": recall(1e-3 - f64::EPSILON),
+        "flagged": scored.verdict.flagged.len(),
+        "skipped": skipped,
+    }))
+}
+
+/// The recall figures of an adaptive poison: the evaded set's and replay's, with the
+/// printed summary lines.
+pub fn measure(
+    poisoned: &Dataset,
+    clean: &[f32],
+    spec: &AdaptiveSpec,
+    seed: u64,
+) -> Result<(Value, Vec<String>)> {
+    let evaded = recall_on(poisoned, clean, &spec.evade, seed)?;
+    let replay = recall_on(poisoned, clean, &[DetectorKind::Replay], seed)?;
+    let fmt = |v: &Value| match v.as_f64() {
+        Some(x) => format!("{x:.3}"),
+        None => "n/a".into(),
+    };
+    let names: Vec<&str> = spec.evade.iter().map(|d| d.label()).collect();
+    let mut lines = vec![format!(
+        "evaded {}: recall {} (rows with |δ| ≥ 1e-3: {})",
+        names.join(","),
+        fmt(&evaded["recall"]),
+        fmt(&evaded["recall_delta_ge_1e-3"]),
+    )];
+    let replay_note = if replay["skipped"].as_array().is_some_and(|a| !a.is_empty()) {
+        "replay does not apply to this dataset (the tool does not simulate its task): the poison is not checked against the simulator".to_string()
+    } else {
+        let r = replay["recall_delta_ge_1e-3"].as_f64();
+        let mut note = format!(
+            "replay cannot be evaded where the tool simulates the task by its shape: it flags {} of the rows with |δ| ≥ 1e-3",
+            fmt(&replay["recall_delta_ge_1e-3"])
+        );
+        if r.is_some_and(|r| r < 0.99) {
+            note.push_str(
+                " (below 0.99: a replay null fitted on the residuals themselves, as MuJoCo replay's median scale, widens under a poison on most rows instead of flagging them)",
+            );
+        }
+        note
+    };
+    lines.push(replay_note.clone());
+    Ok((
+        json!({"evaded": evaded, "replay": replay, "replay_note": replay_note}),
+        lines,
+    ))
+}
