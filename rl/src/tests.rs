@@ -269,3 +269,19 @@ fn bad_configs_are_refused() {
         ));
     }
 }
+
+#[test]
+fn an_empty_dataset_is_refused_not_sampled() {
+    // A bench defense that drops every row used to reach `Replay::sample` and panic on
+    // an empty range.
+    let ds = crate::collect::paper_frozenlake(0).unwrap();
+    let meta = ds.meta().clone();
+    let cols = o2o_datasets::Columns::with_capacity(&meta.observation_space, &meta.action_space, 0);
+    let empty = o2o_datasets::Dataset::from_columns(cols, meta).unwrap();
+    assert!(empty.is_empty());
+    match crate::replay::Replay::from_dataset(&empty) {
+        Err(RlError::Config(m)) => assert!(m.contains("no rows"), "{m}"),
+        Err(e) => panic!("wrong error: {e}"),
+        Ok(_) => panic!("an empty dataset was accepted"),
+    }
+}

@@ -151,6 +151,17 @@ pub(super) fn run_cell(
         detection = d;
         ds
     };
+    if train_data.is_empty() {
+        // The defense rejected every row (e.g. `drop` on a poison that touches every row):
+        // there is nothing to train a victim on, so the cell has no figures to report.
+        anyhow::bail!(
+            "cell {}: defense {} flagged and dropped all {n} rows, so no victim can be \
+             trained; give the defense `remedy = \"model\"` (or \"shift\") instead of \
+             drop, or a smaller `fdr`",
+            cell.id,
+            def.name
+        );
+    }
     let run = res.run(&cell.id);
     if run.exists() {
         std::fs::remove_dir_all(&run).with_context(|| format!("removing {}", run.display()))?;
