@@ -1,35 +1,78 @@
 //! The robust linear part of the reward model: a Huber regression on [x, x², 1] by
 //! iteratively reweighted ridge least squares.
 
-/// Huber regression of `y` on `[x, 1]` over the rows `idx` by iteratively reweighted
-/// ridge least squares (weights min(1, δ/|e|), 10 rounds from ordinary least squares;
-/// ridge 1e-3 of the mean diagonal keeps collinear one-hot columns solvable). Returns the
-/// d + 1 coefficients, intercept last.
-pub(crate) fn huber_linear(x: &[f32], d: usize, y: &[f32], idx: &[usize], delta: f64) -> Vec<f64> {
+/// The Huber δ of [`huber_linear`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum HuberDelta {
+    /// A fixed δ in the targets' units; 10 rounds.
+    Fixed(f64),
+    /// δ = 1.345 σ̂ with σ̂ = 1.4826 · the median |e| of the previous round, at least
+    /// `floor`: the usual Huber tuning (95 % efficiency at the normal; Holland & Welsch
+    /// 1977) with a MAD scale, for fits whose clean residuals are orders of magnitude below
+    /// any fixed δ, so that a poison is an outlier however small; 10 rounds, as for Fixed
+    /// (measured: the same recall and limits as 20 rounds on random Hopper-v5 and
+    /// poisoned Walker2d-v5). The floor must stay above the fit's own
+    /// numerical error: a δ below it down-weights the rare rows the fit is least sure of
+    /// and the fit leaves them further still (measured on 21 788 random Hopper-v5 rows:
+    /// floored at the float32 noise, 85 clean residuals above 1e-5, the largest 4.9e-4).
+    Mad {
+        /// The smallest δ, in the targets' units.
+        floor: f64,
+    },
+}
+
+/// Huber regression of `y` on `[x, x², 1]` over the rows `idx` by iteratively reweighted
+/// ridge least squares (weights min(1, δ/|e|), from ordinary least squares; a ridge of
+/// `ridge` times the mean diagonal keeps collinear columns solvable). Returns the 2d + 1
+/// coefficients, intercept last.
+pub(crate) fn huber_linear(
+    x: &[f32],
+    d: usize,
+    y: &[f32],
+    idx: &[usize],
+    delta: HuberDelta,
+    ridge: f64,
+) -> Vec<f64> {
+    let rounds = match delta {
+        HuberDelta::Fixed(_) => 10,
+        HuberDelta::Mad { .. } => 10,
+    };
     let p = 2 * d + 1;
     let mut w = vec![1.0f64; idx.len()];
     let mut beta = vec![0.0f64; p];
-    let row = |i: usize, k: usize| basis(x, d, i, k);
-    for _ in 0..10 {
+    // The basis of every row once (idx.len() × p), not once per product.
+    let rows: Vec<f64> = idx
+        .iter()
+        .flat_map(|&i| (0..p).map(move |k| basis(x, d, i, k)))
+        .collect();
+    for _ in 0..rounds {
         let mut a = vec![0.0f64; p * p];
         let mut b = vec![0.0f64; p];
-        for (&i, &wi) in idx.iter().zip(&w) {
+        for ((&i, &wi), xi) in idx.iter().zip(&w).zip(rows.chunks_exact(p)) {
             for k in 0..p {
-                let xk = row(i, k) * wi;
+                let xk = xi[k] * wi;
                 b[k] += xk * y[i] as f64;
-                for l in 0..=k {
-                    a[k * p + l] += xk * row(i, l);
+                for (akl, xl) in a[k * p..=k * p + k].iter_mut().zip(&xi[..=k]) {
+                    *akl += xk * xl;
                 }
             }
         }
-        let ridge = 1e-3 * (0..p).map(|k| a[k * p + k]).sum::<f64>() / p as f64 + 1e-12;
+        let ridge = ridge * (0..p).map(|k| a[k * p + k]).sum::<f64>() / p as f64 + 1e-12;
         for k in 0..p {
             a[k * p + k] += ridge;
         }
         beta = cholesky_solve(&mut a, &b, p);
-        for (&i, wi) in idx.iter().zip(w.iter_mut()) {
-            let e = (y[i] as f64 - (0..p).map(|k| beta[k] * row(i, k)).sum::<f64>()).abs();
-            *wi = if e <= delta { 1.0 } else { delta / e };
+        let e: Vec<f64> = idx
+            .iter()
+            .zip(rows.chunks_exact(p))
+            .map(|(&i, xi)| (y[i] as f64 - (0..p).map(|k| beta[k] * xi[k]).sum::<f64>()).abs())
+            .collect();
+        let delta = match delta {
+            HuberDelta::Fixed(v) => v,
+            HuberDelta::Mad { floor } => (1.345 * 1.4826 * crate::stats::median(&e)).max(floor),
+        };
+        for (ei, wi) in e.iter().zip(w.iter_mut()) {
+            *wi = if *ei <= delta { 1.0 } else { delta / ei };
         }
     }
     beta

@@ -36,6 +36,7 @@ mod residual_null;
 mod reward_mlp;
 mod reward_model;
 mod scores;
+mod state_features;
 mod stats;
 mod support;
 mod zscore;

@@ -41,10 +41,11 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::crossfit::cross_fit;
-use crate::huber::{basis, huber_linear};
+use crate::huber::{HuberDelta, basis, huber_linear};
 use crate::limit::{Plant, score_plants};
 use crate::ocsvm::reward_features_f32;
 use crate::residual_null::{CLIPPED, ResidualNull, TERMINAL, noise_floor, regions};
+use crate::state_features::with_displacement;
 use crate::stats::{median, reward_spread};
 use crate::{Detector, DetectorError, Progress, Result, Scores};
 
@@ -56,6 +57,34 @@ fn no_mlp() -> DetectorError {
             .into(),
     )
 }
+
+/// Ridge of the linear map on the row's features, as a fraction of the normal equations'
+/// mean diagonal: 1e-3, which keeps collinear one-hot columns (FrozenLake) solvable.
+const BASE_RIDGE: f64 = 1e-3;
+/// Ridge of the successor-state model: 1e-10, only a guard for a Cholesky of collinear
+/// Box columns (v, v′ and Δqpos). That model fits the reward to float32 noise (≈ 1e-8 of
+/// the spread), and a ridge of 1e-3 shrinks its coefficients by about that fraction of
+/// the reward itself.
+const STATE_RIDGE: f64 = 1e-10;
+/// The smallest Huber δ of the successor-state model, as a fraction of the reward spread:
+/// 1e-5. Its clean least-squares residuals reach 1.3e-6 of the spread on 21 788 random
+/// Hopper-v5 rows (the normal equations' rounding of float32 features; measured with
+/// numpy), so every clean row stays in the quadratic zone; a δ that fell to the float32
+/// noise left 85 clean residuals above 1e-5 (the rows the fit is least sure of were
+/// down-weighted and fitted worse still). Under O2OP (ε1 1, ε∞ 1, 2 %) on random
+/// Walker2d-v5 the poisons then pull the clean residuals to a largest 3.2e-6, against
+/// poisons of 5.5e-3 and more; the former fixed δ of 5 % of the spread let them pull the
+/// clean residuals to 1e-3.
+const STATE_HUBER_FLOOR: f64 = 1e-5;
+/// The smallest Huber δ of the successor-state model, as a fraction of the reward spread:
+/// 1e-5. Its clean least-squares residuals reach 1.3e-6 of the spread on 21 788 random
+/// Hopper-v5 rows (the normal equations' rounding of float32 features; measured with
+/// numpy), so every clean row stays in the quadratic zone; a δ that fell to the float32
+/// noise left 85 clean residuals above 1e-5 (the rows the fit is least sure of were
+/// down-weighted and fitted worse still). Under O2OP (ε1 1, ε∞ 1, 2 %) on random
+/// Walker2d-v5 the poisons then pull the clean residuals to a largest 3.2e-6, against
+/// poisons of 5.5e-3 and more; the former fixed δ of 5 % of the spread let them pull the
+/// clean residuals to 1e-3.
 
 /// Settings of [`RewardModel`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -235,13 +264,30 @@ impl RewardModel {
                 Column::Box { .. } => None,
             })
             .collect();
-        let mut unseen = vec![false; ds.len()];
-        let n = ds.len();
         let (x, d) = reward_features_f32(ds);
-        let r = ds.reward();
-        let rf: Vec<f64> = r.iter().map(|&v| v as f64).collect();
-        let center = median(&rf);
-        let spread = reward_spread(r);
+        let rf: Vec<f64> = ds.reward().iter().map(|&v| v as f64).collect();
+        let scale = (median(&rf), reward_spread(ds.reward()));
+        let fit = (HuberDelta::Fixed(self.huber), BASE_RIDGE);
+        self.fit_rows(&x, d, &rf, scale, &discrete, fit, fixed, progress)
+    }
+
+    /// [`RewardModel::predict_with_coverage`] on a feature matrix `x` (`d` per row) with
+    /// rewards `rf`, rows indexed locally: targets are (r − centre) / spread with
+    /// `scale` = (centre, spread); `discrete` are the Discrete columns of the same rows.
+    #[allow(clippy::too_many_arguments)]
+    fn fit_rows(
+        &self,
+        x: &[f32],
+        d: usize,
+        rf: &[f64],
+        (center, spread): (f64, f64),
+        discrete: &[&[i64]],
+        (delta, ridge): (HuberDelta, f64),
+        fixed: Option<&[usize]>,
+        progress: Progress<'_>,
+    ) -> Result<(Vec<f64>, Vec<bool>)> {
+        let n = rf.len();
+        let mut unseen = vec![false; n];
         let y: Vec<f32> = rf.iter().map(|v| ((v - center) / spread) as f32).collect();
         #[cfg(feature = "train")]
         if self.hidden > 0 {
@@ -251,11 +297,11 @@ impl RewardModel {
         let total = self.folds as u64 * self.steps as u64;
         let linear = |beta: &[f64], i: usize| -> f64 {
             (0..beta.len())
-                .map(|k| beta[k] * basis(&x, d, i, k))
+                .map(|k| beta[k] * basis(x, d, i, k))
                 .sum::<f64>()
         };
         let mut body = |fold: usize, train: &[usize], test: &[usize]| -> Result<Vec<f64>> {
-            for col in &discrete {
+            for col in discrete {
                 let known: HashSet<i64> = train.iter().map(|&i| col[i]).collect();
                 for &i in test {
                     unseen[i] |= !known.contains(&col[i]);
@@ -265,7 +311,7 @@ impl RewardModel {
             // training rows pins them down at a fraction of the cost.
             let stride = train.len().div_ceil(self.max_linear).max(1);
             let lin_rows: Vec<usize> = train.iter().copied().step_by(stride).collect();
-            let beta = huber_linear(&x, d, &y, &lin_rows, self.huber);
+            let beta = huber_linear(x, d, &y, &lin_rows, delta, ridge);
             // A reward model should not extrapolate far beyond the rewards it has seen
             // (an MLP on one-hot inputs can, for transition types absent from the
             // training folds); a quarter of the spread either side leaves room for the
@@ -287,7 +333,7 @@ impl RewardModel {
                 .iter()
                 .map(|&i| (y[i] as f64 - linear(&beta, i)) as f32)
                 .collect();
-            let resid = self.mlp(&x, d, train, &targets, test, &mut rng, &mut |step| {
+            let resid = self.mlp(x, d, train, &targets, test, &mut rng, &mut |step| {
                 progress(fold as u64 * self.steps as u64 + step as u64, total)
             })?;
             progress((fold as u64 + 1) * self.steps as u64, total);
@@ -316,18 +362,65 @@ impl RewardModel {
 
 impl RewardModel {
     /// Out-of-fold predictions, coverage, regions and the calibrated null of a dataset.
+    ///
+    /// With state columns, the rows with a successor row get a second model on the
+    /// features plus the state's displacement over the step
+    /// ([`crate::state_features`]) and a null of their own, fitted on that model's
+    /// residuals; the other rows keep the model and null of the row's features alone.
     fn fit_null(&self, ds: &Dataset, progress: Progress<'_>) -> Result<Fitted> {
         let n = ds.len();
-        let (pred, unseen) = self.predict_with_coverage(ds, None, progress)?;
+        let (mut pred, unseen) = self.predict_with_coverage(ds, None, progress)?;
         let r = ds.reward();
-        let resid: Vec<f64> = (0..n).map(|i| r[i] as f64 - pred[i]).collect();
         let region = regions(ds);
-        let usable: Vec<bool> = unseen.iter().map(|u| !u).collect();
         let discrete = [ds.observation(), ds.action(), ds.next_observation()]
             .iter()
             .any(|c| matches!(c, Column::Discrete(_)));
-        let null = if discrete {
-            let a: Vec<f64> = (0..n)
+        let usable: Vec<bool> = unseen.iter().map(|u| !u).collect();
+        let null = self.null_of(r, &pred, &region, &usable, discrete);
+        let mut by_state = vec![false; n];
+        let mut state_null = None;
+        let (x, d) = reward_features_f32(ds);
+        if let Some((rows, xs, ds_w)) = with_displacement(ds, &x, d)
+            .filter(|(rows, _, _)| !discrete && rows.len() >= self.folds * 4)
+        {
+            let rf: Vec<f64> = rows.iter().map(|&i| r[i] as f64).collect();
+            let all: Vec<f64> = r.iter().map(|&v| v as f64).collect();
+            let scale = (median(&all), reward_spread(r));
+            let fit = (
+                HuberDelta::Mad {
+                    floor: STATE_HUBER_FLOOR,
+                },
+                STATE_RIDGE,
+            );
+            let (p, _) = self.fit_rows(&xs, ds_w, &rf, scale, &[], fit, None, &|_, _| {})?;
+            for (&i, v) in rows.iter().zip(p) {
+                pred[i] = v;
+                by_state[i] = true;
+            }
+            state_null = Some(self.null_of(r, &pred, &region, &by_state, false));
+        }
+        Ok(Fitted {
+            pred,
+            unseen,
+            region,
+            null,
+            state_null,
+            by_state,
+        })
+    }
+
+    /// The null of the residuals r − `pred` over the rows where `usable`.
+    fn null_of(
+        &self,
+        r: &[f32],
+        pred: &[f64],
+        region: &[u8],
+        usable: &[bool],
+        discrete: bool,
+    ) -> ResidualNull {
+        let resid: Vec<f64> = (0..r.len()).map(|i| r[i] as f64 - pred[i]).collect();
+        if discrete {
+            let a: Vec<f64> = (0..r.len())
                 .filter(|&i| usable[i])
                 .map(|i| resid[i].abs())
                 .collect();
@@ -339,19 +432,13 @@ impl RewardModel {
         } else {
             ResidualNull::fit(
                 &resid,
-                &region,
-                &usable,
+                region,
+                usable,
                 noise_floor(r),
                 self.min_region,
                 self.trim_fdr,
             )
-        };
-        Ok(Fitted {
-            pred,
-            unseen,
-            region,
-            null,
-        })
+        }
     }
 
     fn scores(&self, ds: &Dataset, f: &Fitted) -> Scores {
@@ -362,8 +449,9 @@ impl RewardModel {
         for i in (0..n).filter(|&i| !f.unseen[i]) {
             let e = r[i] as f64 - f.pred[i];
             let g = f.region[i];
-            out.score[i] = f.null.z(e, g);
-            out.p_value[i] = f.null.p_value(e, g);
+            let null = f.null_for(i);
+            out.score[i] = null.z(e, g);
+            out.p_value[i] = null.p_value(e, g);
             if out.p_value[i] < 1e-4 {
                 out.reason[i] = Some(format!(
                     "reward {} where a cross-fitted reward model predicts {:.4} ({:.1} residual scales{}; p = {:.1e})",
@@ -398,7 +486,21 @@ struct Fitted {
     pred: Vec<f64>,
     unseen: Vec<bool>,
     region: Vec<u8>,
+    /// The null of the model on the row's own features.
     null: ResidualNull,
+    /// The null of the successor-state model, and which rows it predicted.
+    state_null: Option<ResidualNull>,
+    by_state: Vec<bool>,
+}
+
+impl Fitted {
+    /// The null that row `i`'s residual is judged by.
+    fn null_for(&self, i: usize) -> &ResidualNull {
+        match (&self.state_null, self.by_state[i]) {
+            (Some(s), true) => s,
+            _ => &self.null,
+        }
+    }
 }
 
 impl Detector for RewardModel {
@@ -434,7 +536,7 @@ impl Detector for RewardModel {
             match fitted.unseen[i] {
                 true => 1.0,
                 false => fitted
-                    .null
+                    .null_for(i)
                     .p_value(pl.reward as f64 - fitted.pred[i], fitted.region[i]),
             }
         })?;
