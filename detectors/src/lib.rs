@@ -32,6 +32,7 @@ pub mod ocsvm;
 pub mod remedy;
 mod replay;
 mod residual_null;
+mod reward_fit;
 #[cfg(feature = "train")]
 mod reward_mlp;
 mod reward_model;
