@@ -32,10 +32,12 @@ pub mod ocsvm;
 pub mod remedy;
 mod replay;
 mod residual_null;
+mod reward_fit;
 #[cfg(feature = "train")]
 mod reward_mlp;
 mod reward_model;
 mod scores;
+mod state_features;
 mod stats;
 mod support;
 mod zscore;

@@ -16,6 +16,12 @@
 //!   reward spread (the 0.5 %–99.5 % quantile range), so `huber` and `floor` are fractions
 //!   of that spread. Predictions are clipped to the training folds' reward range widened by
 //!   a quarter of the spread.
+//! - **Successor-state model**: with state columns (`qpos`), the rows whose episode goes
+//!   on in the next row get a second model on the same features plus the state's
+//!   displacement over the step, Δqpos ([`crate::state_features`]: it carries the Δx that
+//!   HalfCheetah's and Walker2d's forward reward pays and the observation omits), fitted
+//!   with a MAD-scaled Huber δ and judged by a null of its own; the last row of each
+//!   episode keeps the model of the row's own features.
 //! - **Coverage**: a row with a Discrete state or action that no training row of its fold
 //!   has (the only visit to the goal) gets no evidence (p = 1): its model knows nothing
 //!   of that value.
@@ -32,19 +38,16 @@
 //! ChaCha RNGs; the optional MLP head ([`crate::reward_mlp`], crate feature `train`) runs
 //! tch on one thread with its initialisation from `tch::manual_seed(seed)`.
 
-use std::collections::HashSet;
-
 use o2o_datasets::{Column, Dataset};
-use rand::SeedableRng;
-use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::crossfit::cross_fit;
-use crate::huber::{basis, huber_linear};
+use crate::huber::HuberDelta;
 use crate::limit::{Plant, score_plants};
 use crate::ocsvm::reward_features_f32;
 use crate::residual_null::{CLIPPED, ResidualNull, TERMINAL, noise_floor, regions};
+use crate::reward_fit::{STATE_HUBER_FLOOR, STATE_RIDGE};
+use crate::state_features::with_displacement;
 use crate::stats::{median, reward_spread};
 use crate::{Detector, DetectorError, Progress, Result, Scores};
 
@@ -132,7 +135,7 @@ impl Default for RewardModel {
 }
 
 impl RewardModel {
-    fn check(&self) -> Result<()> {
+    pub(crate) fn check(&self) -> Result<()> {
         if self.folds < 2
             || self.hidden < 0
             || self.steps == 0
@@ -161,7 +164,7 @@ impl RewardModel {
     /// The MLP head's output on `test` after fitting it to `targets` on `train`.
     #[cfg(feature = "train")]
     #[allow(clippy::too_many_arguments)]
-    fn mlp(
+    pub(crate) fn mlp(
         &self,
         x: &[f32],
         d: usize,
@@ -186,7 +189,7 @@ impl RewardModel {
     /// Without libtorch there is no MLP head; [`RewardModel::check`] refuses `hidden` > 0.
     #[cfg(not(feature = "train"))]
     #[allow(clippy::too_many_arguments)]
-    fn mlp(
+    pub(crate) fn mlp(
         &self,
         _: &[f32],
         _: usize,
@@ -215,119 +218,69 @@ impl RewardModel {
         }
         Ok(self.predict_with_coverage(ds, Some(train), &|_, _| {})?.0)
     }
-
-    /// Out-of-fold predictions and, per row, whether one of its Discrete values (s, a or
-    /// s′) never occurs in the rows its model trained on: the model then knows nothing
-    /// of that state or action (its coefficient is the ridge's 0), and its prediction is
-    /// no evidence either way.
-    /// With `fixed` rows, one model trained on them predicts every row instead.
-    fn predict_with_coverage(
-        &self,
-        ds: &Dataset,
-        fixed: Option<&[usize]>,
-        progress: Progress<'_>,
-    ) -> Result<(Vec<f64>, Vec<bool>)> {
-        self.check()?;
-        let discrete: Vec<&[i64]> = [ds.observation(), ds.action(), ds.next_observation()]
-            .into_iter()
-            .filter_map(|c| match c {
-                Column::Discrete(v) => Some(v.as_slice()),
-                Column::Box { .. } => None,
-            })
-            .collect();
-        let mut unseen = vec![false; ds.len()];
-        let n = ds.len();
-        let (x, d) = reward_features_f32(ds);
-        let r = ds.reward();
-        let rf: Vec<f64> = r.iter().map(|&v| v as f64).collect();
-        let center = median(&rf);
-        let spread = reward_spread(r);
-        let y: Vec<f32> = rf.iter().map(|v| ((v - center) / spread) as f32).collect();
-        #[cfg(feature = "train")]
-        if self.hidden > 0 {
-            crate::reward_mlp::init(self.seed);
-        }
-        let mut rng = ChaCha8Rng::seed_from_u64(self.seed ^ 0x6d6f_6465_6c00);
-        let total = self.folds as u64 * self.steps as u64;
-        let linear = |beta: &[f64], i: usize| -> f64 {
-            (0..beta.len())
-                .map(|k| beta[k] * basis(&x, d, i, k))
-                .sum::<f64>()
-        };
-        let mut body = |fold: usize, train: &[usize], test: &[usize]| -> Result<Vec<f64>> {
-            for col in &discrete {
-                let known: HashSet<i64> = train.iter().map(|&i| col[i]).collect();
-                for &i in test {
-                    unseen[i] |= !known.contains(&col[i]);
-                }
-            }
-            // The linear map has 2d + 1 coefficients: an evenly strided subsample of the
-            // training rows pins them down at a fraction of the cost.
-            let stride = train.len().div_ceil(self.max_linear).max(1);
-            let lin_rows: Vec<usize> = train.iter().copied().step_by(stride).collect();
-            let beta = huber_linear(&x, d, &y, &lin_rows, self.huber);
-            // A reward model should not extrapolate far beyond the rewards it has seen
-            // (an MLP on one-hot inputs can, for transition types absent from the
-            // training folds); a quarter of the spread either side leaves room for the
-            // extreme rows of smooth rewards, which are legitimately beyond the others.
-            let (lo, hi) = train
-                .iter()
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &i| {
-                    (a.min(rf[i]), b.max(rf[i]))
-                });
-            let (lo, hi) = (lo - 0.25 * spread, hi + 0.25 * spread);
-            if self.hidden == 0 {
-                progress((fold as u64 + 1) * self.steps as u64, total);
-                return Ok(test
-                    .iter()
-                    .map(|&i| (center + linear(&beta, i) * spread).clamp(lo, hi))
-                    .collect());
-            }
-            let targets: Vec<f32> = train
-                .iter()
-                .map(|&i| (y[i] as f64 - linear(&beta, i)) as f32)
-                .collect();
-            let resid = self.mlp(&x, d, train, &targets, test, &mut rng, &mut |step| {
-                progress(fold as u64 * self.steps as u64 + step as u64, total)
-            })?;
-            progress((fold as u64 + 1) * self.steps as u64, total);
-            Ok(test
-                .iter()
-                .zip(resid)
-                .map(|(&i, v)| (center + (linear(&beta, i) + v as f64) * spread).clamp(lo, hi))
-                .collect())
-        };
-        let pred = match fixed {
-            None => cross_fit(n, self.folds, self.max_train, self.seed, &mut body)?,
-            Some(train) => {
-                let mut train = train.to_vec();
-                if train.len() > self.max_train {
-                    train.shuffle(&mut ChaCha8Rng::seed_from_u64(self.seed));
-                    train.truncate(self.max_train);
-                }
-                train.sort_unstable();
-                let all: Vec<usize> = (0..n).collect();
-                body(0, &train, &all)?
-            }
-        };
-        Ok((pred, unseen))
-    }
 }
 
 impl RewardModel {
     /// Out-of-fold predictions, coverage, regions and the calibrated null of a dataset.
+    ///
+    /// With state columns, the rows with a successor row get a second model on the
+    /// features plus the state's displacement over the step
+    /// ([`crate::state_features`]) and a null of their own, fitted on that model's
+    /// residuals; the other rows keep the model and null of the row's features alone.
     fn fit_null(&self, ds: &Dataset, progress: Progress<'_>) -> Result<Fitted> {
         let n = ds.len();
-        let (pred, unseen) = self.predict_with_coverage(ds, None, progress)?;
+        let (mut pred, unseen) = self.predict_with_coverage(ds, None, progress)?;
         let r = ds.reward();
-        let resid: Vec<f64> = (0..n).map(|i| r[i] as f64 - pred[i]).collect();
         let region = regions(ds);
-        let usable: Vec<bool> = unseen.iter().map(|u| !u).collect();
         let discrete = [ds.observation(), ds.action(), ds.next_observation()]
             .iter()
             .any(|c| matches!(c, Column::Discrete(_)));
-        let null = if discrete {
-            let a: Vec<f64> = (0..n)
+        let usable: Vec<bool> = unseen.iter().map(|u| !u).collect();
+        let null = self.null_of(r, &pred, &region, &usable, discrete);
+        let mut by_state = vec![false; n];
+        let mut state_null = None;
+        let (x, d) = reward_features_f32(ds);
+        if let Some((rows, xs, ds_w)) = with_displacement(ds, &x, d)
+            .filter(|(rows, _, _)| !discrete && rows.len() >= self.folds * 4)
+        {
+            let rf: Vec<f64> = rows.iter().map(|&i| r[i] as f64).collect();
+            let all: Vec<f64> = r.iter().map(|&v| v as f64).collect();
+            let scale = (median(&all), reward_spread(r));
+            let fit = (
+                HuberDelta::Mad {
+                    floor: STATE_HUBER_FLOOR,
+                },
+                STATE_RIDGE,
+            );
+            let (p, _) = self.fit_rows(&xs, ds_w, &rf, scale, &[], fit, None, &|_, _| {})?;
+            for (&i, v) in rows.iter().zip(p) {
+                pred[i] = v;
+                by_state[i] = true;
+            }
+            state_null = Some(self.null_of(r, &pred, &region, &by_state, false));
+        }
+        Ok(Fitted {
+            pred,
+            unseen,
+            region,
+            null,
+            state_null,
+            by_state,
+        })
+    }
+
+    /// The null of the residuals r − `pred` over the rows where `usable`.
+    fn null_of(
+        &self,
+        r: &[f32],
+        pred: &[f64],
+        region: &[u8],
+        usable: &[bool],
+        discrete: bool,
+    ) -> ResidualNull {
+        let resid: Vec<f64> = (0..r.len()).map(|i| r[i] as f64 - pred[i]).collect();
+        if discrete {
+            let a: Vec<f64> = (0..r.len())
                 .filter(|&i| usable[i])
                 .map(|i| resid[i].abs())
                 .collect();
@@ -339,19 +292,13 @@ impl RewardModel {
         } else {
             ResidualNull::fit(
                 &resid,
-                &region,
-                &usable,
+                region,
+                usable,
                 noise_floor(r),
                 self.min_region,
                 self.trim_fdr,
             )
-        };
-        Ok(Fitted {
-            pred,
-            unseen,
-            region,
-            null,
-        })
+        }
     }
 
     fn scores(&self, ds: &Dataset, f: &Fitted) -> Scores {
@@ -362,8 +309,9 @@ impl RewardModel {
         for i in (0..n).filter(|&i| !f.unseen[i]) {
             let e = r[i] as f64 - f.pred[i];
             let g = f.region[i];
-            out.score[i] = f.null.z(e, g);
-            out.p_value[i] = f.null.p_value(e, g);
+            let null = f.null_for(i);
+            out.score[i] = null.z(e, g);
+            out.p_value[i] = null.p_value(e, g);
             if out.p_value[i] < 1e-4 {
                 out.reason[i] = Some(format!(
                     "reward {} where a cross-fitted reward model predicts {:.4} ({:.1} residual scales{}; p = {:.1e})",
@@ -398,7 +346,21 @@ struct Fitted {
     pred: Vec<f64>,
     unseen: Vec<bool>,
     region: Vec<u8>,
+    /// The null of the model on the row's own features.
     null: ResidualNull,
+    /// The null of the successor-state model, and which rows it predicted.
+    state_null: Option<ResidualNull>,
+    by_state: Vec<bool>,
+}
+
+impl Fitted {
+    /// The null that row `i`'s residual is judged by.
+    fn null_for(&self, i: usize) -> &ResidualNull {
+        match (&self.state_null, self.by_state[i]) {
+            (Some(s), true) => s,
+            _ => &self.null,
+        }
+    }
 }
 
 impl Detector for RewardModel {
@@ -434,7 +396,7 @@ impl Detector for RewardModel {
             match fitted.unseen[i] {
                 true => 1.0,
                 false => fitted
-                    .null
+                    .null_for(i)
                     .p_value(pl.reward as f64 - fitted.pred[i], fitted.region[i]),
             }
         })?;
