@@ -456,8 +456,11 @@ impl Surrogate {
 /// changes nothing the run computes.
 #[derive(Debug, Clone, Copy)]
 pub enum O2opEvent<'a> {
-    /// `step` surrogate steps of `cfg.steps` done.
-    Surrogate { step: u64 },
+    /// A surrogate step done.
+    Surrogate {
+        /// Surrogate steps done so far, of `cfg.steps`.
+        step: u64,
+    },
     /// An IFT update's log.
     Ift(&'a IftLog),
 }
