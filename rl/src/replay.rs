@@ -166,10 +166,6 @@ pub struct Replay {
 impl Replay {
     /// The buffer holding `ds`, Discrete or bounded Box actions.
     pub fn from_dataset(ds: &Dataset) -> Result<Self> {
-        if ds.is_empty() {
-            // `sample` draws from 0..len: an empty buffer has nothing to draw.
-            return Err(RlError::Config("the dataset has no rows to train on".into()));
-        }
         let meta = ds.meta();
         let action = match (&meta.action_space, ds.action()) {
             (o2o_datasets::Space::Discrete { n, start }, Column::Discrete(v)) => {

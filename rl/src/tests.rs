@@ -271,7 +271,7 @@ fn bad_configs_are_refused() {
 }
 
 #[test]
-fn an_empty_dataset_is_refused_not_sampled() {
+fn training_on_an_empty_dataset_is_an_error_not_a_panic() {
     // A bench defense that drops every row used to reach `Replay::sample` and panic on
     // an empty range.
     let ds = crate::collect::paper_frozenlake(0).unwrap();
@@ -279,9 +279,25 @@ fn an_empty_dataset_is_refused_not_sampled() {
     let cols = o2o_datasets::Columns::with_capacity(&meta.observation_space, &meta.action_space, 0);
     let empty = o2o_datasets::Dataset::from_columns(cols, meta).unwrap();
     assert!(empty.is_empty());
-    match crate::replay::Replay::from_dataset(&empty) {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = crate::o2o::RunDir::create(&tmp.path().join("run")).unwrap();
+    let spec = crate::env::EnvSpec::parse("FrozenLake-v1:4x4:slippery").unwrap();
+    let cfg = crate::train::TrainConfig::preset(
+        crate::train::Preset::Quick,
+        crate::train::OfflineAlgo::Cql,
+    );
+    let r = crate::o2o::run(
+        &empty,
+        &spec,
+        &cfg,
+        0,
+        &dir,
+        &serde_json::json!({}),
+        &mut |_, _| true,
+    );
+    match r {
         Err(RlError::Config(m)) => assert!(m.contains("no rows"), "{m}"),
         Err(e) => panic!("wrong error: {e}"),
-        Ok(_) => panic!("an empty dataset was accepted"),
+        Ok(_) => panic!("an empty dataset was trained on"),
     }
 }

@@ -148,6 +148,12 @@ pub fn run_from(
         offline,
         device,
     };
+    if dataset.is_empty() {
+        // The offline phase samples batches from 0..len (`Replay::sample`): nothing to draw.
+        return Err(RlError::Config(
+            "the dataset has no rows to train on".into(),
+        ));
+    }
     let replay = Replay::from_dataset(dataset)?;
     let (input, n_actions) = (replay.encoder().width(), replay.n_actions());
     if replay.is_discrete() {
