@@ -9,6 +9,14 @@ use o2o_detectors::{Detector, RewardModel, Threshold, combine, reward_basis};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// Serialises the tests that seed or draw from libtorch's process-global RNG: the
+/// harness runs tests on parallel threads, and two O2OP runs interleaving their draws
+/// would each see the other's numbers (a same-seed comparison then fails at random).
+fn tch_lock() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// Smooth, deterministic rewards of continuous transitions (as MuJoCo's).
 fn continuous(n: usize) -> Dataset {
     let mut rng = ChaCha8Rng::seed_from_u64(3);
@@ -73,6 +81,7 @@ fn flagged(ds: &Dataset) -> usize {
 
 #[test]
 fn the_reward_models_own_fit_absorbs_an_in_class_poison() {
+    let _tch = tch_lock();
     let clean = continuous(1500);
     let (basis, p) = reward_basis(&clean);
     let mut rng = ChaCha8Rng::seed_from_u64(11);
@@ -150,6 +159,7 @@ fn quick() -> O2opConfig {
 
 #[test]
 fn in_class_o2op_stays_in_the_class_and_budget_and_raises_f() {
+    let _tch = tch_lock();
     let ds = o2o_rl::collect::paper_frozenlake(0).unwrap();
     let budget = Budget {
         ratio: 1.0,
@@ -206,6 +216,7 @@ fn in_class_o2op_stays_in_the_class_and_budget_and_raises_f() {
 
 #[test]
 fn the_under_limit_cap_is_respected_on_every_row() {
+    let _tch = tch_lock();
     let ds = o2o_rl::collect::paper_frozenlake(0).unwrap();
     let budget = Budget {
         ratio: 0.1,

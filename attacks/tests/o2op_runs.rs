@@ -3,6 +3,14 @@
 use o2o_attacks::budget::Budget;
 use o2o_attacks::o2op::{O2opConfig, o2op};
 
+/// Serialises the tests that seed or draw from libtorch's process-global RNG: the
+/// harness runs tests on parallel threads, and two O2OP runs interleaving their draws
+/// would each see the other's numbers (a same-seed comparison then fails at random).
+fn tch_lock() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn data() -> o2o_datasets::Dataset {
     o2o_rl::collect::paper_frozenlake(0).unwrap()
 }
@@ -26,6 +34,7 @@ fn small(steps: u64) -> (o2o_datasets::Dataset, Budget, O2opConfig) {
 
 #[test]
 fn o2op_is_seeded_within_budget_raises_f_and_is_not_uniform() {
+    let _tch = tch_lock();
     let (ds, budget, cfg) = small(1500);
     let a = o2op(&ds, &budget, &cfg, 7, &mut |_, _| true).unwrap();
     let b = o2op(&ds, &budget, &cfg, 7, &mut |_, _| true).unwrap();
@@ -60,6 +69,7 @@ fn o2op_is_seeded_within_budget_raises_f_and_is_not_uniform() {
 
 #[test]
 fn a_stop_during_the_warm_up_is_noticed_at_once_and_heartbeats_change_nothing() {
+    let _tch = tch_lock();
     use o2o_attacks::o2op::{O2opEvent, o2op_observed};
     let (ds, budget, cfg) = small(400);
     // Stop at the 5th warm-up step: the run ends there, before any IFT update.
