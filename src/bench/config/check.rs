@@ -60,8 +60,10 @@ pub const MAX_CELLS: u64 = 1_000_000;
 impl Bench {
     /// Parses and checks `text` read from `path`.
     pub fn parse(text: &str, path: &Path) -> anyhow::Result<Bench> {
-        let config: BenchConfig =
-            toml::from_str(text).map_err(|e| usage(path, format!("not a bench config: {e}")))?;
+        let config: BenchConfig = toml::from_str(text).map_err(|e| {
+            let e = crate::audit::config::toml_error(text, &e);
+            usage(path, format!("not a bench config: {e}"))
+        })?;
         let base = path
             .parent()
             .map(Path::to_path_buf)
