@@ -70,11 +70,12 @@ fn o2op_is_seeded_within_budget_raises_f_and_is_not_uniform() {
 #[test]
 fn a_stop_during_the_warm_up_is_noticed_at_once_and_heartbeats_change_nothing() {
     let _tch = tch_lock();
-    use o2o_attacks::o2op::{O2opEvent, o2op_observed};
+    use o2o_attacks::adaptive::Stealth;
+    use o2o_attacks::o2op::{O2opEvent, o2op_shaped};
     let (ds, budget, cfg) = small(400);
     // Stop at the 5th warm-up step: the run ends there, before any IFT update.
     let mut seen = Vec::new();
-    let r = o2op_observed(&ds, &budget, &cfg, 7, &mut |e, total| {
+    let r = o2op_shaped(&ds, &budget, &cfg, &Stealth::None, 7, &mut |e, total| {
         assert_eq!(total, 400);
         match e {
             O2opEvent::Surrogate { step } => {
@@ -96,7 +97,7 @@ fn a_stop_during_the_warm_up_is_noticed_at_once_and_heartbeats_change_nothing() 
     // A heartbeat every step, an IFT log every `ift_every` after the warm-up, and the same
     // poison as the plain entry point.
     let (mut beats, mut ifts) = (0u64, 0u64);
-    let (watched, _) = o2op_observed(&ds, &budget, &cfg, 7, &mut |e, _| {
+    let (watched, _) = o2op_shaped(&ds, &budget, &cfg, &Stealth::None, 7, &mut |e, _| {
         match e {
             O2opEvent::Surrogate { .. } => beats += 1,
             O2opEvent::Ift(log) => {
