@@ -8,7 +8,13 @@ use o2o_datasets::DatasetError;
 use o2o_datasets::import::{Format, ImportOptions, import};
 
 fn hostile() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/hostile")
+    // The manifest folder as cargo passes it when it runs the test (a test binary reused
+    // from a build in another checkout would otherwise look in that checkout), else the
+    // one it was compiled in.
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+        .join("../tests/fixtures/hostile")
 }
 
 fn class(e: &DatasetError) -> &'static str {

@@ -3,12 +3,18 @@
 //! give an error or Ok, never a panic that escapes the reader.
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use o2o_datasets::fuzz;
 
 fn fuzz_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz")
+    // The manifest folder as cargo passes it when it runs the test (a test binary reused
+    // from a build in another checkout would otherwise look in that checkout), else the
+    // one it was compiled in.
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+        .join("../fuzz")
 }
 
 /// The corpus and crasher files of `target`, sorted.
