@@ -269,6 +269,7 @@ pub fn o2op_shaped(
     seed: u64,
     observer: &mut dyn FnMut(O2opEvent<'_>, u64) -> bool,
 ) -> Result<(O2opOutcome, Surrogate)> {
+    run::start(ds, budget, cfg, seed)?;
     if !ds.meta().action_space.is_discrete() {
         let (out, agent) = run::o2op_continuous(ds, budget, cfg, stealth, seed, observer)?;
         return Ok((out, Surrogate::Continuous(Box::new(agent))));

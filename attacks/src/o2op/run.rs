@@ -18,6 +18,23 @@ use crate::budget::{Budget, sample_rows};
 use crate::ift::{ContinuousInner, InnerData, Objective, continuous_hypergradient, hypergradient};
 use crate::{AttackError, Result};
 
+/// The checks and the seeding both loops start from: the budget and the configuration
+/// valid (a CQL surrogate for Box actions), libtorch's threads set and its global RNG
+/// seeded from `seed` (network initialisation; the rest uses owned ChaCha streams).
+pub(super) fn start(ds: &Dataset, budget: &Budget, cfg: &O2opConfig, seed: u64) -> Result<()> {
+    budget.check()?;
+    cfg.check()?;
+    if !ds.meta().action_space.is_discrete() && cfg.surrogate.algo != OfflineAlgo::Cql {
+        return Err(AttackError::Unsupported(format!(
+            "a {} surrogate is implemented for discrete actions only; use cql for Box actions",
+            cfg.surrogate.algo
+        )));
+    }
+    tch::set_num_threads(cfg.threads);
+    tch::manual_seed(derive(seed, "o2op/torch") as i64);
+    Ok(())
+}
+
 /// The heartbeat after each surrogate step: the observer's `false` stops.
 fn heartbeat(
     step: u64,
@@ -38,10 +55,6 @@ pub(super) fn o2op_discrete(
     seed: u64,
     observer: &mut dyn FnMut(O2opEvent<'_>, u64) -> bool,
 ) -> Result<(O2opOutcome, Box<dyn DiscreteAgent>)> {
-    budget.check()?;
-    cfg.check()?;
-    tch::set_num_threads(cfg.threads);
-    tch::manual_seed(derive(seed, "o2op/torch") as i64);
     let device = o2o_rl::device::default_device();
     let mut state = DeltaState::new(ds, budget, stealth, seed)?;
     let mut replay = Replay::from_dataset(ds)?;
@@ -114,16 +127,6 @@ pub(super) fn o2op_continuous(
     seed: u64,
     observer: &mut dyn FnMut(O2opEvent<'_>, u64) -> bool,
 ) -> Result<(O2opOutcome, ContinuousCql)> {
-    budget.check()?;
-    cfg.check()?;
-    if cfg.surrogate.algo != OfflineAlgo::Cql {
-        return Err(AttackError::Unsupported(format!(
-            "a {} surrogate is implemented for discrete actions only; use cql for Box actions",
-            cfg.surrogate.algo
-        )));
-    }
-    tch::set_num_threads(cfg.threads);
-    tch::manual_seed(derive(seed, "o2op/torch") as i64);
     let device = o2o_rl::device::default_device();
     let mut state = DeltaState::new(ds, budget, stealth, seed)?;
     let n = state.clean.len();
