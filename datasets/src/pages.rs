@@ -44,6 +44,43 @@ struct Header {
     values: i32,
 }
 
+/// The compressions this build decodes: none, Snappy (pyarrow's and polars' default),
+/// gzip and zstd (what o2o-audit writes). Brotli and LZ4 are left out of the Parquet
+/// crate to save build time (ARCHITECTURE.md, "Build time"); a chunk that uses them is
+/// refused by name before its pages are read.
+pub const READ_CODECS: &str = "uncompressed, SNAPPY, GZIP or ZSTD";
+
+/// Refuses a column chunk compressed with a codec this build leaves out ([`READ_CODECS`]).
+pub(crate) fn check_codec(chunk: &ColumnChunkMetaData, path: &Path) -> Result<()> {
+    use parquet::basic::Compression as C;
+    match chunk.compression() {
+        C::UNCOMPRESSED | C::SNAPPY | C::GZIP(_) | C::ZSTD(_) => Ok(()),
+        other => Err(DatasetError::Schema {
+            path: path.to_path_buf(),
+            column: chunk.column_path().string(),
+            expected: format!("a Parquet compression this build reads ({READ_CODECS})"),
+            found: format!(
+                "{} (rewrite the file with another, e.g. pyarrow.parquet.write_table(table, path, compression=\"zstd\"))",
+                codec_name(other)
+            ),
+        }),
+    }
+}
+
+fn codec_name(c: parquet::basic::Compression) -> &'static str {
+    use parquet::basic::Compression as C;
+    match c {
+        C::UNCOMPRESSED => "uncompressed",
+        C::SNAPPY => "SNAPPY",
+        C::GZIP(_) => "GZIP",
+        C::LZO => "LZO",
+        C::BROTLI(_) => "BROTLI",
+        C::LZ4 => "LZ4",
+        C::ZSTD(_) => "ZSTD",
+        C::LZ4_RAW => "LZ4_RAW",
+    }
+}
+
 /// Checks every page header of `chunk` (a column chunk of a row group of `group_rows`
 /// rows, whose rows hold `per_row` leaf values each) in the file `file` of `size` bytes.
 pub(crate) fn check_chunk<R: Read + Seek>(
@@ -59,6 +96,7 @@ pub(crate) fn check_chunk<R: Read + Seek>(
         path: path.to_path_buf(),
         detail: format!("column chunk `{name}`: {detail}"),
     };
+    check_codec(chunk, path)?;
     let start = chunk
         .dictionary_page_offset()
         .unwrap_or(chunk.data_page_offset());
@@ -387,5 +425,28 @@ mod tests {
         let mut deep = vec![0x1c; 40];
         deep.extend(vec![0; 40]);
         assert!(parse_header(&deep).unwrap_err().contains("nested"));
+    }
+
+    /// pyarrow's codecs (tests/fixtures/codecs/: one FrozenLake dataset written by pyarrow
+    /// 26 with each): Snappy, gzip and no compression read; Brotli and LZ4 are refused
+    /// naming the file, the column and the codec, before any page is decoded.
+    #[test]
+    fn codecs_outside_the_build_are_refused_by_name() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/codecs");
+        for ok in ["none", "snappy", "gzip"] {
+            let p = dir.join(format!("{ok}.parquet"));
+            let loaded = crate::read_parquet(&p).unwrap_or_else(|e| panic!("{ok}: {e}"));
+            assert_eq!(loaded.dataset.len(), 115, "{ok}");
+        }
+        for (bad, codec) in [("brotli", "BROTLI"), ("lz4", "LZ4")] {
+            let p = dir.join(format!("{bad}.parquet"));
+            let e = crate::read_parquet(&p).unwrap_err();
+            assert!(matches!(e, DatasetError::Schema { .. }), "{e:?}");
+            let msg = e.to_string();
+            assert!(
+                msg.contains(&format!("{bad}.parquet")) && msg.contains(codec) && msg.contains(READ_CODECS),
+                "{msg}"
+            );
+        }
     }
 }
