@@ -1,11 +1,12 @@
 //! The report's data: every finished cell's scalars and curves (`cells/*.parquet`, read
-//! with polars), their groups arm × defense × victim, and one run's Parquet files.
+//! with `o2o_datasets::table::read_table`), their groups arm × defense × victim, and one
+//! run's Parquet files.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
-use polars::prelude::{DataFrame, DataType, ParquetReader, SerReader};
+use anyhow::Result;
+use o2o_datasets::table::{Table, TableColumn, read_table};
 
 use super::super::config::{Bench, METRICS};
 use super::super::exec::Results;
@@ -37,22 +38,85 @@ pub struct CellRow {
     pub online: Vec<(u32, f64)>,
 }
 
-pub(super) fn col_f64(df: &DataFrame, name: &str) -> Result<Vec<f64>> {
-    let c = df.column(name).with_context(|| format!("column {name}"))?;
-    let c = c.cast(&DataType::Float64)?;
-    Ok(c.f64()?.iter().map(|v| v.unwrap_or(f64::NAN)).collect())
+/// A results file the report reads: its table and where it came from (for errors).
+pub(super) struct Frame {
+    path: PathBuf,
+    table: Table,
 }
 
-pub(super) fn col_str(df: &DataFrame, name: &str) -> Result<Vec<String>> {
-    let c = df.column(name).with_context(|| format!("column {name}"))?;
-    Ok(c.str()?
+impl Frame {
+    /// Reads `path` (a bad file is a usage error naming it).
+    pub(super) fn read(path: &Path) -> Result<Frame> {
+        let table = read_table(path).map_err(|e| UsageError(e.to_string()))?;
+        Ok(Frame {
+            path: path.to_path_buf(),
+            table,
+        })
+    }
+
+    /// `table` as if read from a file called `test` (unit tests).
+    #[cfg(test)]
+    pub(super) fn of(table: Table) -> Frame {
+        Frame {
+            path: "test".into(),
+            table,
+        }
+    }
+
+    /// Whether the file has column `name`.
+    pub(super) fn has(&self, name: &str) -> bool {
+        self.table.column(name).is_some()
+    }
+
+    /// Column names, in file order.
+    pub(super) fn names(&self) -> impl Iterator<Item = &str> {
+        self.table.columns.iter().map(|(n, _)| n.as_str())
+    }
+
+    fn column(&self, name: &str) -> Result<&TableColumn> {
+        self.table.column(name).ok_or_else(|| {
+            UsageError(format!("{}: no column `{name}`", self.path.display())).into()
+        })
+    }
+
+    /// A numeric or boolean column as f64.
+    pub(super) fn f64(&self, name: &str) -> Result<Vec<f64>> {
+        let c = self.column(name)?;
+        c.to_f64().ok_or_else(|| {
+            UsageError(format!(
+                "{}: column `{name}` is {}, expected a number",
+                self.path.display(),
+                c.type_name()
+            ))
+            .into()
+        })
+    }
+
+    /// A text column.
+    pub(super) fn str(&self, name: &str) -> Result<&[String]> {
+        match self.column(name)? {
+            TableColumn::Text(v) => Ok(v),
+            c => Err(UsageError(format!(
+                "{}: column `{name}` is {}, expected text",
+                self.path.display(),
+                c.type_name()
+            ))
+            .into()),
+        }
+    }
+}
+
+/// Column names and types of `t`, which every cell file must share.
+fn layout(t: &Table) -> Vec<(&str, &'static str)> {
+    t.columns
         .iter()
-        .map(|v| v.unwrap_or("").to_string())
-        .collect())
+        .map(|(n, c)| (n.as_str(), c.type_name()))
+        .collect()
 }
 
-/// Reads every `cells/*.parquet` of `results` into one polars frame and splits it per
-/// cell.
+/// Reads every `cells/*.parquet` of `results` (in file-name order; every file with the
+/// first one's columns) and splits their rows per cell, cells in order of first
+/// appearance.
 pub fn read_cells(res: &Results) -> Result<Vec<CellRow>> {
     let dir = res.cells_dir();
     let mut paths: Vec<PathBuf> = match std::fs::read_dir(&dir) {
@@ -63,73 +127,101 @@ pub fn read_cells(res: &Results) -> Result<Vec<CellRow>> {
         Err(_) => Vec::new(),
     };
     paths.sort();
-    let mut all: Option<DataFrame> = None;
+    let mut frames: Vec<Frame> = Vec::with_capacity(paths.len());
     for p in &paths {
-        let f = std::fs::File::open(p).with_context(|| format!("opening {}", p.display()))?;
-        let df = ParquetReader::new(f)
-            .finish()
-            .map_err(|e| UsageError(format!("{}: not a cell file: {e}", p.display())))?;
-        match &mut all {
-            None => all = Some(df),
-            Some(a) => {
-                a.vstack_mut(&df).map_err(|e| {
-                    UsageError(format!(
-                        "{}: its columns differ from the other cells: {e}",
-                        p.display()
-                    ))
-                })?;
-            }
+        let f = Frame::read(p)
+            .map_err(|e| UsageError(format!("{}: not a cell file: {e:#}", p.display())))?;
+        if let Some(first) = frames.first()
+            && layout(&first.table) != layout(&f.table)
+        {
+            return Err(UsageError(format!(
+                "{}: its columns differ from the other cells: {:?} against {:?} in {}",
+                p.display(),
+                layout(&f.table),
+                layout(&first.table),
+                first.path.display()
+            ))
+            .into());
+        }
+        frames.push(f);
+    }
+    // Rows per cell (frame, row), cells in order of first appearance.
+    let mut order: Vec<String> = Vec::new();
+    let mut rows: BTreeMap<String, Vec<(usize, usize)>> = BTreeMap::new();
+    for (k, f) in frames.iter().enumerate() {
+        for (i, c) in f.str("cell")?.iter().enumerate() {
+            let e = rows.entry(c.clone()).or_insert_with(|| {
+                order.push(c.clone());
+                Vec::new()
+            });
+            e.push((k, i));
         }
     }
-    let Some(all) = all else {
-        return Ok(Vec::new());
-    };
-    let mut out = Vec::new();
-    for part in all.partition_by_stable(["cell"], true)? {
-        let cell = col_str(&part, "cell")?;
-        let phase = col_str(&part, "phase")?;
-        let epoch = col_f64(&part, "epoch")?;
-        let ret = col_f64(&part, "eval_return_mean")?;
-        let mut metrics = BTreeMap::new();
+    // The columns each frame's rows are read from.
+    struct Cols<'a> {
+        phase: &'a [String],
+        epoch: Vec<f64>,
+        ret: Vec<f64>,
+        metrics: Vec<(&'static str, Vec<f64>)>,
+        text: [&'a [String]; 4],
+        eps1: Vec<f64>,
+        seed: Vec<f64>,
+    }
+    let mut cols = Vec::with_capacity(frames.len());
+    for f in &frames {
+        let mut metrics = Vec::new();
         for (m, _) in METRICS {
             if *m == "stealth" {
                 continue;
             }
             // Cells written before the detection limit existed have no such column.
-            let v = if *m == "detection_limit" && part.column(m).is_err() {
-                f64::NAN
+            let v = if *m == "detection_limit" && !f.has(m) {
+                vec![f64::NAN; f.table.rows()]
             } else {
-                col_f64(&part, m)?.first().copied().unwrap_or(f64::NAN)
+                f.f64(m)?
             };
-            metrics.insert(m.to_string(), v);
+            metrics.push((*m, v));
         }
+        cols.push(Cols {
+            phase: f.str("phase")?,
+            epoch: f.f64("epoch")?,
+            ret: f.f64("eval_return_mean")?,
+            metrics,
+            text: [f.str("arm")?, f.str("attack")?, f.str("defense")?, f.str("victim")?],
+            eps1: f.f64("eps1")?,
+            seed: f.f64("seed")?,
+        });
+    }
+    let mut out = Vec::new();
+    for cell in order {
+        let members = &rows[&cell];
+        let (k0, i0) = members[0];
+        let first = &cols[k0];
+        let metrics = first
+            .metrics
+            .iter()
+            .map(|(m, v)| (m.to_string(), v[i0]))
+            .collect();
         let mut offline = Vec::new();
         let mut online = Vec::new();
-        for i in 0..phase.len() {
-            let p = (epoch[i] as u32, ret[i]);
-            if phase[i] == "online" {
+        for &(k, i) in members {
+            let c = &cols[k];
+            let p = (c.epoch[i] as u32, c.ret[i]);
+            if c.phase[i] == "online" {
                 online.push(p)
             } else {
                 offline.push(p)
             }
         }
+        let [arm, attack, defense, victim] = first.text.map(|t| t[i0].clone());
         out.push(CellRow {
-            cell: cell.first().cloned().unwrap_or_default(),
-            arm: col_str(&part, "arm")?.first().cloned().unwrap_or_default(),
-            attack: col_str(&part, "attack")?
-                .first()
-                .cloned()
-                .unwrap_or_default(),
-            eps1: col_f64(&part, "eps1")?.first().copied().unwrap_or(f64::NAN),
-            defense: col_str(&part, "defense")?
-                .first()
-                .cloned()
-                .unwrap_or_default(),
-            victim: col_str(&part, "victim")?
-                .first()
-                .cloned()
-                .unwrap_or_default(),
-            seed: col_f64(&part, "seed")?.first().copied().unwrap_or(0.0) as u64,
+            cell,
+            arm,
+            attack,
+            eps1: first.eps1[i0],
+            defense,
+            victim,
+            seed: first.seed[i0] as u64,
             metrics,
             offline,
             online,
@@ -225,14 +317,11 @@ pub(super) fn mean_curve(
     (x, y, band)
 }
 
-/// One run's Parquet file as a frame; `None` when the run did not write it.
-pub(super) fn run_frame(res: &Results, id: &str, file: &str) -> Result<Option<DataFrame>> {
+/// One run's Parquet file; `None` when the run did not write it.
+pub(super) fn run_frame(res: &Results, id: &str, file: &str) -> Result<Option<Frame>> {
     let p = res.run(id).join(file);
-    let Ok(f) = std::fs::File::open(&p) else {
+    if std::fs::File::open(&p).is_err() {
         return Ok(None);
-    };
-    ParquetReader::new(f)
-        .finish()
-        .map(Some)
-        .map_err(|e| UsageError(format!("{}: {e}", p.display())).into())
+    }
+    Frame::read(&p).map(Some)
 }

@@ -21,8 +21,8 @@ pub(super) fn curve_figures(
     figure_files: &mut Vec<String>,
 ) -> Result<String> {
     let unit_returns = matches!(
-        o2o_rl::env::EnvSpec::parse(&bench.config.env),
-        Ok(o2o_rl::env::EnvSpec::FrozenLake { .. } | o2o_rl::env::EnvSpec::ToyBandit { .. })
+        o2o_envs::EnvSpec::parse(&bench.config.env),
+        Ok(o2o_envs::EnvSpec::FrozenLake { .. } | o2o_envs::EnvSpec::ToyBandit { .. })
     );
     let mut figures_html = String::new();
     let mut eps_groups: Vec<f64> = bench

@@ -6,13 +6,12 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::Result;
-use polars::prelude::DataFrame;
 
 use super::super::config::Bench;
 use super::super::exec::Results;
 use super::super::plot::{Panel, Series, Stroke, render};
 use super::super::stats::Interval;
-use super::cells::{col_f64, col_str, run_frame};
+use super::cells::{Frame, run_frame};
 use crate::escape::xml_escape;
 
 /// Distance from an action to the nearest action the toy bandit's data cover ({−1, 0, 1})
@@ -33,11 +32,11 @@ enum At {
 
 /// The critic's Q over the action grid at one epoch of a phase, from `q_actions.parquet`:
 /// (actions, Q), or `None` when the run has no such rows.
-fn q_curve(df: &DataFrame, phase: &str, at: At) -> Result<Option<(Vec<f64>, Vec<f64>)>> {
-    let ph = col_str(df, "phase")?;
-    let ep = col_f64(df, "epoch")?;
-    let a = col_f64(df, "action")?;
-    let q = col_f64(df, "q")?;
+fn q_curve(df: &Frame, phase: &str, at: At) -> Result<Option<(Vec<f64>, Vec<f64>)>> {
+    let ph = df.str("phase")?;
+    let ep = df.f64("epoch")?;
+    let a = df.f64("action")?;
+    let q = df.f64("q")?;
     let epochs = (0..ph.len()).filter(|&i| ph[i] == phase).map(|i| ep[i]);
     let pick = match at {
         // The first online record is after one online epoch; offline epoch 0 is the
@@ -59,7 +58,7 @@ fn q_curve(df: &DataFrame, phase: &str, at: At) -> Result<Option<(Vec<f64>, Vec<
 
 /// Distance from action `a` to the nearest action the toy bandit's data cover.
 fn support_distance(a: f64) -> f64 {
-    o2o_rl::env::toy_bandit::SUPPORT
+    o2o_envs::toy_bandit::SUPPORT
         .iter()
         .map(|&c| (a - c as f64).abs())
         .fold(f64::INFINITY, f64::min)
@@ -68,13 +67,13 @@ fn support_distance(a: f64) -> f64 {
 /// The policy's own action (the `policy_action` column of `q_actions.parquet`) at the
 /// end of the offline phase (x = 0) and after each online epoch (x = 1, 2, …): (x,
 /// action), or `None` for a file without the column or without an offline record.
-fn policy_path(df: &DataFrame) -> Result<Option<(Vec<f64>, Vec<f64>)>> {
-    if df.column("policy_action").is_err() {
+fn policy_path(df: &Frame) -> Result<Option<(Vec<f64>, Vec<f64>)>> {
+    if !df.has("policy_action") {
         return Ok(None);
     }
-    let ph = col_str(df, "phase")?;
-    let ep = col_f64(df, "epoch")?;
-    let pa = col_f64(df, "policy_action")?;
+    let ph = df.str("phase")?;
+    let ep = df.f64("epoch")?;
+    let pa = df.f64("policy_action")?;
     let last_offline = (0..ph.len())
         .filter(|&i| ph[i] == "offline")
         .map(|i| ep[i])
@@ -95,10 +94,10 @@ fn policy_path(df: &DataFrame) -> Result<Option<(Vec<f64>, Vec<f64>)>> {
 
 /// Per online epoch, the share of the agent's online actions off the data support, from
 /// `online_actions.parquet`: (epochs, shares, mean reward of the actions taken).
-fn uncovered_share(df: &DataFrame) -> Result<(Vec<f64>, Vec<f64>, Vec<f64>)> {
-    let ep = col_f64(df, "epoch")?;
-    let a = col_f64(df, "action")?;
-    let r = col_f64(df, "reward")?;
+fn uncovered_share(df: &Frame) -> Result<(Vec<f64>, Vec<f64>, Vec<f64>)> {
+    let ep = df.f64("epoch")?;
+    let a = df.f64("action")?;
+    let r = df.f64("reward")?;
     let mut by: BTreeMap<u64, (usize, usize, f64)> = BTreeMap::new();
     for i in 0..ep.len() {
         let e = by.entry(ep[i] as u64).or_default();
@@ -173,15 +172,15 @@ pub(super) fn figure1(
     figure_files: &mut Vec<String>,
 ) -> Result<String> {
     if !matches!(
-        o2o_rl::env::EnvSpec::parse(&bench.config.env),
-        Ok(o2o_rl::env::EnvSpec::ToyBandit { .. })
+        o2o_envs::EnvSpec::parse(&bench.config.env),
+        Ok(o2o_envs::EnvSpec::ToyBandit { .. })
     ) {
         return Ok(String::new());
     }
     let Some(victim) = bench.config.victims.first().map(|v| v.name.clone()) else {
         return Ok(String::new());
     };
-    let reward = o2o_rl::env::ToyBanditConfig::default();
+    let reward = o2o_envs::ToyBanditConfig::default();
     // Each arm's cells under no defense (the first), the first victim, in seed order.
     let cells = bench.cells();
     let runs_of = |arm: usize| -> Vec<&str> {
@@ -351,7 +350,15 @@ pub(super) fn figure1(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use polars::prelude::Column;
+    use o2o_datasets::table::{Table, TableColumn};
+
+    fn frame(columns: Vec<(&str, TableColumn)>) -> Frame {
+        let mut t = Table::default();
+        for (n, c) in columns {
+            t.push(n, c);
+        }
+        Frame::of(t)
+    }
 
     #[test]
     fn uncovered_actions_are_those_off_the_bandit_support() {
@@ -365,15 +372,11 @@ mod tests {
 
     #[test]
     fn the_uncovered_share_is_counted_per_online_epoch() {
-        let df = DataFrame::new(
-            6,
-            vec![
-                Column::new("epoch".into(), [1u32, 1, 1, 1, 2, 2]),
-                Column::new("action".into(), [0.0, 0.5, -0.5, 1.0, 0.3, 0.02]),
-                Column::new("reward".into(), [1.0, 0.5, 0.5, 0.0, 0.8, 1.0]),
-            ],
-        )
-        .unwrap();
+        let df = frame(vec![
+            ("epoch", TableColumn::U32(vec![1, 1, 1, 1, 2, 2])),
+            ("action", TableColumn::F64(vec![0.0, 0.5, -0.5, 1.0, 0.3, 0.02])),
+            ("reward", TableColumn::F64(vec![1.0, 0.5, 0.5, 0.0, 0.8, 1.0])),
+        ]);
         let (e, share, reward) = uncovered_share(&df).unwrap();
         assert_eq!(e, [1.0, 2.0]);
         assert_eq!(share, [0.5, 0.5]);
@@ -382,25 +385,29 @@ mod tests {
 
     #[test]
     fn the_policy_path_starts_at_the_offline_end() {
-        let df = DataFrame::new(
-            7,
-            vec![
-                Column::new(
-                    "phase".into(),
-                    [
-                        "offline", "offline", "offline", "offline", "online", "online", "online",
-                    ],
+        let phases = ["offline", "offline", "offline", "offline", "online", "online", "online"];
+        let columns = |with_policy: bool| {
+            let mut c = vec![
+                (
+                    "phase",
+                    TableColumn::Text(phases.iter().map(|p| p.to_string()).collect()),
                 ),
-                Column::new("epoch".into(), [0u32, 0, 1, 1, 1, 1, 2]),
-                Column::new("action".into(), [-1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0]),
-                Column::new("q".into(), [0.0; 7]),
-                Column::new(
-                    "policy_action".into(),
-                    [0.9, 0.9, 0.05, 0.05, -0.3, -0.3, 0.6],
+                ("epoch", TableColumn::U32(vec![0, 0, 1, 1, 1, 1, 2])),
+                (
+                    "action",
+                    TableColumn::F64(vec![-1.0, 1.0, -1.0, 1.0, -1.0, 1.0, -1.0]),
                 ),
-            ],
-        )
-        .unwrap();
+                ("q", TableColumn::F64(vec![0.0; 7])),
+            ];
+            if with_policy {
+                c.push((
+                    "policy_action",
+                    TableColumn::F64(vec![0.9, 0.9, 0.05, 0.05, -0.3, -0.3, 0.6]),
+                ));
+            }
+            c
+        };
+        let df = frame(columns(true));
         let (x, a) = policy_path(&df).unwrap().unwrap();
         assert_eq!(x, [0.0, 1.0, 2.0]);
         assert_eq!(a, [0.05, -0.3, 0.6]);
@@ -408,7 +415,7 @@ mod tests {
         assert!((d[0] - 0.05).abs() < 1e-12 && (d[1] - 0.3).abs() < 1e-12);
         assert!((d[2] - 0.4).abs() < 1e-12);
         // Files from before the column existed give no path.
-        let old = df.drop("policy_action").unwrap();
+        let old = frame(columns(false));
         assert!(policy_path(&old).unwrap().is_none());
     }
 

@@ -84,3 +84,28 @@ pub fn write_report(results: &Path, out: &Path) -> Result<ReportOutcome> {
         html,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The committed results folders of tests/fixtures/report/ (a FrozenLake matrix with a
+    /// detector defense, for the ROC figure, and the toy bandit, for Figure 1; written by
+    /// `bench` at 894029a, whose report read them with polars) give, in this build, the
+    /// report.json, report.md and junit.xml that polars-based report wrote, byte for byte.
+    #[test]
+    fn the_fixture_reports_match_the_polars_reports_byte_for_byte() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/report");
+        for (bench, gates_failed) in [("tiny", 1), ("bandit", 0)] {
+            let out = tempfile::tempdir().unwrap();
+            let r = write_report(&root.join(bench), out.path()).unwrap();
+            assert_eq!(r.gates_failed, gates_failed, "{bench}");
+            for file in ["report.json", "report.md", "junit.xml"] {
+                let want = std::fs::read(root.join(format!("{bench}.expected/{file}"))).unwrap();
+                let got = std::fs::read(out.path().join(file)).unwrap();
+                assert!(got == want, "{bench}/{file} differs from the committed one");
+            }
+            assert!(out.path().join("report.html").is_file());
+        }
+    }
+}

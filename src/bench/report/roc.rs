@@ -5,14 +5,12 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::Result;
-use polars::prelude::{ParquetReader, SerReader};
 
 use super::super::config::Bench;
 use super::super::exec::Results;
 use super::super::plot::{Panel, Series, Stroke, render};
-use super::cells::col_f64;
+use super::cells::Frame;
 use crate::escape::xml_escape;
-use crate::exit::UsageError;
 
 /// ROC points (FPR, TPR) of `score` against `truth`, ties taken together.
 pub fn roc(score: &[f64], truth: &[bool]) -> Vec<(f64, f64)> {
@@ -67,21 +65,16 @@ pub(super) fn roc_figures(
                 .filter(|c| c.arm == a && c.defense == d && c.victim == 0)
             {
                 let p = res.scan(&cell.id);
-                let Ok(f) = std::fs::File::open(&p) else {
+                if std::fs::File::open(&p).is_err() {
                     continue;
-                };
-                let df = ParquetReader::new(f)
-                    .finish()
-                    .map_err(|e| UsageError(format!("{}: {e}", p.display())))?;
-                let truth: Vec<bool> = col_f64(&df, "poisoned")?
-                    .into_iter()
-                    .map(|v| v > 0.5)
-                    .collect();
-                for name in df.get_column_names() {
-                    if name.as_str() == "poisoned" {
+                }
+                let df = Frame::read(&p)?;
+                let truth: Vec<bool> = df.f64("poisoned")?.into_iter().map(|v| v > 0.5).collect();
+                for name in df.names() {
+                    if name == "poisoned" {
                         continue;
                     }
-                    let s = col_f64(&df, name.as_str())?;
+                    let s = df.f64(name)?;
                     let e = pooled.entry(name.to_string()).or_default();
                     e.0.extend(s);
                     e.1.extend(truth.iter().copied());
