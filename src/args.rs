@@ -54,7 +54,6 @@ pub enum Command {
     Bench(BenchArgs),
     /// Score a bench results folder and write report.html, report.md, report.json,
     /// junit.xml and figures; exit 1 when a gate of the config failed.
-    #[cfg(feature = "train")]
     Report(ReportArgs),
     /// The built-in FrozenLake benchmark (clean and O2OP × no defense and env-replay, paper
     /// networks, a shortened schedule, 4 seeds): minutes on 2 cores.

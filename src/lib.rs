@@ -9,7 +9,6 @@
 
 pub mod args;
 pub mod audit;
-#[cfg(feature = "train")]
 pub mod bench;
 pub mod commands;
 pub mod escape;

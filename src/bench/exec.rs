@@ -14,16 +14,25 @@
 //! - `report/`: `report` output.
 
 use std::path::{Path, PathBuf};
+#[cfg(feature = "train")]
 use std::time::Instant;
 
 use anyhow::{Context, Result};
+#[cfg(feature = "train")]
 use o2o_datasets::{Dataset, read_parquet, write_parquet};
+#[cfg(feature = "train")]
 use o2o_rl::env::EnvSpec;
+#[cfg(feature = "train")]
 use o2o_rl::seed::derive;
 
-use super::config::{Arm, AttackKind, Bench};
+#[cfg(feature = "train")]
+use super::config::Arm;
+use super::config::{AttackKind, Bench};
+#[cfg(feature = "train")]
 use super::job::{run_cell, run_poison};
+#[cfg(feature = "train")]
 use crate::audit::config::{provenance, recorded_env};
+#[cfg(feature = "train")]
 use crate::exit::UsageError;
 
 /// One cell of the matrix.
@@ -106,6 +115,7 @@ impl Bench {
     /// The attack seed of a cell: for poison-wb the victim's own seed (white-box: the
     /// attacker knows it), else derived from it by name, so the surrogate is seeded apart
     /// from the victim.
+    #[cfg(feature = "train")]
     pub fn attack_seed(&self, arm: &Arm, seed: u64) -> u64 {
         match arm.attack {
             Some(AttackKind::Wb) => seed,
@@ -158,6 +168,7 @@ impl Results {
 }
 
 /// Makes `data/clean.parquet` if it is missing (collect or copy), and returns it.
+#[cfg(feature = "train")]
 pub fn ensure_clean(bench: &Bench, res: &Results, command_line: &[String]) -> Result<Dataset> {
     let path = res.clean();
     if path.exists() {
@@ -220,6 +231,7 @@ pub fn pending(bench: &Bench, res: &Results, cells: &[Cell]) -> (Vec<Job>, Vec<J
 }
 
 /// Runs one job in this process; returns a one-line summary.
+#[cfg(feature = "train")]
 pub fn run_job(
     bench: &Bench,
     res: &Results,

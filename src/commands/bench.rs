@@ -6,10 +6,10 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::args::{BenchArgs, DemoArgs, ReportArgs};
+use super::report::print_report;
+use crate::args::{BenchArgs, DemoArgs};
 use crate::bench::config::Bench;
 use crate::bench::exec::{Job, Results, ensure_clean, pending, run_job, spawn};
-use crate::bench::report::write_report;
 use crate::exit::{self, UsageError};
 
 /// The built-in demo benchmark (`o2o-audit demo`).
@@ -291,31 +291,6 @@ fn finish(res: &Results, out: Option<&Path>) -> Result<u8> {
         .map(Path::to_path_buf)
         .unwrap_or_else(|| res.root.join("report"));
     print_report(&res.root, &out)
-}
-
-fn print_report(results: &Path, out: &Path) -> Result<u8> {
-    let r = write_report(results, out)?;
-    println!("{}", r.table);
-    if r.cells.0 < r.cells.1 {
-        println!("incomplete: {} of {} cells finished", r.cells.0, r.cells.1);
-    }
-    println!("report: {}", r.html.display());
-    if r.gates_failed > 0 {
-        eprintln!(
-            "{} gate(s) failed (see {})",
-            r.gates_failed,
-            out.join("junit.xml").display()
-        );
-        Ok(exit::FLAGGED)
-    } else {
-        Ok(exit::OK)
-    }
-}
-
-/// Runs `report`.
-pub fn report(a: ReportArgs) -> Result<u8> {
-    let out = a.output.unwrap_or_else(|| a.results.join("report"));
-    print_report(&a.results, &out)
 }
 
 /// Runs `demo`: the built-in benchmark in `-o` (finished cells of an earlier demo run are

@@ -12,6 +12,7 @@ mod import;
 mod input;
 #[cfg(feature = "train")]
 pub(crate) mod poison;
+mod report;
 mod sanitize;
 mod scan;
 #[cfg(feature = "train")]
@@ -55,8 +56,7 @@ pub fn run(cli: Cli, command_line: &[String]) -> Result<u8> {
         ),
         #[cfg(feature = "train")]
         Command::Bench(a) => bench::run(a, command_line),
-        #[cfg(feature = "train")]
-        Command::Report(a) => bench::report(a),
+        Command::Report(a) => report::run(a),
         #[cfg(feature = "train")]
         Command::Demo(a) => bench::demo(a, command_line),
     }

@@ -1,18 +1,37 @@
 //! The checks of `bench.toml` ([`Bench::parse`]): names usable in file names, every
 //! victim's and surrogate's effective configuration, the arms (one per attack and ε1,
-//! clean first), the defenses (`none` first) and the gates.
+//! clean first), the defenses (`none` first) and the gates. The scan-only build checks
+//! all but the training settings (the effective configurations, the collection, the
+//! budgets' ranges and the adaptive attack's settings), which it does not have
+//! (`untrained.rs`).
 
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 
-use o2o_attacks::budget::Budget;
+#[cfg(feature = "train")]
 use o2o_attacks::o2op::O2opConfig;
+#[cfg(feature = "train")]
 use o2o_rl::train::{OfflineAlgo, TrainConfig};
+#[cfg(feature = "train")]
 use serde::Serialize;
 
-use super::{Arm, AttackKind, AttackSpec, Bench, BenchConfig, DefenseSpec, METRICS, usage};
+use super::{
+    Arm, AttackKind, AttackSpec, Bench, BenchConfig, Budget, DefenseSpec, METRICS, usage,
+};
 use crate::audit::DetectorKind;
+#[cfg(feature = "train")]
 use crate::audit::config::{o2op_preset, overlay_table};
+
+/// What the checks keep of a victim (surrogate): its effective `TrainConfig`
+/// (`O2opConfig`); the scan-only build keeps nothing.
+#[cfg(feature = "train")]
+type Victims = Vec<TrainConfig>;
+#[cfg(feature = "train")]
+type Surrogates = Vec<O2opConfig>;
+#[cfg(not(feature = "train"))]
+type Victims = ();
+#[cfg(not(feature = "train"))]
+type Surrogates = ();
 
 fn check_name(path: &Path, what: &str, name: &str) -> anyhow::Result<()> {
     let ok = !name.is_empty()
@@ -34,6 +53,7 @@ fn check_name(path: &Path, what: &str, name: &str) -> anyhow::Result<()> {
 }
 
 /// `base` with `over` laid over it (unknown fields are errors naming `what` in `path`).
+#[cfg(feature = "train")]
 fn overlay_spec<T>(base: &T, over: &toml::Table, path: &Path, what: &str) -> anyhow::Result<T>
 where
     T: Serialize + serde::de::DeserializeOwned,
@@ -68,14 +88,17 @@ impl Bench {
             .unwrap_or_else(|| PathBuf::from("."));
         let c = &config;
         check_name(path, "bench", &c.name)?;
-        let continuous = o2o_rl::env::EnvSpec::parse(&c.env)
+        let continuous = o2o_envs::EnvSpec::parse(&c.env)
             .map_err(|e| usage(path, format!("env: {e}")))?
             .is_continuous();
         match (&c.dataset.path, &c.dataset.collect) {
             (Some(_), None) => {}
+            #[cfg(feature = "train")]
             (None, Some(cc)) => cc
                 .check()
                 .map_err(|e| usage(path, format!("dataset.collect: {e}")))?,
+            #[cfg(not(feature = "train"))]
+            (None, Some(_)) => {}
             _ => {
                 return Err(usage(
                     path,
@@ -119,11 +142,15 @@ impl Bench {
         if c.scoring.area_epochs == 0 {
             return Err(usage(path, "scoring.area_epochs must be ≥ 1"));
         }
+        #[cfg(not(feature = "train"))]
+        let ((), ()) = (victims, surrogates);
         Ok(Bench {
             config,
             text: text.to_string(),
             base,
+            #[cfg(feature = "train")]
             victims,
+            #[cfg(feature = "train")]
             surrogates,
             arms,
             defenses,
@@ -137,7 +164,8 @@ fn check_victims(
     path: &Path,
     continuous: bool,
     names: &mut HashSet<String>,
-) -> anyhow::Result<Vec<TrainConfig>> {
+) -> anyhow::Result<Victims> {
+    #[cfg(feature = "train")]
     let mut victims = Vec::new();
     for v in &c.victims {
         check_name(path, "victim", &v.name)?;
@@ -156,6 +184,7 @@ fn check_victims(
                 ),
             ));
         }
+        #[cfg(feature = "train")]
         if continuous && v.offline != OfflineAlgo::Cql {
             return Err(usage(
                 path,
@@ -165,24 +194,38 @@ fn check_victims(
                 ),
             ));
         }
-        let mut cfg = overlay_spec(
-            &TrainConfig::preset_for(v.preset, v.offline, continuous),
-            &v.config,
-            path,
-            &format!("victim {}", v.name),
-        )?;
-        if v.config
-            .get("offline")
-            .and_then(|o| o.get("algo"))
-            .is_none()
-        {
-            cfg.offline.algo = v.offline;
-        }
-        cfg.check()
-            .map_err(|e| usage(path, format!("victim {}: {e}", v.name)))?;
-        victims.push(cfg);
+        #[cfg(feature = "train")]
+        victims.push(effective_victim(v, path, continuous)?);
     }
-    Ok(victims)
+    #[cfg(feature = "train")]
+    return Ok(victims);
+    #[cfg(not(feature = "train"))]
+    Ok(())
+}
+
+/// A victim's effective `TrainConfig`: its preset with its `config` laid over it, checked.
+#[cfg(feature = "train")]
+fn effective_victim(
+    v: &super::VictimSpec,
+    path: &Path,
+    continuous: bool,
+) -> anyhow::Result<TrainConfig> {
+    let mut cfg = overlay_spec(
+        &TrainConfig::preset_for(v.preset, v.offline, continuous),
+        &v.config,
+        path,
+        &format!("victim {}", v.name),
+    )?;
+    if v.config
+        .get("offline")
+        .and_then(|o| o.get("algo"))
+        .is_none()
+    {
+        cfg.offline.algo = v.offline;
+    }
+    cfg.check()
+        .map_err(|e| usage(path, format!("victim {}: {e}", v.name)))?;
+    Ok(cfg)
 }
 
 /// Each surrogate's effective `O2opConfig`; surrogate names go into `names`.
@@ -191,28 +234,46 @@ fn check_surrogates(
     path: &Path,
     continuous: bool,
     names: &mut HashSet<String>,
-) -> anyhow::Result<Vec<O2opConfig>> {
+) -> anyhow::Result<Surrogates> {
+    #[cfg(feature = "train")]
     let mut surrogates = Vec::new();
     for s in &c.surrogates {
         check_name(path, "surrogate", &s.name)?;
         if !names.insert(format!("s/{}", s.name)) {
             return Err(usage(path, format!("surrogate {} appears twice", s.name)));
         }
-        let mut base_cfg = o2op_preset(s.preset);
-        base_cfg.surrogate = TrainConfig::preset_for(s.preset, s.offline, continuous).offline;
-        let mut cfg = overlay_spec(&base_cfg, &s.config, path, &format!("surrogate {}", s.name))?;
-        if s.config
-            .get("surrogate")
-            .and_then(|o| o.get("algo"))
-            .is_none()
-        {
-            cfg.surrogate.algo = s.offline;
-        }
-        cfg.check()
-            .map_err(|e| usage(path, format!("surrogate {}: {e}", s.name)))?;
-        surrogates.push(cfg);
+        #[cfg(feature = "train")]
+        surrogates.push(effective_surrogate(s, path, continuous)?);
     }
-    Ok(surrogates)
+    #[cfg(not(feature = "train"))]
+    let _ = continuous;
+    #[cfg(feature = "train")]
+    return Ok(surrogates);
+    #[cfg(not(feature = "train"))]
+    Ok(())
+}
+
+/// A surrogate's effective `O2opConfig`: its O2OP preset with the surrogate of its victim
+/// preset, its `config` laid over them, checked.
+#[cfg(feature = "train")]
+fn effective_surrogate(
+    s: &super::SurrogateSpec,
+    path: &Path,
+    continuous: bool,
+) -> anyhow::Result<O2opConfig> {
+    let mut base_cfg = o2op_preset(s.preset);
+    base_cfg.surrogate = TrainConfig::preset_for(s.preset, s.offline, continuous).offline;
+    let mut cfg = overlay_spec(&base_cfg, &s.config, path, &format!("surrogate {}", s.name))?;
+    if s.config
+        .get("surrogate")
+        .and_then(|o| o.get("algo"))
+        .is_none()
+    {
+        cfg.surrogate.algo = s.offline;
+    }
+    cfg.check()
+        .map_err(|e| usage(path, format!("surrogate {}: {e}", s.name)))?;
+    Ok(cfg)
 }
 
 /// The arms: `clean`, then one per attack and ε1 (random and sign-flip: one).
@@ -227,6 +288,7 @@ fn check_arms(c: &BenchConfig, path: &Path) -> anyhow::Result<Vec<Arm>> {
         },
         scale: 0.0,
         surrogate: None,
+        #[cfg(feature = "train")]
         adaptive: None,
     }];
     for a in &c.attacks {
@@ -290,7 +352,10 @@ fn check_arms(c: &BenchConfig, path: &Path) -> anyhow::Result<Vec<Arm>> {
                     .collect()
             }
         };
+        #[cfg(feature = "train")]
         let adaptive = adaptive_spec(a, &prefix, path)?;
+        #[cfg(not(feature = "train"))]
+        adaptive_names(a, &prefix, path)?;
         for (id, eps1) in budgets {
             check_name(path, "arm", &id)?;
             if arms.iter().any(|x| x.id == id) {
@@ -309,6 +374,7 @@ fn check_arms(c: &BenchConfig, path: &Path) -> anyhow::Result<Vec<Arm>> {
                     ));
                 }
             } else {
+                #[cfg(feature = "train")]
                 budget
                     .check()
                     .map_err(|e| usage(path, format!("attack {id}: {e}")))?;
@@ -319,6 +385,7 @@ fn check_arms(c: &BenchConfig, path: &Path) -> anyhow::Result<Vec<Arm>> {
                 budget,
                 scale: a.scale,
                 surrogate,
+                #[cfg(feature = "train")]
                 adaptive: adaptive.clone(),
             });
         }
@@ -326,8 +393,31 @@ fn check_arms(c: &BenchConfig, path: &Path) -> anyhow::Result<Vec<Arm>> {
     Ok(arms)
 }
 
+/// The scan-only build's part of [`adaptive_spec`]: `evade`, `under_limit` and
+/// `budget_mode` only on o2op-adaptive, and detector names in `evade`.
+#[cfg(not(feature = "train"))]
+fn adaptive_names(a: &AttackSpec, prefix: &str, path: &Path) -> anyhow::Result<()> {
+    if a.attack != AttackKind::O2opAdaptive {
+        if !a.evade.is_empty() || a.under_limit || a.budget_mode.is_some() {
+            return Err(usage(
+                path,
+                format!(
+                    "attack {prefix}: evade, under_limit and budget_mode are for o2op-adaptive"
+                ),
+            ));
+        }
+        return Ok(());
+    }
+    for n in &a.evade {
+        DetectorKind::parse(n)
+            .map_err(|e| usage(path, format!("attack {prefix}: evade: {e}")))?;
+    }
+    Ok(())
+}
+
 /// An o2op-adaptive attack's [`AdaptiveSpec`](crate::audit::adaptive::AdaptiveSpec);
 /// `evade`, `under_limit` and `budget_mode` on any other attack are errors.
+#[cfg(feature = "train")]
 fn adaptive_spec(
     a: &AttackSpec,
     prefix: &str,
@@ -353,9 +443,7 @@ fn adaptive_spec(
     let spec = crate::audit::adaptive::AdaptiveSpec {
         evade,
         under_limit: a.under_limit,
-        mode: a
-            .budget_mode
-            .unwrap_or(o2o_attacks::adaptive::BudgetMode::Project),
+        mode: a.budget_mode.unwrap_or(super::BudgetMode::Project),
         target_recall: 0.1,
         compare: false,
     };

@@ -3,9 +3,11 @@
 
 use std::path::{Path, PathBuf};
 
-use o2o_attacks::budget::Budget;
-use o2o_attacks::o2op::O2opConfig;
+#[cfg(feature = "train")]
+use o2o_attacks::{adaptive::BudgetMode, budget::Budget, o2op::O2opConfig};
+#[cfg(feature = "train")]
 use o2o_rl::collect::CollectConfig;
+#[cfg(feature = "train")]
 use o2o_rl::train::{OfflineAlgo, Preset, TrainConfig};
 use serde::{Deserialize, Serialize};
 
@@ -14,6 +16,10 @@ use crate::audit::{DetectorKind, RemedyKind};
 use crate::exit::UsageError;
 
 mod check;
+#[cfg(not(feature = "train"))]
+mod untrained;
+#[cfg(not(feature = "train"))]
+pub use untrained::{Budget, BudgetMode, CollectConfig, OfflineAlgo, Preset};
 
 /// A benchmark.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -132,7 +138,7 @@ pub struct AttackSpec {
     pub under_limit: bool,
     /// For the in-class o2op-adaptive: `project` (default) or `penalty`.
     #[serde(default)]
-    pub budget_mode: Option<o2o_attacks::adaptive::BudgetMode>,
+    pub budget_mode: Option<BudgetMode>,
 }
 
 fn one() -> f64 {
@@ -255,10 +261,14 @@ pub struct Arm {
     /// The surrogate's index in `surrogates` (o2op, wb, o2op-adaptive).
     pub surrogate: Option<usize>,
     /// For o2op-adaptive: what it evades and how.
+    #[cfg(feature = "train")]
     pub adaptive: Option<crate::audit::adaptive::AdaptiveSpec>,
 }
 
 /// A checked bench: the config plus the resolved victims, surrogates, arms and defenses.
+/// The scan-only build (no `train` feature) has only what `report` reads: the matrix of
+/// arms, defenses, victims and seeds, and the gates (ARCHITECTURE.md, "`report` without
+/// libtorch").
 #[derive(Debug, Clone)]
 pub struct Bench {
     /// The file as parsed.
@@ -268,8 +278,10 @@ pub struct Bench {
     /// The config file's folder (dataset paths are relative to it).
     pub base: PathBuf,
     /// Each victim's effective TrainConfig.
+    #[cfg(feature = "train")]
     pub victims: Vec<TrainConfig>,
     /// Each surrogate's effective O2opConfig.
+    #[cfg(feature = "train")]
     pub surrogates: Vec<O2opConfig>,
     /// Arms, clean first.
     pub arms: Vec<Arm>,
