@@ -63,7 +63,8 @@ wheel-test: wheel
 
 # The scan-only build is built first (its binary copied out of release/), then every test
 # of the default build, then the scan-only binary's smoke test against the full one
-# (scripts/lean-smoke.sh: scan.json byte-identical, D4RL and Minari read directly).
+# (scripts/lean-smoke.sh: scan.json byte-identical, D4RL and Minari read directly, codecs,
+# `report` on tests/fixtures/report/ identical to the full build's).
 test: bootstrap
 	cargo build --release --locked $(LEAN_FEATURES)
 	@mkdir -p $(dir $(LEAN_BIN)) && cp $(CARGO_TARGET_DIR)/release/o2o-audit $(LEAN_BIN)

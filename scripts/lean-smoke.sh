@@ -4,10 +4,14 @@
 # LEAN_BIN is `--no-default-features --features mujoco`, FULL_BIN the default build. The
 # full build collects a FrozenLake and a Hopper dataset; both builds scan them, and their
 # scan.json must be byte-identical; the scan build then reads a D4RL file, a Minari folder
-# and an NPZ made from the Hopper data directly, and refuses what it does not have.
+# and an NPZ made from the Hopper data directly, and refuses what it does not have; it
+# refuses Parquet codecs it leaves out (Brotli, LZ4) by name; and its `report` on the
+# committed bench results folders (tests/fixtures/report/) writes every file the full
+# build's does, byte for byte, and the committed report.json, report.md and junit.xml.
 set -euo pipefail
 lean=$1
 full=$2
+repo=$(cd "$(dirname "$0")/.." && pwd)
 work=$(mktemp -d "${TMPDIR:-/tmp}/o2o-lean-smoke.XXXXXX")
 trap 'rm -rf "$work"' EXIT
 fail() { printf 'lean-smoke: FAIL: %s\n' "$*" >&2; exit 1; }
@@ -49,4 +53,27 @@ expect 0 "$lean" scan hopper-minari --env Hopper-v5 --json
 expect 0 "$lean" dataset validate hopper.hdf5 --env Hopper-v5
 expect 0 "$lean" dataset inspect hopper-minari --env Hopper-v5
 expect 2 "$lean" scan hopper.parquet --env Walker2d-v5
-echo "lean-smoke: ok (scan.json byte-identical on FrozenLake and Hopper; D4RL and Minari read directly)"
+
+# Parquet codecs (pyarrow-written FrozenLake data): Snappy and gzip read, Brotli and LZ4
+# refused naming the codec, nothing written.
+for c in snappy gzip; do expect 0 "$lean" dataset validate "$repo/tests/fixtures/codecs/$c.parquet"; done
+for c in brotli:BROTLI lz4:LZ4; do
+  expect 2 "$lean" scan "$repo/tests/fixtures/codecs/${c%%:*}.parquet" --report codec-out
+  grep -q "found ${c##*:}" "$work/out" || { cat "$work/out" >&2; fail "${c%%:*}: the error does not name ${c##*:}"; }
+  [ ! -e codec-out ] || fail "${c%%:*}: scan wrote a report for a file it refused"
+done
+
+# `report` without libtorch: the same files as the full build's (figures and report.html
+# included) and the committed ones, which the polars-based report wrote.
+for b in tiny:1 bandit:0; do
+  name=${b%%:*}
+  fx=$repo/tests/fixtures/report/$name
+  expect "${b##*:}" "$lean" report "$fx" -o report-$name-lean
+  expect "${b##*:}" "$full" report "$fx" -o report-$name-full
+  diff -r report-$name-lean report-$name-full >/dev/null || fail "$name: report differs between the builds"
+  for f in report.json report.md junit.xml; do
+    cmp -s report-$name-lean/$f "$fx.expected/$f" || fail "$name: $f differs from tests/fixtures/report/$name.expected/$f"
+  done
+done
+[ ! -e "$repo/tests/fixtures/report/tiny/report" ] || fail "report wrote into the fixture"
+echo "lean-smoke: ok (scan.json byte-identical on FrozenLake and Hopper; D4RL and Minari read directly; Brotli and LZ4 refused; report identical to the full build's)"
