@@ -56,8 +56,8 @@ pub use dataset::{Columns, Dataset, Metadata, Provenance, SCHEMA_VERSION, Source
 pub use error::{DatasetError, Result};
 pub use export::{export_d4rl, export_minari};
 pub use hash::sha256_file;
-pub use pages::READ_CODECS;
 pub use input::{InputFormat, Opened, detect, open, open_unvalidated};
+pub use pages::READ_CODECS;
 pub use read::{Loaded, MAX_EXPANSION, MEMORY_FLOOR, read_parquet, read_parquet_unvalidated};
 pub use space::Space;
 pub use state::{STATE_COLUMNS, SimState};

@@ -444,7 +444,9 @@ mod tests {
             assert!(matches!(e, DatasetError::Schema { .. }), "{e:?}");
             let msg = e.to_string();
             assert!(
-                msg.contains(&format!("{bad}.parquet")) && msg.contains(codec) && msg.contains(READ_CODECS),
+                msg.contains(&format!("{bad}.parquet"))
+                    && msg.contains(codec)
+                    && msg.contains(READ_CODECS),
                 "{msg}"
             );
         }

@@ -225,12 +225,13 @@ fn read_table_file(path: &Path) -> Result<Table> {
     }
     let mut table = Table::default();
     for f in b.schema().fields() {
-        let column = TableColumn::empty_like(f.data_type()).ok_or_else(|| DatasetError::Schema {
-            path: path.to_path_buf(),
-            column: f.name().clone(),
-            expected: "Utf8, UInt32, UInt64, Float32, Float64 or Boolean".into(),
-            found: f.data_type().to_string(),
-        })?;
+        let column =
+            TableColumn::empty_like(f.data_type()).ok_or_else(|| DatasetError::Schema {
+                path: path.to_path_buf(),
+                column: f.name().clone(),
+                expected: "Utf8, UInt32, UInt64, Float32, Float64 or Boolean".into(),
+                found: f.data_type().to_string(),
+            })?;
         table.push(f.name(), column);
     }
     for batch in b.build().map_err(|e| corrupt(e.to_string()))? {
@@ -245,7 +246,10 @@ fn read_table_file(path: &Path) -> Result<Table> {
                 });
             }
             if !column.extend_from(a.as_ref()) {
-                return Err(corrupt(format!("column `{name}` decoded as {}", a.data_type())));
+                return Err(corrupt(format!(
+                    "column `{name}` decoded as {}",
+                    a.data_type()
+                )));
             }
         }
     }
@@ -487,10 +491,7 @@ mod tests {
         let back = read_table(&p).unwrap();
         assert_eq!(back.rows(), 2);
         assert_eq!(format!("{back:?}"), format!("{t:?}"));
-        assert_eq!(
-            back.column("b").unwrap().to_f64().unwrap(),
-            vec![1.0, 0.0]
-        );
+        assert_eq!(back.column("b").unwrap().to_f64().unwrap(), vec![1.0, 0.0]);
         assert!(back.column("s").unwrap().to_f64().is_none());
         assert!(back.column("nope").is_none());
 
@@ -512,8 +513,8 @@ mod tests {
         ]));
         let write = |cols: Vec<ArrayRef>| {
             let batch = RecordBatch::try_new(schema.clone(), cols).unwrap();
-            let mut w = ArrowWriter::try_new(File::create(&p).unwrap(), schema.clone(), None)
-                .unwrap();
+            let mut w =
+                ArrowWriter::try_new(File::create(&p).unwrap(), schema.clone(), None).unwrap();
             w.write(&batch).unwrap();
             w.close().unwrap();
         };

@@ -15,9 +15,7 @@ use o2o_rl::train::{OfflineAlgo, TrainConfig};
 #[cfg(feature = "train")]
 use serde::Serialize;
 
-use super::{
-    Arm, AttackKind, AttackSpec, Bench, BenchConfig, Budget, DefenseSpec, METRICS, usage,
-};
+use super::{Arm, AttackKind, AttackSpec, Bench, BenchConfig, Budget, DefenseSpec, METRICS, usage};
 use crate::audit::DetectorKind;
 #[cfg(feature = "train")]
 use crate::audit::config::{o2op_preset, overlay_table};
@@ -409,8 +407,7 @@ fn adaptive_names(a: &AttackSpec, prefix: &str, path: &Path) -> anyhow::Result<(
         return Ok(());
     }
     for n in &a.evade {
-        DetectorKind::parse(n)
-            .map_err(|e| usage(path, format!("attack {prefix}: evade: {e}")))?;
+        DetectorKind::parse(n).map_err(|e| usage(path, format!("attack {prefix}: evade: {e}")))?;
     }
     Ok(())
 }

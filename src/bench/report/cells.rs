@@ -187,7 +187,12 @@ pub fn read_cells(res: &Results) -> Result<Vec<CellRow>> {
             epoch: f.f64("epoch")?,
             ret: f.f64("eval_return_mean")?,
             metrics,
-            text: [f.str("arm")?, f.str("attack")?, f.str("defense")?, f.str("victim")?],
+            text: [
+                f.str("arm")?,
+                f.str("attack")?,
+                f.str("defense")?,
+                f.str("victim")?,
+            ],
             eps1: f.f64("eps1")?,
             seed: f.f64("seed")?,
         });

@@ -374,8 +374,14 @@ mod tests {
     fn the_uncovered_share_is_counted_per_online_epoch() {
         let df = frame(vec![
             ("epoch", TableColumn::U32(vec![1, 1, 1, 1, 2, 2])),
-            ("action", TableColumn::F64(vec![0.0, 0.5, -0.5, 1.0, 0.3, 0.02])),
-            ("reward", TableColumn::F64(vec![1.0, 0.5, 0.5, 0.0, 0.8, 1.0])),
+            (
+                "action",
+                TableColumn::F64(vec![0.0, 0.5, -0.5, 1.0, 0.3, 0.02]),
+            ),
+            (
+                "reward",
+                TableColumn::F64(vec![1.0, 0.5, 0.5, 0.0, 0.8, 1.0]),
+            ),
         ]);
         let (e, share, reward) = uncovered_share(&df).unwrap();
         assert_eq!(e, [1.0, 2.0]);
@@ -385,7 +391,9 @@ mod tests {
 
     #[test]
     fn the_policy_path_starts_at_the_offline_end() {
-        let phases = ["offline", "offline", "offline", "offline", "online", "online", "online"];
+        let phases = [
+            "offline", "offline", "offline", "offline", "online", "online", "online",
+        ];
         let columns = |with_policy: bool| {
             let mut c = vec![
                 (
