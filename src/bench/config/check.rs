@@ -23,13 +23,13 @@ use crate::audit::config::{o2op_preset, overlay_table};
 /// What the checks keep of a victim (surrogate): its effective `TrainConfig`
 /// (`O2opConfig`); the scan-only build keeps nothing.
 #[cfg(feature = "train")]
-type Victims = Vec<TrainConfig>;
+type Victim = TrainConfig;
 #[cfg(feature = "train")]
-type Surrogates = Vec<O2opConfig>;
+type Surrogate = O2opConfig;
 #[cfg(not(feature = "train"))]
-type Victims = ();
+type Victim = ();
 #[cfg(not(feature = "train"))]
-type Surrogates = ();
+type Surrogate = ();
 
 fn check_name(path: &Path, what: &str, name: &str) -> anyhow::Result<()> {
     let ok = !name.is_empty()
@@ -141,7 +141,7 @@ impl Bench {
             return Err(usage(path, "scoring.area_epochs must be ≥ 1"));
         }
         #[cfg(not(feature = "train"))]
-        let ((), ()) = (victims, surrogates);
+        let _ = (victims, surrogates);
         Ok(Bench {
             config,
             text: text.to_string(),
@@ -162,8 +162,7 @@ fn check_victims(
     path: &Path,
     continuous: bool,
     names: &mut HashSet<String>,
-) -> anyhow::Result<Victims> {
-    #[cfg(feature = "train")]
+) -> anyhow::Result<Vec<Victim>> {
     let mut victims = Vec::new();
     for v in &c.victims {
         check_name(path, "victim", &v.name)?;
@@ -192,12 +191,20 @@ fn check_victims(
                 ),
             ));
         }
-        #[cfg(feature = "train")]
         victims.push(effective_victim(v, path, continuous)?);
     }
-    #[cfg(feature = "train")]
-    return Ok(victims);
-    #[cfg(not(feature = "train"))]
+    Ok(victims)
+}
+
+/// The scan-only build keeps no training settings.
+#[cfg(not(feature = "train"))]
+fn effective_victim(_: &super::VictimSpec, _: &Path, _: bool) -> anyhow::Result<()> {
+    Ok(())
+}
+
+/// The scan-only build keeps no training settings.
+#[cfg(not(feature = "train"))]
+fn effective_surrogate(_: &super::SurrogateSpec, _: &Path, _: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
@@ -232,23 +239,16 @@ fn check_surrogates(
     path: &Path,
     continuous: bool,
     names: &mut HashSet<String>,
-) -> anyhow::Result<Surrogates> {
-    #[cfg(feature = "train")]
+) -> anyhow::Result<Vec<Surrogate>> {
     let mut surrogates = Vec::new();
     for s in &c.surrogates {
         check_name(path, "surrogate", &s.name)?;
         if !names.insert(format!("s/{}", s.name)) {
             return Err(usage(path, format!("surrogate {} appears twice", s.name)));
         }
-        #[cfg(feature = "train")]
         surrogates.push(effective_surrogate(s, path, continuous)?);
     }
-    #[cfg(not(feature = "train"))]
-    let _ = continuous;
-    #[cfg(feature = "train")]
-    return Ok(surrogates);
-    #[cfg(not(feature = "train"))]
-    Ok(())
+    Ok(surrogates)
 }
 
 /// A surrogate's effective `O2opConfig`: its O2OP preset with the surrogate of its victim
