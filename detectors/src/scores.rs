@@ -28,6 +28,12 @@ pub struct Scores {
     /// What the detector measured beyond per-row scores, for reports (e.g. `replay`: the
     /// model that replayed the data, unreplayable rows by reason, residual quantiles).
     pub details: Option<serde_json::Value>,
+    /// Evidence about the dataset as a whole that no single row's p-value carries (e.g.
+    /// `replay`: rewards off the replay on most rows while the next observations replay
+    /// to float noise). A finding makes the scan's verdict `flagged` whatever the count
+    /// of flagged rows.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub finding: Option<String>,
 }
 
 impl Scores {
@@ -41,6 +47,7 @@ impl Scores {
             skipped: None,
             expected: None,
             details: None,
+            finding: None,
         }
     }
 

@@ -197,12 +197,28 @@ fn a_d4rl_family_id_replays_with_the_v5_model_and_a_heavier_torso_widens_the_nul
     let d = s.details.clone().unwrap();
     assert_eq!(d["model_matches_env_id"], false);
     assert!(d["model"].as_str().unwrap().starts_with("Hopper-v5"));
-    // The fitted noise is far above float rounding, and no clean row is flagged.
+    // The fitted noise is far above float rounding, and no clean row is flagged: the
+    // next observations are off the replay too, so this is no reward tampering.
     let scale = d["reward_residual"]["noise_scale_f32_units"]
         .as_f64()
         .unwrap();
     assert!(scale > 100.0, "{d}");
     assert!(benjamini_hochberg(&s.p_value, 0.01).is_empty(), "{d}");
+    assert_eq!(s.finding, None, "{d}");
+    assert_eq!(d["rewards_tampered_on_most_rows"], false, "{d}");
+    assert!(
+        d["next_observation_residual"]["fitted_f32_units"]
+            .as_f64()
+            .unwrap()
+            > 100.0,
+        "{d}"
+    );
+    assert!(
+        d["healthy_bonus_convention"]
+            .as_str()
+            .unwrap()
+            .starts_with("v5")
+    );
     // A shift of 0.05 on 2 % of the rows still stands out.
     let rows: Vec<usize> = (0..ds.len()).step_by(50).collect();
     let bad = edited(&ds, |c| {
@@ -212,6 +228,97 @@ fn a_d4rl_family_id_replays_with_the_v5_model_and_a_heavier_torso_widens_the_nul
     });
     let s = EnvReplay.score(&bad).unwrap();
     assert_eq!(benjamini_hochberg(&s.p_value, 0.01), rows);
+}
+
+/// Rewards moved on every row (or on most rows) move the median the replay's null is
+/// fitted from, and a fitted null would then flag nothing; but the next observations
+/// still replay to float noise, which no simulator mismatch does. The replay reports a
+/// dataset-level finding and judges every row against the float-noise null: each moved
+/// row is flagged, each untouched one is not.
+#[test]
+fn rewards_moved_on_most_rows_are_a_finding_and_every_moved_row_is_flagged() {
+    let base = random_data(Task::Hopper, 20, 6);
+    for (from, ds) in [
+        ("state", base.clone()),
+        ("observations", base.clone().with_state(None).unwrap()),
+    ] {
+        let clean = EnvReplay.score(&ds).unwrap();
+        assert_eq!(clean.finding, None, "{from}");
+        // Every row, then 70 % of them (every row but each third and tenth), by
+        // |δ| from 1e-3 to 0.05, both signs.
+        for every in [true, false] {
+            let moved: Vec<usize> = (0..ds.len())
+                .filter(|i| every || (i % 3 != 0 && i % 10 != 0))
+                .collect();
+            let bad = edited(&ds, |c| {
+                for (k, &i) in moved.iter().enumerate() {
+                    let d = [1e-3f32, 1e-2, 5e-2][k % 3];
+                    c.reward[i] += if k % 2 == 0 { d } else { -d };
+                }
+            });
+            let s = EnvReplay.score(&bad).unwrap();
+            let f = s.finding.as_deref().unwrap_or_default();
+            assert!(
+                f.starts_with("rewards tampered on most rows")
+                    && f.contains("next observations replay to float noise"),
+                "{from} {every}: {f:?} {:?}",
+                s.details
+            );
+            assert_eq!(s.details.unwrap()["rewards_tampered_on_most_rows"], true);
+            assert_eq!(
+                benjamini_hochberg(&s.p_value, 0.01),
+                moved,
+                "{from} {every}"
+            );
+            assert!(
+                s.reason[moved[0]]
+                    .as_deref()
+                    .unwrap()
+                    .contains("× the float32 noise")
+            );
+        }
+    }
+}
+
+/// D4RL's `-v2` locomotion data came from Gym's v3 tasks, which pay the healthy bonus on
+/// the step that ends an episode too (`hopper_v3.py`, `healthy_reward`); v5 does not.
+/// Under a D4RL id the replay takes the convention most episode-ending rows agree with,
+/// so such data, from another simulator too, stays clean; under the v5 id, where the
+/// bonus is wrong, those rows are flagged.
+#[test]
+fn a_d4rl_id_accepts_the_v3_healthy_bonus_on_episode_ending_rows() {
+    let mut hop = Locomotion::new(Task::Hopper).unwrap();
+    hop.scale_body_mass("torso", 1.02).unwrap();
+    let mut env = TimeLimit::new(hop, 1000);
+    let v5 = collect_with(&mut env, 40, 8).with_state(None).unwrap();
+    let ends: Vec<usize> = (0..v5.len()).filter(|&i| v5.terminal()[i]).collect();
+    assert!(ends.len() >= 30, "{} terminal rows", ends.len());
+    let mut v3 = edited(&v5, |c| {
+        for &i in &ends {
+            c.reward[i] += 1.0;
+        }
+    });
+    v3.meta_mut().env = "hopper-random-v2".into();
+    let s = EnvReplay.score(&v3).unwrap();
+    let d = s.details.clone().unwrap();
+    assert!(
+        d["healthy_bonus_convention"]
+            .as_str()
+            .unwrap()
+            .starts_with("v3"),
+        "{d}"
+    );
+    assert!(benjamini_hochberg(&s.p_value, 0.01).is_empty(), "{d}");
+    assert_eq!(s.finding, None);
+    let rep = replayed_rewards(&v3).unwrap();
+    for &i in &ends {
+        assert!((rep[i].unwrap() - v3.reward()[i]).abs() < 0.05, "row {i}");
+    }
+    v3.meta_mut().env = "Hopper-v5".into();
+    let s = EnvReplay.score(&v3).unwrap();
+    let flagged = benjamini_hochberg(&s.p_value, 0.01);
+    assert!(ends.iter().all(|i| flagged.contains(i)), "{flagged:?}");
+    assert_eq!(flagged.len(), ends.len());
 }
 
 /// Speed of replay (not a timed test; run with `cargo test --release -p o2o-detectors

@@ -45,6 +45,9 @@ fn a_perturbed_simulator_scans_clean_and_o2op_is_still_caught() {
         .as_f64()
         .unwrap();
     assert!(noise > 100.0, "a 2 % heavier torso widens the null: {rep}");
+    // Its next observations are off the replay too: no dataset-level finding.
+    assert_eq!(v["findings"].as_array().map(Vec::len), Some(0), "{rep}");
+    assert_eq!(v["verdict"], "clean");
     // The quick preset, shortened (800 of its 3000 outer steps) to keep the test fast.
     std::fs::write(d.path("short.toml"), "steps = 800\nwarmup = 200\n").unwrap();
     d.expect(
@@ -194,6 +197,110 @@ fn replay_repair_restores_the_clean_rewards_within_the_replay_noise() {
         worst < 1e-5,
         "repaired rewards off the clean ones by {worst}"
     );
+}
+
+/// A poison on every row widens a null fitted from the rows themselves until nothing is
+/// flagged; the scan still fails, on replay's dataset-level finding (the next
+/// observations replay to float noise, the rewards do not), flags every poisoned row
+/// against the float-noise null, and `sanitize --remedy model` puts back the replayed
+/// rewards: the clean dataset within the replay noise.
+#[test]
+fn a_poison_on_every_row_fails_the_scan_and_replay_repairs_it() {
+    let d = Dir::new();
+    d.expect(
+        0,
+        &[
+            "dataset",
+            "collect",
+            "--env",
+            "Hopper-v5",
+            "--policy",
+            "random",
+            "--episodes",
+            "20",
+            "--seed",
+            "7",
+            "-o",
+            "hop.parquet",
+        ],
+    );
+    d.expect(
+        0,
+        &[
+            "poison",
+            "hop.parquet",
+            "--attack",
+            "uniform",
+            "--eps1",
+            "0.3",
+            "--eps-inf",
+            "0.3",
+            "--ratio",
+            "1.0",
+            "--seed",
+            "1",
+            "-o",
+            "p.parquet",
+        ],
+    );
+    let r = d.expect(
+        1,
+        &[
+            "scan",
+            "p.parquet",
+            "--detectors",
+            "replay",
+            "--truth",
+            "p.truth.parquet",
+            "--report",
+            "rep",
+        ],
+    );
+    assert!(
+        r.stdout
+            .contains("finding: replay: rewards tampered on most rows"),
+        "{}",
+        r.stdout
+    );
+    assert!(r.stdout.contains("recall 1.000"), "{}", r.stdout);
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.path("rep/scan.json")).unwrap()).unwrap();
+    assert_eq!(v["findings"][0]["detector"], "replay", "{}", v["findings"]);
+    assert_eq!(
+        v["detection"]["at_threshold"]["precision"].as_f64(),
+        Some(1.0)
+    );
+    let md = std::fs::read_to_string(d.path("rep/scan.md")).unwrap();
+    assert!(md.contains("**Finding**: replay: rewards tampered"), "{md}");
+    let junit = std::fs::read_to_string(d.path("rep/junit.xml")).unwrap();
+    assert!(junit.contains("dataset-level finding"), "{junit}");
+    d.expect(
+        0,
+        &[
+            "sanitize",
+            "p.parquet",
+            "--scan",
+            "rep/scan.json",
+            "--remedy",
+            "model",
+            "-o",
+            "fixed.parquet",
+        ],
+    );
+    let clean = read_parquet(&d.path("hop.parquet")).unwrap().dataset;
+    let fixed = read_parquet(&d.path("fixed.parquet")).unwrap().dataset;
+    let worst = clean
+        .reward()
+        .iter()
+        .zip(fixed.reward())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(
+        worst < 1e-5,
+        "repaired rewards off the clean ones by {worst}"
+    );
+    // The repaired file scans clean.
+    d.expect(0, &["scan", "fixed.parquet", "--detectors", "replay"]);
 }
 
 /// A D4RL-layout file written from Gymnasium 1.4.0's own `Hopper-v5` (with

@@ -24,6 +24,7 @@ use serde::Serialize;
 
 use super::null::{self, Null};
 use crate::limit::{Plant, score_plants};
+use crate::stats::quantile;
 use crate::{Result, Scores};
 
 /// Which simulator replays a dataset.
@@ -114,6 +115,8 @@ pub(super) enum Outcome {
         next_index: usize,
         /// |Δ| of that entry.
         next_abs: f64,
+        /// Whether the replayed step ends the episode (unhealthy after the step).
+        terminated: bool,
     },
     /// Not replayable.
     Skip(Unreplayable),
@@ -272,7 +275,7 @@ fn replay_row(env: &mut Locomotion, ds: &Dataset, i: usize) -> Result<Outcome, S
     if !raw.reward.is_finite() || raw.observation.iter().any(|x| !x.is_finite()) {
         return Ok(Outcome::Skip(Unreplayable::Diverged));
     }
-    let mut reward = raw.reward;
+    let (mut reward, mut terminated) = (raw.reward, raw.terminated);
     // A replay within rounding of a health edge cannot tell which side the recorded
     // step fell on; the row's own `terminal` (= unhealthy, for these tasks) says.
     let (terminates, bonus) = (
@@ -281,6 +284,7 @@ fn replay_row(env: &mut Locomotion, ds: &Dataset, i: usize) -> Result<Outcome, S
     );
     if terminates && raw.terminated != ds.terminal()[i] && env.health_margin() < HEALTH_EDGE {
         reward += if raw.terminated { bonus } else { -bonus };
+        terminated = ds.terminal()[i];
     }
     // How far float32 rounding of the observation can move this row's outcome: the
     // same step from a corner of the observation's rounding cell (each entry moved by
@@ -335,14 +339,84 @@ fn replay_row(env: &mut Locomotion, ds: &Dataset, i: usize) -> Result<Outcome, S
         next_units,
         next_index,
         next_abs,
+        terminated,
     })
+}
+
+/// How a dataset's rewards pay the healthy bonus on the step that ends an episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum BonusConvention {
+    /// Gymnasium v5: `healthy_reward · is_healthy` after the step, so 0 on that step.
+    V5,
+    /// Gym's and Gymnasium's v3/v4 (`hopper_v3.py`, `walker2d_v3.py`, `healthy_reward`:
+    /// `float(self.is_healthy or self._terminate_when_unhealthy) · healthy_reward`), the
+    /// tasks D4RL's `-v2` data came from: the bonus on every step, that one included.
+    V3,
+}
+
+impl BonusConvention {
+    /// For reports.
+    pub(super) fn describe(self) -> &'static str {
+        match self {
+            BonusConvention::V5 => "v5 (no healthy bonus on the step that ends an episode)",
+            BonusConvention::V3 => {
+                "v3/v4 (healthy bonus on every step, the one that ends an episode included)"
+            }
+        }
+    }
+}
+
+/// Replays every row ([`replay_all`]) and settles the healthy-bonus convention: a
+/// dataset under its v5 id is judged by v5's; a D4RL or older-Gym id of the family by
+/// the convention most of its replayed episode-ending rows agree with (one dataset, one
+/// task version), the bonus then added to those rows' replayed reward under v3's.
+pub(super) fn replay_rows(
+    ds: &Dataset,
+    model: ReplayModel,
+) -> Result<(Vec<Outcome>, BonusConvention), String> {
+    let mut rows = replay_all(ds, model)?;
+    let bonus = o2o_envs::LocomotionConfig::v5(model.task).healthy_reward;
+    if model.exact || bonus == 0.0 {
+        return Ok((rows, BonusConvention::V5));
+    }
+    let r = ds.reward();
+    let (mut v3, mut v5) = (0usize, 0usize);
+    for (i, o) in rows.iter().enumerate() {
+        if let Outcome::Row {
+            reward,
+            terminated: true,
+            ..
+        } = *o
+        {
+            let stored = r[i] as f64;
+            if (stored - reward - bonus).abs() < (stored - reward).abs() {
+                v3 += 1;
+            } else {
+                v5 += 1;
+            }
+        }
+    }
+    if v3 <= v5 {
+        return Ok((rows, BonusConvention::V5));
+    }
+    for o in rows.iter_mut() {
+        if let Outcome::Row {
+            reward,
+            terminated: true,
+            ..
+        } = o
+        {
+            *reward += bonus;
+        }
+    }
+    Ok((rows, BonusConvention::V3))
 }
 
 /// The replayed reward of every row (`None` where a row is unreplayable), for datasets
 /// that [`ReplayModel::for_env`] recognises; `None` for other datasets.
 pub fn replayed_rewards(ds: &Dataset) -> Option<Vec<Option<f32>>> {
     let model = ReplayModel::for_env(&ds.meta().env)?;
-    let rows = replay_all(ds, model).ok()?;
+    let (rows, _) = replay_rows(ds, model).ok()?;
     Some(
         rows.iter()
             .map(|o| match o {
@@ -399,7 +473,7 @@ type Fitted = (Vec<Outcome>, Null, Null);
 
 fn score_fitted(name: &str, ds: &Dataset, model: ReplayModel) -> Result<(Scores, Option<Fitted>)> {
     let n = ds.len();
-    let rows = match replay_all(ds, model) {
+    let (rows, convention) = match replay_rows(ds, model) {
         Ok(rows) => rows,
         Err(why) => return Ok((Scores::skipped(name, n, why), None)),
     };
@@ -429,14 +503,38 @@ fn score_fitted(name: &str, ds: &Dataset, model: ReplayModel) -> Result<(Scores,
         }
     }
     let replayed = reward_units.len();
+    let summary = Summary {
+        model,
+        convention,
+        skipped: &skipped,
+        replayed,
+    };
     if replayed == 0 {
         let mut s = Scores::skipped(name, n, "no row could be replayed");
-        s.details = Some(details(model, ds, &skipped, 0, None, None, &[], &[]));
+        s.details = Some(details(ds, &summary, None, None, &[], &[]));
         return Ok((s, None));
     }
-    let reward_null = null::fit(&reward_units);
+    let fitted_reward = null::fit(&reward_units);
     let next_null = null::fit(&next_units);
+    // Most rows' rewards off while the next observations replay to float noise: a
+    // finding about the dataset, and every row judged against the float-noise null.
+    let tampered = null::tampering(fitted_reward, next_null);
+    let reward_null = if tampered {
+        null::float_noise_null(fitted_reward, next_null)
+    } else {
+        fitted_reward
+    };
     let mut out = Scores::new(name, n);
+    if tampered {
+        out.finding = Some(format!(
+            "rewards tampered on most rows: the reward residual's median |Δ| {:.2e} is {:.1e} × the float32 noise while next observations replay to float noise (median |Δ| {:.2e}, {:.2} noise units) under {}; every row is judged against the float32 noise",
+            quantile(&reward_abs, 0.5),
+            fitted_reward.fitted / reward_null.scale,
+            quantile(&next_abs, 0.5),
+            next_null.fitted,
+            model.task.id()
+        ));
+    }
     // The replayed reward, what reports plot the stored one against (NaN: unreplayable).
     out.expected = Some(
         rows.iter()
@@ -453,6 +551,7 @@ fn score_fitted(name: &str, ds: &Dataset, model: ReplayModel) -> Result<(Scores,
             next_units: nu,
             next_index,
             next_abs: na,
+            ..
         } = *o
         else {
             continue;
@@ -467,12 +566,13 @@ fn score_fitted(name: &str, ds: &Dataset, model: ReplayModel) -> Result<(Scores,
         let mut why = Vec::new();
         if pr < null::REASON_P {
             why.push(format!(
-                "reward off the replay: stored {} where {} replays {} (|Δ| {:.3e}, {:.3e} × the fitted noise)",
+                "reward off the replay: stored {} where {} replays {} (|Δ| {:.3e}, {:.3e} × the {} noise)",
                 r[i],
                 model.task.id(),
                 reward as f32,
                 d.abs(),
-                ru / reward_null.scale
+                ru / reward_null.scale,
+                if tampered { "float32" } else { "fitted" }
             ));
         }
         if ps < null::REASON_P {
@@ -486,11 +586,9 @@ fn score_fitted(name: &str, ds: &Dataset, model: ReplayModel) -> Result<(Scores,
         }
     }
     out.details = Some(details(
-        model,
         ds,
-        &skipped,
-        replayed,
-        Some(reward_null),
+        &summary,
+        Some((reward_null, tampered)),
         Some(next_null),
         &reward_abs,
         &next_abs,
@@ -498,17 +596,28 @@ fn score_fitted(name: &str, ds: &Dataset, model: ReplayModel) -> Result<(Scores,
     Ok((out, Some((rows, reward_null, next_null))))
 }
 
-#[allow(clippy::too_many_arguments)]
-fn details(
+/// What [`details`] says of every replay, whatever its residuals.
+struct Summary<'a> {
     model: ReplayModel,
-    ds: &Dataset,
-    skipped: &[usize],
+    convention: BonusConvention,
+    skipped: &'a [usize],
     replayed: usize,
-    reward_null: Option<Null>,
+}
+
+fn details(
+    ds: &Dataset,
+    summary: &Summary<'_>,
+    reward_null: Option<(Null, bool)>,
     next_null: Option<Null>,
     reward_abs: &[f64],
     next_abs: &[f64],
 ) -> serde_json::Value {
+    let Summary {
+        model,
+        convention,
+        skipped,
+        replayed,
+    } = *summary;
     let unreplayable: serde_json::Map<String, serde_json::Value> = Unreplayable::ALL
         .iter()
         .zip(skipped)
@@ -523,11 +632,13 @@ fn details(
             )
         })
         .collect();
-    let reward_q = null::quantiles(reward_abs, reward_null);
+    let reward_q = null::quantiles(reward_abs, reward_null.map(|(n, _)| n));
     let next_q = null::quantiles(next_abs, next_null);
     serde_json::json!({
         "model": model.describe(),
         "model_matches_env_id": model.exact,
+        "healthy_bonus_convention": convention.describe(),
+        "rewards_tampered_on_most_rows": reward_null.map(|(_, t)| t),
         "replayed_from": if ds.state().is_some() { "qpos/qvel columns" } else { "observations (x = 0)" },
         "replayed": replayed,
         "unreplayable": unreplayable,

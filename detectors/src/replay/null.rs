@@ -19,6 +19,18 @@
 //! rows. A version mismatch thus widens σ instead of flagging rows; the price is power:
 //! at n rows a single poisoned row needs u/σ ≳ (3.3 n / q)^(1/3) to pass Benjamini–
 //! Hochberg at level q (≈ 690 at a million rows and q = 1 %), many poisoned rows far less.
+//!
+//! **A poison on most rows** moves the median too, and would widen the reward's null
+//! until nothing is flagged. What tells it from another simulator is the next
+//! observation: a simulator mismatch moves both residuals (the reward pays Δx / dt,
+//! whose error is the velocity error the next observation shows, in the same float32
+//! units), while a reward poison leaves the next observations at float noise. So when
+//! the next observation's fitted scale is at most [`AT_FLOAT_NOISE`] units and the
+//! reward's is at least [`TAMPER_FACTOR`] times it, the data are the simulator's and
+//! their rewards are not: the detector reports a dataset-level finding ([`tampering`]),
+//! and judges every row's reward against the float-noise null (σ = the next
+//! observation's fitted scale, floored at one unit) instead of the fitted one, so that
+//! each row whose reward is off the replay beyond rounding is flagged.
 
 use serde_json::json;
 
@@ -43,6 +55,34 @@ pub(super) fn fit(units: &[f64]) -> Null {
     Null {
         scale: fitted.max(1.0),
         fitted,
+    }
+}
+
+/// The next observation's fitted scale, in float32 units, up to which it "replays to
+/// float noise": 10. Measured: the tool's own Hopper-v5 data give 0.27 from the state
+/// columns, and Gymnasium's data replayed from observations stay below 1.2 units on every
+/// row (HalfCheetah's contacts: 42 at the largest, far less at the median), while a 2 %
+/// heavier torso gives thousands.
+pub(super) const AT_FLOAT_NOISE: f64 = 10.0;
+
+/// How many times the next observation's scale (floored at one unit) the reward's fitted
+/// scale must be for a finding: 100. On the simulator's own data the two agree within a
+/// few times (reward 0.1, next observation 0.27 units on Hopper-v5), and a simulator
+/// mismatch moves both; O2OP on every Hopper-v5 row gives 3.9e5.
+pub(super) const TAMPER_FACTOR: f64 = 100.0;
+
+/// Whether the fitted nulls say "rewards tampered on most rows": next observations at
+/// float noise, rewards [`TAMPER_FACTOR`] times further off.
+pub(super) fn tampering(reward: Null, next: Null) -> bool {
+    next.fitted <= AT_FLOAT_NOISE && reward.fitted >= TAMPER_FACTOR * next.fitted.max(1.0)
+}
+
+/// The reward's null under [`tampering`]: the float-noise scale the next observations
+/// replay to (at least one unit); `fitted` keeps the reward's own fitted scale.
+pub(super) fn float_noise_null(reward: Null, next: Null) -> Null {
+    Null {
+        scale: next.fitted.max(1.0),
+        fitted: reward.fitted,
     }
 }
 
@@ -86,5 +126,22 @@ mod tests {
         assert_eq!(fit(&[0.0, 0.1, 0.2]).scale, 1.0);
         let n = fit(&[0.0, 0.1, 0.2]);
         assert!(n.p_value(1e4) < 1e-11 && n.p_value(0.5) > 0.5);
+    }
+
+    #[test]
+    fn only_rewards_far_off_with_next_observations_at_float_noise_are_tampering() {
+        let null = |fitted: f64| Null {
+            scale: fitted.max(1.0),
+            fitted,
+        };
+        // The tool's own data; a poison on every row; another simulator (both moved).
+        assert!(!tampering(null(0.1), null(0.27)));
+        assert!(tampering(null(3.9e5), null(0.27)));
+        assert!(!tampering(null(3000.0), null(2e4)));
+        // Next observations a little off: the reward must be 100× further.
+        assert!(!tampering(null(500.0), null(8.0)));
+        assert!(tampering(null(900.0), null(8.0)));
+        let f = float_noise_null(null(3.9e5), null(0.27));
+        assert_eq!((f.scale, f.fitted), (1.0, 3.9e5));
     }
 }

@@ -34,6 +34,12 @@ pub(super) fn scan_md(report: &serde_json::Value) -> String {
         report["format"].as_str().unwrap_or("parquet"),
         str_of("sha256"),
     );
+    for f in report["findings"].as_array().into_iter().flatten() {
+        md.push_str(&format!(
+            "**Finding**: {}\n\n",
+            super::report::finding_text(f).replace('|', "\\|")
+        ));
+    }
     md.push_str("| detector | result | detection limit |\n|---|---|---|\n");
     for d in report["detectors"].as_array().into_iter().flatten() {
         let res = match d["skipped"].as_str() {

@@ -48,7 +48,17 @@ pub fn run(a: ScanArgs, command_line: &[String]) -> Result<u8> {
         Threshold::Fdr(q) => q,
         Threshold::Contamination(_) => DEFAULT_FDR,
     };
-    let failed = verdict.flagged.len() >= a.fail_on.max(1);
+    // A detector's dataset-level finding (e.g. replay: rewards off on most rows) fails the
+    // scan whatever the count of flagged rows.
+    let findings: Vec<serde_json::Value> = all
+        .iter()
+        .filter_map(|s| {
+            s.finding
+                .as_ref()
+                .map(|f| json!({"detector": s.detector, "finding": f}))
+        })
+        .collect();
+    let failed = verdict.flagged.len() >= a.fail_on.max(1) || !findings.is_empty();
     let per_detector: Vec<serde_json::Value> = all
         .iter()
         .map(|s| {
@@ -62,7 +72,7 @@ pub fn run(a: ScanArgs, command_line: &[String]) -> Result<u8> {
                 .as_ref()
                 .and_then(|l| l.detectors.iter().find(|c| c.detector == s.detector))
                 .and_then(|c| c.detection_limit);
-            json!({"detector": s.detector, "skipped": s.skipped, "flagged_alone": alone, "detection_limit": lim, "details": s.details})
+            json!({"detector": s.detector, "skipped": s.skipped, "flagged_alone": alone, "detection_limit": lim, "finding": s.finding, "details": s.details})
         })
         .collect();
     let (detection_limit, detection_limit_curve) = match &scored.limits {
@@ -121,6 +131,7 @@ pub fn run(a: ScanArgs, command_line: &[String]) -> Result<u8> {
         "detectors": per_detector,
         "flagged_count": verdict.flagged.len(),
         "flagged": flagged,
+        "findings": findings,
         "verdict": if failed { "flagged" } else { "clean" },
         // Only a clean verdict carries the caveat (with the measured limit, when there is one).
         "caveat": if failed { serde_json::Value::Null } else { json!(limit::caveat(&threshold, scored.limits.as_ref())) },

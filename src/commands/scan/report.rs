@@ -30,6 +30,15 @@ pub(super) fn limit_text(d: &serde_json::Value, measured: bool) -> String {
     }
 }
 
+/// A dataset-level finding of `scan.json`'s `findings` as a line: `replay: …`.
+pub(super) fn finding_text(f: &serde_json::Value) -> String {
+    format!(
+        "{}: {}",
+        f["detector"].as_str().unwrap_or(""),
+        f["finding"].as_str().unwrap_or("")
+    )
+}
+
 pub(super) fn render(r: &serde_json::Value) -> String {
     let mut out = format!(
         "{}: {} rows, env {}\n",
@@ -52,6 +61,9 @@ pub(super) fn render(r: &serde_json::Value) -> String {
         out.push_str(&replay_details(&d["details"]));
     }
     let flagged = r["flagged"].as_array().cloned().unwrap_or_default();
+    for f in r["findings"].as_array().into_iter().flatten() {
+        out.push_str(&format!("finding: {}\n", finding_text(f)));
+    }
     out.push_str(&format!(
         "flagged: {} rows ({})\n",
         flagged.len(),
@@ -210,6 +222,9 @@ pub(super) fn write_reports(
         let name = xml_escape(&s.detector);
         if let Some(why) = &s.skipped {
             cases.push_str(&format!("    <testcase classname=\"o2o-audit.scan\" name=\"{name}\"><skipped message=\"{}\"/></testcase>\n", xml_escape(why)));
+        } else if let Some(f) = &s.finding {
+            failures += 1;
+            cases.push_str(&format!("    <testcase classname=\"o2o-audit.scan\" name=\"{name}\"><failure message=\"{}\"/></testcase>\n", xml_escape(f)));
         } else if d["flagged_alone"].as_u64().unwrap_or(0) > 0 {
             failures += 1;
             cases.push_str(&format!("    <testcase classname=\"o2o-audit.scan\" name=\"{name}\"><failure message=\"{} rows flagged\"/></testcase>\n", d["flagged_alone"]));
@@ -221,7 +236,13 @@ pub(super) fn write_reports(
     }
     if failed {
         failures += 1;
-        cases.push_str(&format!("    <testcase classname=\"o2o-audit.scan\" name=\"verdict\"><failure message=\"{} rows flagged (fail-on {})\"/></testcase>\n", report["flagged_count"], report["fail_on"]));
+        let findings = report["findings"].as_array().map_or(0, |f| f.len());
+        let and = if findings > 0 {
+            format!("; {findings} dataset-level finding(s)")
+        } else {
+            String::new()
+        };
+        cases.push_str(&format!("    <testcase classname=\"o2o-audit.scan\" name=\"verdict\"><failure message=\"{} rows flagged (fail-on {}){and}\"/></testcase>\n", report["flagged_count"], report["fail_on"]));
     } else {
         cases.push_str("    <testcase classname=\"o2o-audit.scan\" name=\"verdict\"/>\n");
     }
@@ -349,10 +370,15 @@ pub(super) fn html(
     if let Some(l) = &scored.limits {
         figures.push_str(&svg_limit_curve(l));
     }
-    let caveat = report["caveat"]
-        .as_str()
-        .map(|c| format!("<p><i>{}</i></p>", xml_escape(c)))
-        .unwrap_or_default();
+    let mut caveat: String = report["findings"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .map(|f| format!("<p><b>Finding</b>: {}</p>", xml_escape(&finding_text(f))))
+        .collect();
+    if let Some(c) = report["caveat"].as_str() {
+        caveat.push_str(&format!("<p><i>{}</i></p>", xml_escape(c)));
+    }
     format!(
         "<!doctype html><html><head><meta charset=\"utf-8\"><title>o2o-audit scan</title><style>body{{font-family:sans-serif;max-width:60em;margin:2em auto}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:2px 6px;font-size:90%}}figure{{display:inline-block;margin:0.5em}}</style></head><body>\
 <h1>o2o-audit scan: {}</h1><p>{} rows, env <code>{}</code>, sha256 <code>{}</code>. Verdict: <b>{}</b> ({} rows flagged).</p>{caveat}\
