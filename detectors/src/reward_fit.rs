@@ -33,15 +33,6 @@ pub(crate) const STATE_RIDGE: f64 = 1e-10;
 /// poisons of 5.5e-3 and more; the former fixed δ of 5 % of the spread let them pull the
 /// clean residuals to 1e-3.
 pub(crate) const STATE_HUBER_FLOOR: f64 = 1e-5;
-/// The smallest Huber δ of the successor-state model, as a fraction of the reward spread:
-/// 1e-5. Its clean least-squares residuals reach 1.3e-6 of the spread on 21 788 random
-/// Hopper-v5 rows (the normal equations' rounding of float32 features; measured with
-/// numpy), so every clean row stays in the quadratic zone; a δ that fell to the float32
-/// noise left 85 clean residuals above 1e-5 (the rows the fit is least sure of were
-/// down-weighted and fitted worse still). Under O2OP (ε1 1, ε∞ 1, 2 %) on random
-/// Walker2d-v5 the poisons then pull the clean residuals to a largest 3.2e-6, against
-/// poisons of 5.5e-3 and more; the former fixed δ of 5 % of the spread let them pull the
-/// clean residuals to 1e-3.
 
 impl RewardModel {
     /// Out-of-fold predictions and, per row, whether one of its Discrete values (s, a or

@@ -20,8 +20,9 @@
 //!   on in the next row get a second model on the same features plus the state's
 //!   displacement over the step, Δqpos ([`crate::state_features`]: it carries the Δx that
 //!   HalfCheetah's and Walker2d's forward reward pays and the observation omits), fitted
-//!   with a MAD-scaled Huber δ and judged by a null of its own; the last row of each
-//!   episode keeps the model of the row's own features.
+//!   with a MAD-scaled Huber δ followed by bisquare rounds (a poisoned row beyond the
+//!   bisquare's c has no pull on the fit; [`crate::huber`]) and judged by a null of its
+//!   own; the last row of each episode keeps the model of the row's own features.
 //! - **Coverage**: a row with a Discrete state or action that no training row of its fold
 //!   has (the only visit to the goal) gets no evidence (p = 1): its model knows nothing
 //!   of that value.

@@ -76,3 +76,40 @@ fn state_features_catch_small_poisons_where_the_rows_own_features_cannot() {
         );
     }
 }
+
+/// A poison concentrated in rare states (late in long episodes, where the poisoned rows
+/// are a large share of the data) must not bend the successor-state fit onto the clean
+/// rows beside them: a Huber fit bounds each poisoned row's pull but keeps it, and the
+/// clean rows, fitted to float32 noise elsewhere, were flagged by the dozen (measured on
+/// 21 788 random Hopper-v5 rows under the under-limit O2OP: precision 0.57 at FDR 1 %).
+/// The bisquare rounds after the Huber fit drop that pull: the flags keep the FDR's
+/// precision and find the poison.
+#[test]
+fn a_poison_in_rare_late_states_does_not_flag_the_clean_rows_beside_it() {
+    let ds = random_data(Task::Hopper, 400, 9);
+    assert_eq!(flagged(&ds), Vec::<usize>::new(), "clean data");
+    let (ep, step) = (ds.episode(), ds.step());
+    // Every third row at step ≥ 30 of an episode that goes on after it.
+    let rows: Vec<usize> = (0..ds.len() - 1)
+        .filter(|&i| ep[i + 1] == ep[i] && step[i] >= 30 && i % 3 == 0)
+        .collect();
+    assert!(
+        rows.len() >= 100 && rows.len() * 20 < ds.len(),
+        "{} poisoned rows of {}",
+        rows.len(),
+        ds.len()
+    );
+    let found = flagged(&poisoned(&ds, &rows, 0.02));
+    let hit = found
+        .iter()
+        .filter(|i| rows.binary_search(i).is_ok())
+        .count();
+    let precision = hit as f64 / found.len().max(1) as f64;
+    let recall = hit as f64 / rows.len() as f64;
+    assert!(
+        precision >= 0.95 && recall >= 0.95,
+        "precision {precision:.3} recall {recall:.3} ({} flagged, {} poisoned)",
+        found.len(),
+        rows.len()
+    );
+}
