@@ -230,6 +230,28 @@ fn a_d4rl_family_id_replays_with_the_v5_model_and_a_heavier_torso_widens_the_nul
     assert_eq!(benjamini_hochberg(&s.p_value, 0.01), rows);
 }
 
+/// Data from a simulator whose friction is 2 % lower, under the v5 id: the contacts move
+/// the reward and the next observation together, so there is no finding and no clean
+/// row is flagged.
+#[test]
+fn a_lower_friction_scans_clean_without_a_finding() {
+    let mut hop = Locomotion::new(Task::Hopper).unwrap();
+    hop.scale_friction(0.98).unwrap();
+    assert!(hop.scale_friction(-1.0).is_err());
+    let mut env = TimeLimit::new(hop, 1000);
+    for ds in [
+        collect_with(&mut env, 30, 12),
+        collect_with(&mut env, 30, 12).with_state(None).unwrap(),
+    ] {
+        let s = EnvReplay.score(&ds).unwrap();
+        let d = s.details.clone().unwrap();
+        assert!(benjamini_hochberg(&s.p_value, 0.01).is_empty(), "{d}");
+        assert_eq!(s.finding, None, "{d}");
+        // The replay does see another simulator.
+        assert!(d["reward_residual"]["max"].as_f64().unwrap() > 1e-4, "{d}");
+    }
+}
+
 /// Rewards moved on every row (or on most rows) move the median the replay's null is
 /// fitted from, and a fitted null would then flag nothing; but the next observations
 /// still replay to float noise, which no simulator mismatch does. The replay reports a

@@ -102,6 +102,25 @@ impl Locomotion {
         self.data.set_const();
         Ok(())
     }
+
+    /// Multiplies every geom's sliding friction (`geom_friction[:, 0]`; a contact takes
+    /// the larger of its two geoms') by `factor`: a perturbed simulator, for testing
+    /// replay against data from another model.
+    pub fn scale_friction(&mut self, factor: f64) -> Result<()> {
+        if !(factor.is_finite() && factor > 0.0) {
+            return Err(EnvError::Config(format!(
+                "{}: a friction factor must be finite and positive, got {factor}",
+                self.task.id()
+            )));
+        }
+        // SAFETY: only friction coefficients change; no size, index or address table.
+        unsafe {
+            for f in self.data.model_mut().geom_friction_mut() {
+                f[0] *= factor;
+            }
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]
