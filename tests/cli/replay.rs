@@ -274,6 +274,8 @@ fn a_poison_on_every_row_fails_the_scan_and_replay_repairs_it() {
     assert!(md.contains("**Finding**: replay: rewards tampered"), "{md}");
     let junit = std::fs::read_to_string(d.path("rep/junit.xml")).unwrap();
     assert!(junit.contains("dataset-level finding"), "{junit}");
+    let html = std::fs::read_to_string(d.path("rep/scan.html")).unwrap();
+    assert!(html.contains("<b>Finding</b>: replay: rewards tampered"));
     d.expect(
         0,
         &[
