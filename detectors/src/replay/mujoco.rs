@@ -527,12 +527,12 @@ fn score_fitted(name: &str, ds: &Dataset, model: ReplayModel) -> Result<(Scores,
     let mut out = Scores::new(name, n);
     if tampered {
         out.finding = Some(format!(
-            "rewards tampered on most rows: the reward residual's median |Δ| {:.2e} is {:.1e} × the float32 noise while next observations replay to float noise (median |Δ| {:.2e}, {:.2} noise units) under {}; every row is judged against the float32 noise",
+            "rewards tampered on most rows: the reward residual's median |Δ| {:.2e} is {:.1e} × the float32 noise while next observations replay to float noise (median |Δ| {:.2e}, {:.2} noise units) under {task}, so the data are {task}'s and their rewards are not (tampered, or computed by another reward function); every row is judged against the float32 noise",
             quantile(&reward_abs, 0.5),
             fitted_reward.fitted / reward_null.scale,
             quantile(&next_abs, 0.5),
             next_null.fitted,
-            model.task.id()
+            task = model.task.id()
         ));
     }
     // The replayed reward, what reports plot the stored one against (NaN: unreplayable).
