@@ -21,6 +21,8 @@ use crate::{Detector, Progress, Result, Scores};
 #[cfg(feature = "mujoco")]
 mod mujoco;
 #[cfg(feature = "mujoco")]
+mod mujoco_scores;
+#[cfg(feature = "mujoco")]
 mod null;
 mod table;
 
@@ -45,7 +47,7 @@ impl Detector for EnvReplay {
         let n = ds.len();
         #[cfg(feature = "mujoco")]
         if let Some(model) = ReplayModel::for_env(&ds.meta().env) {
-            return mujoco::score(self.name(), ds, model);
+            return mujoco_scores::score(self.name(), ds, model);
         }
         #[cfg(not(feature = "mujoco"))]
         if let Some(task) = simulated_task(&ds.meta().env) {
@@ -73,7 +75,7 @@ impl Detector for EnvReplay {
     }
 
     /// MuJoCo rows score their plants with the row's own replay and the fitted nulls
-    /// ([`mujoco::score_with_plants`]); the tabular replay, which costs a table lookup,
+    /// ([`mujoco_scores::score_with_plants`]); the tabular replay, which costs a table lookup,
     /// rescores substituted copies (the trait's default).
     fn score_with_plants(
         &self,
@@ -83,7 +85,7 @@ impl Detector for EnvReplay {
     ) -> Result<(Scores, Option<Vec<f64>>)> {
         #[cfg(feature = "mujoco")]
         if let Some(model) = ReplayModel::for_env(&ds.meta().env) {
-            let (real, p) = mujoco::score_with_plants(self.name(), ds, model, plants)?;
+            let (real, p) = mujoco_scores::score_with_plants(self.name(), ds, model, plants)?;
             return Ok((real, Some(p)));
         }
         crate::scores::score_with_substituted_plants(self, ds, plants, progress)
