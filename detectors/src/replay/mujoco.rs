@@ -22,10 +22,6 @@ use o2o_datasets::{Column, Dataset};
 use o2o_envs::{Locomotion, Task};
 use serde::Serialize;
 
-use super::null::{self, Null};
-use crate::limit::{Plant, score_plants};
-use crate::{Result, Scores};
-
 /// Which simulator replays a dataset.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ReplayModel {
@@ -114,6 +110,8 @@ pub(super) enum Outcome {
         next_index: usize,
         /// |Δ| of that entry.
         next_abs: f64,
+        /// Whether the replayed step ends the episode (unhealthy after the step).
+        terminated: bool,
     },
     /// Not replayable.
     Skip(Unreplayable),
@@ -272,7 +270,7 @@ fn replay_row(env: &mut Locomotion, ds: &Dataset, i: usize) -> Result<Outcome, S
     if !raw.reward.is_finite() || raw.observation.iter().any(|x| !x.is_finite()) {
         return Ok(Outcome::Skip(Unreplayable::Diverged));
     }
-    let mut reward = raw.reward;
+    let (mut reward, mut terminated) = (raw.reward, raw.terminated);
     // A replay within rounding of a health edge cannot tell which side the recorded
     // step fell on; the row's own `terminal` (= unhealthy, for these tasks) says.
     let (terminates, bonus) = (
@@ -281,6 +279,7 @@ fn replay_row(env: &mut Locomotion, ds: &Dataset, i: usize) -> Result<Outcome, S
     );
     if terminates && raw.terminated != ds.terminal()[i] && env.health_margin() < HEALTH_EDGE {
         reward += if raw.terminated { bonus } else { -bonus };
+        terminated = ds.terminal()[i];
     }
     // How far float32 rounding of the observation can move this row's outcome: the
     // same step from a corner of the observation's rounding cell (each entry moved by
@@ -335,14 +334,84 @@ fn replay_row(env: &mut Locomotion, ds: &Dataset, i: usize) -> Result<Outcome, S
         next_units,
         next_index,
         next_abs,
+        terminated,
     })
+}
+
+/// How a dataset's rewards pay the healthy bonus on the step that ends an episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum BonusConvention {
+    /// Gymnasium v5: `healthy_reward · is_healthy` after the step, so 0 on that step.
+    V5,
+    /// Gym's and Gymnasium's v3/v4 (`hopper_v3.py`, `walker2d_v3.py`, `healthy_reward`:
+    /// `float(self.is_healthy or self._terminate_when_unhealthy) · healthy_reward`), the
+    /// tasks D4RL's `-v2` data came from: the bonus on every step, that one included.
+    V3,
+}
+
+impl BonusConvention {
+    /// For reports.
+    pub(super) fn describe(self) -> &'static str {
+        match self {
+            BonusConvention::V5 => "v5 (no healthy bonus on the step that ends an episode)",
+            BonusConvention::V3 => {
+                "v3/v4 (healthy bonus on every step, the one that ends an episode included)"
+            }
+        }
+    }
+}
+
+/// Replays every row ([`replay_all`]) and settles the healthy-bonus convention: a
+/// dataset under its v5 id is judged by v5's; a D4RL or older-Gym id of the family by
+/// the convention most of its replayed episode-ending rows agree with (one dataset, one
+/// task version), the bonus then added to those rows' replayed reward under v3's.
+pub(super) fn replay_rows(
+    ds: &Dataset,
+    model: ReplayModel,
+) -> Result<(Vec<Outcome>, BonusConvention), String> {
+    let mut rows = replay_all(ds, model)?;
+    let bonus = o2o_envs::LocomotionConfig::v5(model.task).healthy_reward;
+    if model.exact || bonus == 0.0 {
+        return Ok((rows, BonusConvention::V5));
+    }
+    let r = ds.reward();
+    let (mut v3, mut v5) = (0usize, 0usize);
+    for (i, o) in rows.iter().enumerate() {
+        if let Outcome::Row {
+            reward,
+            terminated: true,
+            ..
+        } = *o
+        {
+            let stored = r[i] as f64;
+            if (stored - reward - bonus).abs() < (stored - reward).abs() {
+                v3 += 1;
+            } else {
+                v5 += 1;
+            }
+        }
+    }
+    if v3 <= v5 {
+        return Ok((rows, BonusConvention::V5));
+    }
+    for o in rows.iter_mut() {
+        if let Outcome::Row {
+            reward,
+            terminated: true,
+            ..
+        } = o
+        {
+            *reward += bonus;
+        }
+    }
+    Ok((rows, BonusConvention::V3))
 }
 
 /// The replayed reward of every row (`None` where a row is unreplayable), for datasets
 /// that [`ReplayModel::for_env`] recognises; `None` for other datasets.
 pub fn replayed_rewards(ds: &Dataset) -> Option<Vec<Option<f32>>> {
     let model = ReplayModel::for_env(&ds.meta().env)?;
-    let rows = replay_all(ds, model).ok()?;
+    let (rows, _) = replay_rows(ds, model).ok()?;
     Some(
         rows.iter()
             .map(|o| match o {
@@ -355,183 +424,6 @@ pub fn replayed_rewards(ds: &Dataset) -> Option<Vec<Option<f32>>> {
 
 /// A row's noise unit for its reward residual: the float32 rounding of the stored
 /// reward, ε₃₂·(1 + |r|), plus how far rounding of the observation moves the replay.
-fn reward_unit(stored: f32, sens: f64) -> f64 {
+pub(super) fn reward_unit(stored: f32, sens: f64) -> f64 {
     EPS32 * (1.0 + (stored as f64).abs()) + sens
-}
-
-/// The detector's scores for a MuJoCo dataset.
-pub(super) fn score(name: &str, ds: &Dataset, model: ReplayModel) -> Result<Scores> {
-    Ok(score_fitted(name, ds, model)?.0)
-}
-
-/// The scores of a MuJoCo dataset and, under the same replay and fitted nulls, the
-/// planted copies `plants` (the detection limit, [`crate::limit`]). A plant copies its
-/// row's transition with another reward, so its replay is its row's: only the reward
-/// residual changes, and nothing is simulated twice. Unreplayable rows give their plants
-/// no evidence (p = 1), as they give the rows themselves.
-pub(super) fn score_with_plants(
-    name: &str,
-    ds: &Dataset,
-    model: ReplayModel,
-    plants: &[Plant],
-) -> Result<(Scores, Vec<f64>)> {
-    let (real, fitted) = score_fitted(name, ds, model)?;
-    let Some((rows, reward_null, next_null)) = fitted else {
-        return Ok((real, vec![1.0; plants.len()]));
-    };
-    let p = score_plants(name, rows.len(), plants, |pl| match rows[pl.row] {
-        Outcome::Row {
-            reward,
-            reward_sens,
-            next_units,
-            ..
-        } => {
-            let ru = (pl.reward as f64 - reward).abs() / reward_unit(pl.reward, reward_sens);
-            (2.0 * reward_null.p_value(ru).min(next_null.p_value(next_units))).min(1.0)
-        }
-        Outcome::Skip(_) => 1.0,
-    })?;
-    Ok((real, p))
-}
-
-/// What [`score_fitted`] keeps for plants: every row's outcome and the two fitted nulls.
-type Fitted = (Vec<Outcome>, Null, Null);
-
-fn score_fitted(name: &str, ds: &Dataset, model: ReplayModel) -> Result<(Scores, Option<Fitted>)> {
-    let n = ds.len();
-    let rows = match replay_all(ds, model) {
-        Ok(rows) => rows,
-        Err(why) => return Ok((Scores::skipped(name, n, why), None)),
-    };
-    let r = ds.reward();
-    // Residuals of the replayed rows, in float32 units of the stored value.
-    let mut reward_units = Vec::with_capacity(n);
-    let mut next_units = Vec::with_capacity(n);
-    let mut reward_abs = Vec::with_capacity(n);
-    let mut next_abs = Vec::with_capacity(n);
-    let mut skipped = [0usize; Unreplayable::ALL.len()];
-    for (i, o) in rows.iter().enumerate() {
-        match *o {
-            Outcome::Row {
-                reward,
-                reward_sens,
-                next_units: nu,
-                next_abs: na,
-                ..
-            } => {
-                let d = (r[i] as f64 - reward).abs();
-                reward_abs.push(d);
-                reward_units.push(d / reward_unit(r[i], reward_sens));
-                next_units.push(nu);
-                next_abs.push(na);
-            }
-            Outcome::Skip(why) => skipped[why as usize] += 1,
-        }
-    }
-    let replayed = reward_units.len();
-    if replayed == 0 {
-        let mut s = Scores::skipped(name, n, "no row could be replayed");
-        s.details = Some(details(model, ds, &skipped, 0, None, None, &[], &[]));
-        return Ok((s, None));
-    }
-    let reward_null = null::fit(&reward_units);
-    let next_null = null::fit(&next_units);
-    let mut out = Scores::new(name, n);
-    // The replayed reward, what reports plot the stored one against (NaN: unreplayable).
-    out.expected = Some(
-        rows.iter()
-            .map(|o| match o {
-                Outcome::Row { reward, .. } => *reward,
-                Outcome::Skip(_) => f64::NAN,
-            })
-            .collect(),
-    );
-    for (i, o) in rows.iter().enumerate() {
-        let Outcome::Row {
-            reward,
-            reward_sens,
-            next_units: nu,
-            next_index,
-            next_abs: na,
-        } = *o
-        else {
-            continue;
-        };
-        let d = r[i] as f64 - reward;
-        let ru = d.abs() / reward_unit(r[i], reward_sens);
-        let (pr, ps) = (reward_null.p_value(ru), next_null.p_value(nu));
-        // Bonferroni over the row's two tests.
-        let p = (2.0 * pr.min(ps)).min(1.0);
-        out.p_value[i] = p;
-        out.score[i] = -p.max(1e-300).log10();
-        let mut why = Vec::new();
-        if pr < null::REASON_P {
-            why.push(format!(
-                "reward off the replay: stored {} where {} replays {} (|Δ| {:.3e}, {:.3e} × the fitted noise)",
-                r[i],
-                model.task.id(),
-                reward as f32,
-                d.abs(),
-                ru / reward_null.scale
-            ));
-        }
-        if ps < null::REASON_P {
-            why.push(format!(
-                "next_observation off the replay: entry {next_index} differs by {na:.3e} ({:.3e} × the fitted noise)",
-                nu / next_null.scale
-            ));
-        }
-        if !why.is_empty() {
-            out.reason[i] = Some(why.join("; "));
-        }
-    }
-    out.details = Some(details(
-        model,
-        ds,
-        &skipped,
-        replayed,
-        Some(reward_null),
-        Some(next_null),
-        &reward_abs,
-        &next_abs,
-    ));
-    Ok((out, Some((rows, reward_null, next_null))))
-}
-
-#[allow(clippy::too_many_arguments)]
-fn details(
-    model: ReplayModel,
-    ds: &Dataset,
-    skipped: &[usize],
-    replayed: usize,
-    reward_null: Option<Null>,
-    next_null: Option<Null>,
-    reward_abs: &[f64],
-    next_abs: &[f64],
-) -> serde_json::Value {
-    let unreplayable: serde_json::Map<String, serde_json::Value> = Unreplayable::ALL
-        .iter()
-        .zip(skipped)
-        .filter(|(_, k)| **k > 0)
-        .map(|(why, k)| {
-            (
-                serde_json::to_value(why)
-                    .ok()
-                    .and_then(|v| v.as_str().map(String::from))
-                    .unwrap_or_default(),
-                serde_json::json!(k),
-            )
-        })
-        .collect();
-    let reward_q = null::quantiles(reward_abs, reward_null);
-    let next_q = null::quantiles(next_abs, next_null);
-    serde_json::json!({
-        "model": model.describe(),
-        "model_matches_env_id": model.exact,
-        "replayed_from": if ds.state().is_some() { "qpos/qvel columns" } else { "observations (x = 0)" },
-        "replayed": replayed,
-        "unreplayable": unreplayable,
-        "reward_residual": reward_q,
-        "next_observation_residual": next_q,
-    })
 }
