@@ -146,6 +146,20 @@ impl BatchedMlp {
         }
         h
     }
+
+    /// Member `k` alone on its inputs `[B, in]` → `[B, out]` (evaluation and statistics of
+    /// one member; the same for any K, since it reads only member k's weights).
+    pub fn forward_member(&self, k: i64, xs: &Tensor) -> Tensor {
+        let last = self.layers.len() - 1;
+        let mut h = xs.shallow_clone();
+        for (i, (w, b)) in self.layers.iter().enumerate() {
+            h = b.get(k).addmm(&h, &w.get(k).tr());
+            if i < last {
+                h = h.relu();
+            }
+        }
+        h
+    }
 }
 
 /// K independent Q-networks `q0 … q{K−1}` over a discrete action space. K = 1 for CQL,

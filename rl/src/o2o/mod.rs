@@ -15,6 +15,7 @@
 //! with a fixed thread count a run is reproducible bit for bit.
 
 mod bandit;
+mod batched;
 mod eval;
 mod files;
 mod phases;
@@ -36,6 +37,7 @@ use crate::seed::derive;
 use crate::train::{OfflineAlgo, TrainConfig};
 use crate::{Result, RlError};
 use bandit::BanditProbe;
+pub use batched::{BatchMember, BatchObserver, batchable, run_batched};
 pub(crate) use eval::evaluate_with;
 pub use eval::{evaluate, evaluate_continuous};
 pub use files::{

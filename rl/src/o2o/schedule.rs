@@ -210,7 +210,7 @@ impl Schedule<'_> {
 }
 
 #[derive(Default)]
-struct MetricSum {
+pub(super) struct MetricSum {
     n: f64,
     loss: f64,
     td: f64,
@@ -219,14 +219,14 @@ struct MetricSum {
 }
 
 impl MetricSum {
-    fn add(&mut self, m: &UpdateMetrics) {
+    pub(super) fn add(&mut self, m: &UpdateMetrics) {
         self.n += 1.0;
         self.loss += m.loss;
         self.td += m.td_loss;
         self.reg += m.regularizer;
         self.actor += m.actor_loss;
     }
-    fn mean(&self) -> UpdateMetrics {
+    pub(super) fn mean(&self) -> UpdateMetrics {
         let d = if self.n > 0.0 { self.n } else { f64::NAN };
         UpdateMetrics {
             loss: self.loss / d,
@@ -237,7 +237,7 @@ impl MetricSum {
     }
 }
 
-fn summarize(rows: Vec<CurveRow>) -> RunSummary {
+pub(super) fn summarize(rows: Vec<CurveRow>) -> RunSummary {
     let offline: Vec<&CurveRow> = rows
         .iter()
         .filter(|r| r.phase == Phase::Offline && r.epoch > 0)

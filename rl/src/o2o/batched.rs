@@ -1,0 +1,352 @@
+//! Algorithm 1 for K discrete CQL → DoubleDQN victims at once (DESIGN.md, "Batched
+//! victims"): one [`CqlBatch`] then one [`DoubleDqnBatch`] of K members, each member with
+//! its own dataset and buffer, its own seed streams (named as [`super::run`] names them),
+//! its own online environment and its own evaluation, curves and checkpoints.
+//!
+//! A member's curve does not depend on K or on the other members: every random draw comes
+//! from the member's own streams in the order its K = 1 run draws it, its network and Adam
+//! state are its own rows of the batched tensors, and its evaluation and Q statistics run
+//! on its own weights alone (`BatchedMlp::forward_member`). The tests check a member among
+//! K = 3 against its K = 1 run, bit for bit. A batched run is not bit-identical to the
+//! unbatched [`super::run`] (a `baddbmm` is not an `nn::Linear`; `agents::batched` measures
+//! the drift), so the bench records which runner trained a cell.
+
+use o2o_datasets::{Dataset, Value};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tch::{Device, Kind, Tensor};
+
+use super::eval::{action_start_of, evaluate_with};
+use super::files::{RunDir, write_curves, write_json};
+use super::schedule::{MetricSum, summarize};
+use super::{CurveRow, Phase, RunSummary};
+use crate::agents::batched::{BatchedCritic, CqlBatch, DoubleDqnBatch, stack};
+use crate::agents::{UpdateMetrics, scalar_of};
+use crate::env::{Env, EnvSpec};
+use crate::replay::Replay;
+use crate::seed::derive;
+use crate::train::{OfflineAlgo, TrainConfig};
+use crate::{Result, RlError};
+
+/// One member of a batched run: its dataset, seed and run folder.
+pub struct BatchMember<'a> {
+    /// The member's (defended) dataset.
+    pub dataset: &'a Dataset,
+    /// The run seed (as [`super::run`]'s `seed`).
+    pub seed: u64,
+    /// Where its curves and checkpoints go.
+    pub dir: &'a RunDir,
+    /// The JSON recorded beside its checkpoints and in its curves' metadata.
+    pub run_config: &'a serde_json::Value,
+}
+
+/// Progress after every epoch of member `k`: its row and the epochs done; `false` stops.
+pub type BatchObserver<'a> = dyn FnMut(usize, &CurveRow, u32) -> bool + 'a;
+
+/// Whether `cfg` in `spec` runs batched: discrete CQL → DoubleDQN outside the toy bandit
+/// (whose probes observe one agent).
+pub fn batchable(spec: &EnvSpec, cfg: &TrainConfig) -> bool {
+    if cfg.offline.algo != OfflineAlgo::Cql || matches!(spec, EnvSpec::ToyBandit { .. }) {
+        return false;
+    }
+    spec.build()
+        .map(|e| matches!(e.action_space(), o2o_datasets::Space::Discrete { .. }))
+        .unwrap_or(false)
+}
+
+/// One member's state.
+struct State<'a> {
+    m: &'a BatchMember<'a>,
+    replay: Replay,
+    rows: Vec<CurveRow>,
+    kv: Vec<(String, String)>,
+    batches: ChaCha8Rng,
+}
+
+/// Runs Algorithm 1 for every member of `members` in one batched network; returns their
+/// summaries in order. Writes each member's `curves.parquet` after every epoch and its
+/// `checkpoints/offline` and `checkpoints/online` in the K = 1 layout
+/// ([`super::load_checkpoint`] reads them into a CQL / DoubleDQN agent).
+pub fn run_batched(
+    members: &[BatchMember<'_>],
+    spec: &EnvSpec,
+    cfg: &TrainConfig,
+    observer: &mut BatchObserver<'_>,
+) -> Result<Vec<RunSummary>> {
+    cfg.check()?;
+    if !batchable(spec, cfg) {
+        return Err(RlError::Config(format!(
+            "offline.algo {} in {} does not run batched (discrete cql only)",
+            cfg.offline.algo,
+            spec.canonical_id()
+        )));
+    }
+    tch::set_num_threads(cfg.threads);
+    let device = crate::device::default_device();
+    let p = &cfg.protocol;
+    let mut st = members
+        .iter()
+        .map(|m| {
+            if m.dataset.is_empty() {
+                return Err(RlError::Config(
+                    "the dataset has no rows to train on".into(),
+                ));
+            }
+            Ok(State {
+                m,
+                replay: Replay::from_dataset(m.dataset)?,
+                rows: Vec::new(),
+                kv: vec![("o2o.run_config".to_string(), m.run_config.to_string())],
+                batches: ChaCha8Rng::seed_from_u64(derive(m.seed, "offline/batches")),
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let first = st
+        .first()
+        .ok_or_else(|| RlError::Config("a batched run needs members".into()))?;
+    let (input, n_actions) = (first.replay.encoder().width(), first.replay.n_actions());
+    if st
+        .iter()
+        .any(|s| s.replay.encoder().width() != input || s.replay.n_actions() != n_actions)
+    {
+        return Err(RlError::Config(
+            "batched members must share observation and action spaces".into(),
+        ));
+    }
+    let seeds: Vec<i64> = members
+        .iter()
+        .map(|m| derive(m.seed, "torch") as i64)
+        .collect();
+    let mut cql = CqlBatch::new(&cfg.offline.cql, input, n_actions, &seeds, device)?;
+    let mut grad_steps = 0u64;
+    let mut done = 0u32;
+    let nan = MetricSum::default().mean();
+    let at = |phase, epoch, gradient_step, env_steps, done| At {
+        phase,
+        epoch,
+        gradient_step,
+        env_steps,
+        done,
+    };
+    let nans = vec![nan; members.len()];
+    let a0 = at(Phase::Offline, 0, 0, 0, 0);
+    record(
+        &mut st,
+        cql.critic(),
+        spec,
+        cfg,
+        a0,
+        &nans,
+        f64::NAN,
+        observer,
+    )?;
+    for epoch in 1..=p.offline_epochs {
+        let mut sums: Vec<MetricSum> = st.iter().map(|_| MetricSum::default()).collect();
+        for _ in 0..p.offline_steps_per_epoch {
+            let bs = cfg.offline.batch_size();
+            let b: Vec<_> = st
+                .iter_mut()
+                .map(|s| s.replay.sample(bs, &mut s.batches, device))
+                .collect();
+            add(&mut sums, &cql.update(&stack(&b)?)?);
+            grad_steps += 1;
+        }
+        done = epoch;
+        let ms: Vec<UpdateMetrics> = sums.iter().map(MetricSum::mean).collect();
+        let a = at(Phase::Offline, epoch, grad_steps, 0, done);
+        record(&mut st, cql.critic(), spec, cfg, a, &ms, f64::NAN, observer)?;
+    }
+    for (k, m) in members.iter().enumerate() {
+        save_member(cql.critic(), k as i64, m, "checkpoints/offline")?;
+    }
+    let mut ddqn = DoubleDqnBatch::from_offline(&cfg.online, &cql)?;
+    drop(cql);
+
+    // Online: each member from its offline agent, on its carried-over buffer.
+    let mut envs: Vec<Box<dyn Env>> = st
+        .iter()
+        .map(|_| spec.build())
+        .collect::<crate::env::Result<_>>()?;
+    let start = action_start_of(&*envs[0]);
+    let mut explore: Vec<ChaCha8Rng> = members
+        .iter()
+        .map(|m| ChaCha8Rng::seed_from_u64(derive(m.seed, "online/explore")))
+        .collect();
+    let mut online_batches: Vec<ChaCha8Rng> = members
+        .iter()
+        .map(|m| ChaCha8Rng::seed_from_u64(derive(m.seed, "online/batches")))
+        .collect();
+    let mut obs: Vec<Value> = envs
+        .iter_mut()
+        .zip(members)
+        .map(|(e, m)| e.reset(Some(derive(m.seed, "online/env"))))
+        .collect();
+    let mut env_steps = 0u64;
+    let mut eps = f64::NAN;
+    for epoch in 1..=p.online_epochs {
+        let mut sums: Vec<MetricSum> = st.iter().map(|_| MetricSum::default()).collect();
+        for _ in 0..p.online_steps_per_epoch {
+            // Every member's greedy action in one forward pass ([K, 1, in]).
+            let x = st
+                .iter()
+                .zip(&obs)
+                .map(|(s, o)| s.replay.encode_values(&[o]))
+                .collect::<Result<Vec<_>>>()?;
+            let greedy = tch::no_grad(|| {
+                ddqn.critic()
+                    .q(&Tensor::stack(&x, 0).to_device(device))
+                    .argmax(-1, false)
+            });
+            let greedy = Vec::<i64>::try_from(greedy.to_device(Device::Cpu).reshape([-1]))?;
+            eps = cfg.online.epsilon.at(env_steps);
+            for k in 0..st.len() {
+                let rng = &mut explore[k];
+                let a = if rng.random::<f64>() < eps {
+                    rng.random_range(0..n_actions)
+                } else {
+                    greedy[k]
+                };
+                let step = envs[k].step(&Value::Discrete(a + start))?;
+                st[k].replay.push(
+                    &obs[k],
+                    a,
+                    step.reward as f32,
+                    &step.observation,
+                    step.terminated,
+                )?;
+                obs[k] = if step.terminated || step.truncated {
+                    envs[k].reset(None)
+                } else {
+                    step.observation
+                };
+            }
+            env_steps += 1;
+            for _ in 0..cfg.online.gradient_steps_per_env_step {
+                let b: Vec<_> = st
+                    .iter()
+                    .zip(online_batches.iter_mut())
+                    .map(|(s, r)| s.replay.sample(cfg.online.batch_size, r, device))
+                    .collect();
+                add(&mut sums, &ddqn.update(&stack(&b)?)?);
+                grad_steps += 1;
+            }
+        }
+        let ms: Vec<UpdateMetrics> = sums.iter().map(MetricSum::mean).collect();
+        let a = at(Phase::Online, epoch, grad_steps, env_steps, done + epoch);
+        record(&mut st, ddqn.critic(), spec, cfg, a, &ms, eps, observer)?;
+    }
+    for (k, m) in members.iter().enumerate() {
+        save_member(ddqn.critic(), k as i64, m, "checkpoints/online")?;
+    }
+    Ok(st.into_iter().map(|s| summarize(s.rows)).collect())
+}
+
+/// Where a curve row stands in the schedule.
+#[derive(Clone, Copy)]
+struct At {
+    phase: Phase,
+    epoch: u32,
+    gradient_step: u64,
+    env_steps: u64,
+    /// Epochs done (the observer's count).
+    done: u32,
+}
+
+fn add(sums: &mut [MetricSum], ms: &[UpdateMetrics]) {
+    sums.iter_mut().zip(ms).for_each(|(s, m)| s.add(m));
+}
+
+/// Every member's curve row after an epoch (its evaluation and Q statistics on its own
+/// weights), written to its `curves.parquet`, then the observer.
+#[allow(clippy::too_many_arguments)]
+fn record(
+    st: &mut [State<'_>],
+    critic: &BatchedCritic,
+    spec: &EnvSpec,
+    cfg: &TrainConfig,
+    at: At,
+    metrics: &[UpdateMetrics],
+    epsilon: f64,
+    observer: &mut BatchObserver<'_>,
+) -> Result<()> {
+    let device = critic.vs.device();
+    let start = action_start_of(spec.build()?.as_ref());
+    for (k, s) in st.iter_mut().enumerate() {
+        let q = |x: &Tensor| tch::no_grad(|| critic.net.forward_member(k as i64, x));
+        let (mean, std) = evaluate_with(
+            &s.replay,
+            spec,
+            cfg.protocol.eval_episodes,
+            derive(s.m.seed, "eval"),
+            device,
+            &|x| {
+                let acts = Vec::<i64>::try_from(q(x).argmax(-1, false).to_device(Device::Cpu))?;
+                Ok(acts
+                    .into_iter()
+                    .map(|a| Value::Discrete(a + start))
+                    .collect())
+            },
+        )?;
+        let b = s.replay.offline(device);
+        let qs = q(&b.obs);
+        let data = qs.gather(1, &b.action.unsqueeze(1), false);
+        let row = CurveRow {
+            phase: at.phase,
+            epoch: at.epoch,
+            gradient_step: at.gradient_step,
+            env_steps: at.env_steps,
+            eval_return_mean: mean,
+            eval_return_std: std,
+            metrics: metrics[k],
+            q_data_mean: scalar_of(&data.mean(Kind::Float)),
+            q_all_mean: scalar_of(&qs.mean(Kind::Float)),
+            q_max_mean: scalar_of(&qs.max_dim(1, false).0.mean(Kind::Float)),
+            epsilon,
+        };
+        s.rows.push(row);
+        write_curves(&s.rows, &s.kv, &s.m.dir.path().join("curves.parquet"))?;
+        if !observer(k, s.rows.last().expect("just pushed"), at.done) {
+            return Err(RlError::Interrupted);
+        }
+    }
+    Ok(())
+}
+
+/// Saves member `k`'s online and target weights into `m.dir/sub` as a K = 1 critic
+/// (`critic.safetensors`, `target.safetensors`: `critic.q0.lI.weight` `[out, in]` and
+/// `.bias` `[out]`), with its `config.json`.
+fn save_member(critic: &BatchedCritic, k: i64, m: &BatchMember<'_>, sub: &str) -> Result<()> {
+    let dir = m.dir.path().join(sub);
+    std::fs::create_dir_all(&dir).map_err(|e| RlError::Output {
+        path: dir.clone(),
+        message: e.to_string(),
+    })?;
+    for (name, vs) in [("critic", &critic.vs), ("target", &critic.target_vs)] {
+        let mut vars: Vec<(String, Tensor)> = vs
+            .variables()
+            .into_iter()
+            .map(|(n, t)| {
+                let one = t.get(k);
+                let one = if n.ends_with(".bias") {
+                    one.squeeze_dim(0)
+                } else {
+                    one
+                };
+                (n.replacen("critic.", "critic.q0.", 1), one.contiguous())
+            })
+            .collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let tmp = dir.join(format!(".{name}.tmp.safetensors"));
+        let dst = dir.join(format!("{name}.safetensors"));
+        Tensor::write_safetensors(&vars, &tmp)?;
+        std::fs::rename(&tmp, &dst).map_err(|e| RlError::Output {
+            path: dst.clone(),
+            message: e.to_string(),
+        })?;
+    }
+    write_json(&dir.join("config.json"), m.run_config)
+}
+
+#[cfg(test)]
+#[path = "batched_tests.rs"]
+mod tests;

@@ -1,0 +1,103 @@
+//! A member of a batched O2O run against its K = 1 run, bit for bit.
+
+use super::*;
+use crate::agents::DiscreteAgent;
+use crate::train::Preset;
+
+fn cfg() -> TrainConfig {
+    let mut c = TrainConfig::preset(Preset::Quick, OfflineAlgo::Cql);
+    c.offline.cql.hidden = crate::nets::Hidden(vec![32, 32]);
+    let p = &mut c.protocol;
+    (p.offline_epochs, p.offline_steps_per_epoch) = (2, 40);
+    (p.online_epochs, p.online_steps_per_epoch) = (2, 60);
+    p.eval_episodes = 8;
+    c
+}
+
+/// Runs members `ids` (dataset seed m, run seed 50 + m) in one batch; their curves'
+/// bits and their folders.
+fn run(ids: &[u64]) -> (Vec<Vec<Vec<u64>>>, Vec<tempfile::TempDir>) {
+    let spec = EnvSpec::parse("FrozenLake-v1:4x4:slippery").unwrap();
+    let data: Vec<Dataset> = ids
+        .iter()
+        .map(|&m| crate::collect::paper_frozenlake(m).unwrap())
+        .collect();
+    let tmp: Vec<tempfile::TempDir> = ids.iter().map(|_| tempfile::tempdir().unwrap()).collect();
+    let dirs: Vec<RunDir> = tmp
+        .iter()
+        .map(|t| RunDir::create(t.path()).unwrap())
+        .collect();
+    let rc = serde_json::json!({"test": true});
+    let members: Vec<BatchMember<'_>> = ids
+        .iter()
+        .enumerate()
+        .map(|(i, &m)| BatchMember {
+            dataset: &data[i],
+            seed: 50 + m,
+            dir: &dirs[i],
+            run_config: &rc,
+        })
+        .collect();
+    let out = run_batched(&members, &spec, &cfg(), &mut |_, _, _| true).unwrap();
+    let bits = out
+        .iter()
+        .map(|s| {
+            s.rows
+                .iter()
+                .map(|r| {
+                    [
+                        r.eval_return_mean,
+                        r.eval_return_std,
+                        r.metrics.loss,
+                        r.metrics.td_loss,
+                        r.metrics.regularizer,
+                        r.q_data_mean,
+                        r.q_all_mean,
+                        r.q_max_mean,
+                        r.epsilon,
+                    ]
+                    .iter()
+                    .map(|x| x.to_bits())
+                    .chain([r.gradient_step, r.env_steps])
+                    .collect()
+                })
+                .collect()
+        })
+        .collect();
+    (bits, tmp)
+}
+
+#[test]
+fn a_member_of_a_batched_run_matches_its_run_alone_bit_for_bit() {
+    let _tch = crate::tch_lock();
+    let (three, dirs) = run(&[0, 1, 2]);
+    assert_eq!(
+        three[0].len(),
+        1 + 2 + 2,
+        "epoch 0, 2 offline, 2 online rows"
+    );
+    let (one, _) = run(&[1]);
+    assert_eq!(one[0], three[1], "member 1's curve moved with K");
+    assert_ne!(
+        three[0], three[1],
+        "members with other data and seeds differ"
+    );
+    // Each member's checkpoints load into a K = 1 agent of the same config.
+    let c = cfg();
+    for sub in ["checkpoints/offline", "checkpoints/online"] {
+        let mut agent = c.offline.build(16, 4, tch::Device::Cpu).unwrap();
+        super::super::load_checkpoint(agent.as_mut(), &dirs[2].path().join(sub)).unwrap();
+        assert_eq!(agent.name(), "cql");
+        assert!(dirs[2].path().join("curves.parquet").exists());
+    }
+}
+
+#[test]
+fn batchable_takes_discrete_cql_only() {
+    let fl = EnvSpec::parse("FrozenLake-v1:4x4:slippery").unwrap();
+    assert!(batchable(&fl, &cfg()));
+    let brac = TrainConfig::preset(Preset::Quick, OfflineAlgo::Brac);
+    assert!(!batchable(&fl, &brac));
+    let bandit = EnvSpec::parse("ToyBandit-v0").unwrap();
+    assert!(!batchable(&bandit, &cfg()));
+}
