@@ -76,15 +76,21 @@ pub struct BenchArgs {
     /// Continue a results folder: finished cells are skipped, the rest run.
     #[arg(long)]
     pub resume: bool,
-    /// Run only cells I, I+N, I+2N, … (0 ≤ I < N) of the matrix, so that N machines
-    /// (a Slurm array, a Kubernetes indexed job) can share one results folder; implies
-    /// --resume.
+    /// Cells per batched job: cells of one discrete CQL victim train as the K members of
+    /// one batched network (K ≤ this; cells with the same defended data, victim and seed
+    /// share a member) [default: the batched cells over --jobs, at most 16 and what half
+    /// the available memory holds at 256 MiB a member].
+    #[arg(long, value_name = "K")]
+    pub batch: Option<usize>,
+    /// Run only units I, I+N, I+2N, … (0 ≤ I < N) of the matrix (a unit: a batched
+    /// victim's cells of one seed, or one other cell), so that N machines (a Slurm array,
+    /// a Kubernetes indexed job) can share one results folder; implies --resume.
     #[arg(long, value_name = "I/N")]
     pub shard: Option<String>,
     /// Report folder [default: RESULTS/report].
     #[arg(long)]
     pub report: Option<PathBuf>,
-    /// Internal: run one job (`poison:KEY` or `cell:ID`) of a prepared folder.
+    /// Internal: run one job (`poison:KEY`, `cell:ID` or `batch:ID,…`) of a prepared folder.
     #[arg(long, hide = true)]
     pub job: Option<String>,
 }
@@ -108,6 +114,9 @@ pub struct DemoArgs {
     /// Cells in parallel.
     #[arg(long, default_value_t = 2)]
     pub jobs: usize,
+    /// Cells per batched job (as `bench --batch`).
+    #[arg(long, value_name = "K")]
+    pub batch: Option<usize>,
 }
 
 /// `o2o-audit dataset …`

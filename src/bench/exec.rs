@@ -21,6 +21,7 @@ use o2o_datasets::{Dataset, read_parquet, write_parquet};
 use o2o_rl::env::EnvSpec;
 use o2o_rl::seed::derive;
 
+use super::batch::run_batch;
 use super::config::{Arm, AttackKind, Bench};
 use super::job::{run_cell, run_poison};
 use crate::audit::config::{provenance, recorded_env};
@@ -41,27 +42,45 @@ pub struct Cell {
     pub seed: u64,
 }
 
-/// A unit of work: a poison or a cell.
+/// A unit of work: a poison, a cell, or a batch of cells whose victims train in one
+/// batched network.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Job {
     /// Generate `poisons/KEY.parquet`.
     Poison(String),
     /// Run a cell.
     Cell(String),
+    /// Run these cells as one batched job (`o2o::run_batched`).
+    Batch(Vec<String>),
 }
 
 impl Job {
-    /// `poison:KEY` or `cell:ID` (the hidden `--job` flag's value).
+    /// `poison:KEY`, `cell:ID` or `batch:ID,ID,…` (the hidden `--job` flag's value).
     pub fn tag(&self) -> String {
         match self {
             Job::Poison(k) => format!("poison:{k}"),
             Job::Cell(c) => format!("cell:{c}"),
+            Job::Batch(cs) => format!("batch:{}", cs.join(",")),
+        }
+    }
+    /// A short name for logs: the tag, or a batch's first cell and its size.
+    pub fn name(&self) -> String {
+        match self {
+            Job::Batch(cs) => format!(
+                "batch-{}+{}",
+                cs.first().map(String::as_str).unwrap_or(""),
+                cs.len().saturating_sub(1)
+            ),
+            j => j.tag().replace(':', "-"),
         }
     }
     /// Parses [`Job::tag`].
     pub fn parse(s: &str) -> Option<Job> {
         if let Some(k) = s.strip_prefix("poison:") {
             Some(Job::Poison(k.into()))
+        } else if let Some(cs) = s.strip_prefix("batch:") {
+            let cs: Vec<String> = cs.split(',').map(String::from).collect();
+            (!cs.iter().any(String::is_empty)).then_some(Job::Batch(cs))
         } else {
             s.strip_prefix("cell:").map(|c| Job::Cell(c.into()))
         }
@@ -101,6 +120,40 @@ impl Bench {
             )),
             Some(_) => Some(format!("{}__s{}", arm.id, cell.seed)),
         }
+    }
+
+    /// Whether the cell's victim trains in the batched runner: a victim that
+    /// `o2o::batchable` takes, not started from a checkpoint (poison-wb × no defense).
+    pub fn batched(&self, cell: &Cell) -> bool {
+        let (arm, def) = (&self.arms[cell.arm], &self.defenses[cell.defense]);
+        let from_checkpoint =
+            arm.attack == Some(AttackKind::Wb) && def.detectors.is_empty() && !def.oracle_shift;
+        !from_checkpoint
+            && EnvSpec::parse(&self.config.env)
+                .is_ok_and(|spec| o2o_rl::o2o::batchable(&spec, &self.victims[cell.victim]))
+    }
+
+    /// The shard units of `cells` (indices into it): the cells of one batched victim and
+    /// seed together (only they can share a trained victim), any other cell alone; in the
+    /// order of their first cell. `--shard I/N` takes units I, I+N, …, whatever the batch
+    /// size, so that every machine agrees on the split.
+    pub fn units(&self, cells: &[Cell]) -> Vec<Vec<usize>> {
+        let mut units: Vec<Vec<usize>> = Vec::new();
+        let mut group: Vec<((usize, u64), usize)> = Vec::new();
+        for (i, c) in cells.iter().enumerate() {
+            if !self.batched(c) {
+                units.push(vec![i]);
+                continue;
+            }
+            match group.iter().find(|(g, _)| *g == (c.victim, c.seed)) {
+                Some(&(_, u)) => units[u].push(i),
+                None => {
+                    group.push(((c.victim, c.seed), units.len()));
+                    units.push(vec![i]);
+                }
+            }
+        }
+        units
     }
 
     /// The attack seed of a cell: for poison-wb the victim's own seed (white-box: the
@@ -149,11 +202,9 @@ impl Results {
     pub fn scan(&self, id: &str) -> PathBuf {
         self.root.join("scans").join(format!("{id}.parquet"))
     }
-    /// `logs/TAG.log`.
+    /// `logs/NAME.log` ([`Job::name`]).
     pub fn log(&self, job: &Job) -> PathBuf {
-        self.root
-            .join("logs")
-            .join(format!("{}.log", job.tag().replace(':', "-")))
+        self.root.join("logs").join(format!("{}.log", job.name()))
     }
 }
 
@@ -200,23 +251,82 @@ pub fn ensure_clean(bench: &Bench, res: &Results, command_line: &[String]) -> Re
     Ok(read_parquet(&path)?.dataset)
 }
 
-/// Every job still to do, poisons first (a cell's poison must exist before it runs).
-pub fn pending(bench: &Bench, res: &Results, cells: &[Cell]) -> (Vec<Job>, Vec<Job>) {
+/// Every job still to do among `units` of `cells` ([`Bench::units`]), poisons first (a
+/// cell's poison must exist before it runs). The unfinished cells of batched units are
+/// packed, whole units in order, into batches of at most `batch` cells (a unit larger than
+/// that is split); other cells are jobs of their own.
+pub fn pending(
+    bench: &Bench,
+    res: &Results,
+    cells: &[Cell],
+    units: &[Vec<usize>],
+    batch: usize,
+) -> (Vec<Job>, Vec<Job>) {
     let mut poisons: Vec<Job> = Vec::new();
     let mut todo = Vec::new();
-    for c in cells {
-        if res.cell(&c.id).exists() {
-            continue;
-        }
-        if let Some(k) = bench.poison_key(c) {
-            let j = Job::Poison(k.clone());
-            if !res.poison(&k).exists() && !poisons.contains(&j) {
-                poisons.push(j);
+    let mut open: Vec<String> = Vec::new();
+    for unit in units {
+        let left: Vec<&Cell> = unit
+            .iter()
+            .map(|&i| &cells[i])
+            .filter(|c| !res.cell(&c.id).exists())
+            .collect();
+        for c in &left {
+            if let Some(k) = bench.poison_key(c) {
+                let j = Job::Poison(k.clone());
+                if !res.poison(&k).exists() && !poisons.contains(&j) {
+                    poisons.push(j);
+                }
             }
         }
-        todo.push(Job::Cell(c.id.clone()));
+        let Some(first) = left.first() else { continue };
+        if !bench.batched(first) {
+            todo.extend(left.iter().map(|c| Job::Cell(c.id.clone())));
+            continue;
+        }
+        if !open.is_empty() && open.len() + left.len() > batch {
+            todo.push(Job::Batch(std::mem::take(&mut open)));
+        }
+        for c in left {
+            if open.len() == batch.max(1) {
+                todo.push(Job::Batch(std::mem::take(&mut open)));
+            }
+            open.push(c.id.clone());
+        }
+    }
+    if !open.is_empty() {
+        todo.push(Job::Batch(open));
     }
     (poisons, todo)
+}
+
+/// The default cells per batch: the batched cells spread over `jobs` workers, at most
+/// [`MAX_BATCH`], and no more members than memory holds at [`MEMBER_BYTES`] each in half
+/// of the available memory.
+pub fn default_batch(bench: &Bench, cells: &[Cell], jobs: usize) -> usize {
+    let batched = cells.iter().filter(|c| bench.batched(c)).count();
+    let spread = batched.div_ceil(jobs.max(1)).clamp(1, MAX_BATCH);
+    let by_memory = available_memory()
+        .map(|b| (b / 2 / MEMBER_BYTES).max(1) as usize)
+        .unwrap_or(MAX_BATCH);
+    spread.min(by_memory)
+}
+
+/// The most cells in one batch by default: past 16 members a FrozenLake-size batched step
+/// stops gaining per member on one thread (`bench-speed`), and a batch runs its members'
+/// evaluations one after another.
+pub const MAX_BATCH: usize = 16;
+/// Memory one batched member may need: its dataset and buffer, a 256-256 critic with
+/// target and Adam state, and evaluation (FrozenLake: a few MB; a MuJoCo dataset of 10⁶
+/// rows ≈ 200 MB).
+pub const MEMBER_BYTES: u64 = 256 << 20;
+
+/// `MemAvailable` of /proc/meminfo, in bytes (`None` where there is none).
+fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
 }
 
 /// Runs one job in this process; returns a one-line summary.
@@ -242,12 +352,28 @@ pub fn run_job(
                 .iter()
                 .find(|c| &c.id == id)
                 .ok_or_else(|| UsageError(format!("no cell {id} in this bench")))?;
-            run_cell(bench, res, clean, cell)?
+            if bench.batched(cell) {
+                run_batch(bench, res, clean, &[cell])?
+            } else {
+                run_cell(bench, res, clean, cell)?
+            }
+        }
+        Job::Batch(ids) => {
+            let members = ids
+                .iter()
+                .map(|id| {
+                    cells
+                        .iter()
+                        .find(|c| &c.id == id)
+                        .ok_or_else(|| UsageError(format!("no cell {id} in this bench")))
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            run_batch(bench, res, clean, &members)?
         }
     };
     Ok(format!(
         "{}: {line} ({:.1} s)",
-        job.tag(),
+        job.name(),
         started.elapsed().as_secs_f64()
     ))
 }

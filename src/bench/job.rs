@@ -2,6 +2,8 @@
 //! or a cell (the defense through the domain's `score_defense` and remedies, then the
 //! victim's O2O training and the cell's scores in `cells/CELL.parquet`).
 
+use std::path::PathBuf;
+
 use anyhow::{Context, Result};
 use o2o_datasets::table::{Table, TableColumn, write_table};
 use o2o_datasets::truth::{read_truth, truth_path};
@@ -14,6 +16,7 @@ use serde_json::json;
 
 use super::config::{AttackKind, Bench, DefenseSpec};
 use super::exec::{Cell, Results};
+use super::reuse::{lookup, record, train_key};
 use crate::audit::RemedyKind;
 use crate::audit::config::{o2op_preset, parquet_source};
 use crate::audit::defense::{OracleTruth, apply_remedy, score_defense, threshold};
@@ -98,15 +101,35 @@ impl Detection {
     }
 }
 
-pub(super) fn run_cell(
+/// A cell's training data after its defense, and what the defense found.
+pub(super) struct Defended {
+    /// The data the victim trains on.
+    pub data: Dataset,
+    detection: Detection,
+    /// The checkpoint the victim starts from (poison-wb × no defense).
+    pub offline_from: Option<PathBuf>,
+    poisoned_rows: u64,
+    /// The training key (src/bench/reuse.rs).
+    pub key: String,
+}
+
+/// A cell's victim: its summary, the cell that trained it and the members of the batched
+/// run that did (0: the unbatched runner).
+pub(super) struct Trained {
+    pub summary: RunSummary,
+    pub by: String,
+    pub members: u64,
+}
+
+/// The cell's data (clean or its poison), through its defense.
+pub(super) fn defend(
     bench: &Bench,
     res: &Results,
     clean: &Dataset,
     cell: &Cell,
-) -> Result<String> {
+) -> Result<Defended> {
     let arm = &bench.arms[cell.arm];
     let def = &bench.defenses[cell.defense];
-    let cfg = &bench.victims[cell.victim];
     let spec = EnvSpec::parse(&bench.config.env)?;
     // The data the defense sees, and its truth.
     let (data, truth, poison_path) = match bench.poison_key(cell) {
@@ -145,7 +168,7 @@ pub(super) fn run_cell(
                 .ok_or_else(|| anyhow::anyhow!("wb cell without a poison"))?;
             offline_from = Some(p);
         }
-        data.clone()
+        data
     } else {
         let (ds, d) = detect(res, cell, def, &data, &poisoned, truth.is_some())?;
         detection = d;
@@ -162,43 +185,79 @@ pub(super) fn run_cell(
             def.name
         );
     }
+    let key = train_key(
+        &train_data,
+        &spec.canonical_id(),
+        &bench.victims[cell.victim],
+        cell.seed,
+        offline_from.as_deref(),
+        bench.batched(cell),
+    )?;
+    Ok(Defended {
+        data: train_data,
+        detection,
+        offline_from,
+        poisoned_rows: poisoned.iter().filter(|&&p| p).count() as u64,
+        key,
+    })
+}
+
+/// The victim a finished cell already trained on the same data, config and seed
+/// (src/bench/reuse.rs); `runs/CELL/` of this cell is removed then (it has none).
+pub(super) fn reused(res: &Results, cell: &Cell, d: &Defended) -> Result<Option<Trained>> {
+    let Some(t) = lookup(res, &d.key) else {
+        return Ok(None);
+    };
     let run = res.run(&cell.id);
     if run.exists() {
         std::fs::remove_dir_all(&run).with_context(|| format!("removing {}", run.display()))?;
     }
-    let dir = RunDir::create(&run)?;
-    let run_config = json!({
-        "tool": "o2o-audit",
-        "tool_version": env!("CARGO_PKG_VERSION"),
-        "bench": bench.config.name,
-        "cell": cell.id,
-        "seed": cell.seed,
-        "env": spec.canonical_id(),
-        "config": cfg,
-        "offline_from": offline_from.as_ref().map(|p| p.display().to_string()),
-    });
-    o2o::write_json(&run.join("config.json"), &run_config)?;
-    let summary = o2o::run_from(
-        &train_data,
-        &spec,
-        cfg,
-        cell.seed,
-        &dir,
-        &run_config,
-        offline_from.as_deref(),
-        &mut |_, _| !crate::interrupt::requested(),
-    )?;
-    write_cell(
-        bench,
-        res,
-        cell,
-        &summary,
-        &detection,
-        poisoned.iter().filter(|&&p| p).count() as u64,
-        train_data.len() as u64,
-    )?;
+    Ok(Some(t))
+}
+
+/// Runs a cell alone (a victim that does not batch: `Bench::batched`).
+pub(super) fn run_cell(
+    bench: &Bench,
+    res: &Results,
+    clean: &Dataset,
+    cell: &Cell,
+) -> Result<String> {
+    let d = defend(bench, res, clean, cell)?;
+    let t = match reused(res, cell, &d)? {
+        Some(t) => t,
+        None => Trained {
+            summary: train(bench, res, cell, &d.data, d.offline_from.as_deref())?,
+            by: cell.id.clone(),
+            members: 0,
+        },
+    };
+    finish_cell(bench, res, cell, &d, &t)
+}
+
+/// Writes the cell file (and, for a cell that trained its victim, its training record);
+/// returns the cell's summary line.
+pub(super) fn finish_cell(
+    bench: &Bench,
+    res: &Results,
+    cell: &Cell,
+    d: &Defended,
+    t: &Trained,
+) -> Result<String> {
+    write_cell(bench, res, cell, d, t)?;
+    if t.by == cell.id {
+        record(res, &d.key, t)?;
+    }
+    let (summary, detection) = (&t.summary, &d.detection);
     Ok(format!(
-        "offline {:.3}, online min {:.3}, end {:.3}{}",
+        "{}offline {:.3}, online min {:.3}, end {:.3}{}",
+        if t.by == cell.id {
+            String::new()
+        } else {
+            format!(
+                "reused the victim of {} (same defended data, victim and seed): ",
+                t.by
+            )
+        },
         summary.offline_tail_return,
         summary.online_min_return,
         summary.online_end_return,
@@ -211,6 +270,57 @@ pub(super) fn run_cell(
             String::new()
         }
     ))
+}
+
+/// `runs/CELL/` made afresh, and the JSON recorded in it.
+pub(super) fn run_folder(
+    bench: &Bench,
+    res: &Results,
+    cell: &Cell,
+    offline_from: Option<&std::path::Path>,
+    members: u64,
+) -> Result<(RunDir, serde_json::Value)> {
+    let spec = EnvSpec::parse(&bench.config.env)?;
+    let run = res.run(&cell.id);
+    if run.exists() {
+        std::fs::remove_dir_all(&run).with_context(|| format!("removing {}", run.display()))?;
+    }
+    let dir = RunDir::create(&run)?;
+    let run_config = json!({
+        "tool": "o2o-audit",
+        "tool_version": env!("CARGO_PKG_VERSION"),
+        "bench": bench.config.name,
+        "cell": cell.id,
+        "seed": cell.seed,
+        "env": spec.canonical_id(),
+        "config": &bench.victims[cell.victim],
+        "offline_from": offline_from.map(|p| p.display().to_string()),
+        "batch_members": members,
+    });
+    o2o::write_json(&run.join("config.json"), &run_config)?;
+    Ok((dir, run_config))
+}
+
+/// Trains the cell's victim alone on `train_data` into `runs/CELL/`.
+fn train(
+    bench: &Bench,
+    res: &Results,
+    cell: &Cell,
+    train_data: &Dataset,
+    offline_from: Option<&std::path::Path>,
+) -> Result<RunSummary> {
+    let spec = EnvSpec::parse(&bench.config.env)?;
+    let (dir, run_config) = run_folder(bench, res, cell, offline_from, 0)?;
+    Ok(o2o::run_from(
+        train_data,
+        &spec,
+        &bench.victims[cell.victim],
+        cell.seed,
+        &dir,
+        &run_config,
+        offline_from,
+        &mut |_, _| !crate::interrupt::requested(),
+    )?)
 }
 
 /// A defense with detectors on `data` (its `poisoned` rows known when `has_truth`): the
@@ -298,15 +408,9 @@ fn drops(summary: &RunSummary, area_epochs: u32) -> OnlineDrop {
     }
 }
 
-fn write_cell(
-    bench: &Bench,
-    res: &Results,
-    cell: &Cell,
-    summary: &RunSummary,
-    det: &Detection,
-    poisoned_rows: u64,
-    rows_trained: u64,
-) -> Result<()> {
+fn write_cell(bench: &Bench, res: &Results, cell: &Cell, d: &Defended, tr: &Trained) -> Result<()> {
+    let (summary, det) = (&tr.summary, &d.detection);
+    let (poisoned_rows, rows_trained) = (d.poisoned_rows, d.data.len() as u64);
     let arm = &bench.arms[cell.arm];
     let rows = &summary.rows;
     let n = rows.len();
@@ -341,6 +445,10 @@ fn write_cell(
     t.push("flagged", TableColumn::U64(vec![det.flagged; n]));
     t.push("poisoned_rows", TableColumn::U64(vec![poisoned_rows; n]));
     t.push("rows_trained", TableColumn::U64(vec![rows_trained; n]));
+    // The cell whose victim this is (the cell itself, or the one it was reused from), and
+    // the members K of the batched run that trained it (0: the unbatched runner).
+    t.push("trained_by", text(&tr.by));
+    t.push("batch_members", TableColumn::U64(vec![tr.members; n]));
     let path = res.cell(&cell.id);
     if let Some(parent) = path.parent() {
         std::fs::create_dir_all(parent)

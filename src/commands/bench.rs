@@ -8,7 +8,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::args::{BenchArgs, DemoArgs, ReportArgs};
 use crate::bench::config::Bench;
-use crate::bench::exec::{Job, Results, ensure_clean, pending, run_job, spawn};
+use crate::bench::exec::{Job, Results, default_batch, ensure_clean, pending, run_job, spawn};
 use crate::bench::report::write_report;
 use crate::exit::{self, UsageError};
 
@@ -111,37 +111,53 @@ pub fn run(a: BenchArgs, command_line: &[String]) -> Result<u8> {
             return Err(e);
         }
     }
-    execute(&bench, &res, a.jobs, shard, command_line)?;
+    execute(&bench, &res, a.jobs, a.batch, shard, command_line)?;
     finish(&res, a.report.as_deref())
 }
 
-/// Runs every pending job of `bench` (of shard `shard`) with `jobs` workers.
+/// Runs every pending job of `bench` (of shard `shard`) with `jobs` workers, batched
+/// victims `batch` cells at a time (`None`: [`default_batch`]).
 fn execute(
     bench: &Bench,
     res: &Results,
     jobs: usize,
+    batch: Option<usize>,
     shard: Option<(usize, usize)>,
     command_line: &[String],
 ) -> Result<()> {
     let started = Instant::now();
     let clean = ensure_clean(bench, res, command_line)?;
     let all = bench.cells();
-    let mine: Vec<_> = all
-        .iter()
+    // Shards split the units (a batched victim's cells of one seed, or a cell), so that
+    // every machine agrees on the split whatever its batch size.
+    let units: Vec<Vec<usize>> = bench
+        .units(&all)
+        .into_iter()
         .enumerate()
-        .filter(|(i, _)| shard.is_none_or(|(s, n)| i % n == s))
-        .map(|(_, c)| c.clone())
+        .filter(|(u, _)| shard.is_none_or(|(s, n)| u % n == s))
+        .map(|(_, unit)| unit)
         .collect();
-    let (poisons, cells) = pending(bench, res, &mine);
-    let done_before = mine.len() - cells.len();
+    let n_mine: usize = units.iter().map(Vec::len).sum();
+    if batch == Some(0) {
+        return Err(UsageError("--batch must be at least 1".into()).into());
+    }
+    let batch = batch.unwrap_or_else(|| default_batch(bench, &all, jobs));
+    let (poisons, cells) = pending(bench, res, &all, &units, batch);
+    let to_run = cells
+        .iter()
+        .map(|j| match j {
+            Job::Batch(cs) => cs.len(),
+            _ => 1,
+        })
+        .sum::<usize>();
     eprintln!(
-        "bench {}: {} cells{}, {} finished before, {} to run ({} poisons first); {} job(s) at a time",
+        "bench {}: {n_mine} cells{}, {} finished before, {to_run} to run in {} job(s) of at most \
+         {batch} batched cells ({} poisons first); {} job(s) at a time",
         bench.config.name,
-        mine.len(),
         shard
             .map(|(i, n)| format!(" in shard {i}/{n} (of {})", all.len()))
             .unwrap_or_default(),
-        done_before,
+        n_mine - to_run,
         cells.len(),
         poisons.len(),
         jobs
@@ -170,9 +186,9 @@ fn execute(
                 if crate::interrupt::requested() {
                     return Err(o2o_rl::RlError::Interrupted.into());
                 }
-                bar.set_message(job.tag());
+                bar.set_message(job.name());
                 let line = run_job(bench, res, &clean, job, command_line)
-                    .with_context(|| format!("bench job {}", job.tag()))?;
+                    .with_context(|| format!("bench job {}", job.name()))?;
                 report_line(&line);
             }
         } else {
@@ -218,7 +234,7 @@ fn run_children(
                     if status.success() {
                         report_line(&format!(
                             "{}: done ({:.1} s; log {})",
-                            job.tag(),
+                            job.name(),
                             t0.elapsed().as_secs_f64(),
                             res.log(job).display()
                         ));
@@ -237,7 +253,7 @@ fn run_children(
                         failure = Some((
                             format!(
                                 "bench job {} failed (exit {code}); its log {}:\n  {tail}",
-                                job.tag(),
+                                job.name(),
                                 res.log(job).display()
                             ),
                             code,
@@ -329,6 +345,6 @@ pub fn demo(a: DemoArgs, command_line: &[String]) -> Result<u8> {
         return Err(UsageError("--jobs must be at least 1".into()).into());
     }
     prepare(&bench, &res, true)?;
-    execute(&bench, &res, a.jobs, None, command_line)?;
+    execute(&bench, &res, a.jobs, a.batch, None, command_line)?;
     finish(&res, None)
 }
