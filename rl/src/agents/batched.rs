@@ -149,6 +149,26 @@ impl BatchedCritic {
         })
     }
 
+    /// Every member's loss on its own rows of `b` (stacked, see [`stack`]): the double-Q
+    /// bootstrap to this critic's target and `extra` (CQL's regulariser or none), through
+    /// the one [`IftTerms::parts_of`] text per member ([`Reduce::PerMember`]).
+    pub fn member_losses(&self, b: &Batch, gamma: f64, extra: IftExtra) -> CriticLoss {
+        let terms = IftTerms {
+            boot: self.double_q_boot(&b.next_obs, &b.terminal, gamma),
+            extra,
+        };
+        terms.parts_of(&self.q(&b.obs), &b.action, &b.reward, Reduce::PerMember)
+    }
+
+    /// One gradient step of every member on [`BatchedCritic::member_losses`]; metrics
+    /// per member.
+    pub fn update(&mut self, b: &Batch, gamma: f64, extra: IftExtra) -> Result<Vec<UpdateMetrics>> {
+        let loss = self.member_losses(b, gamma, extra);
+        let m = metrics(&loss)?;
+        self.step(&loss.total);
+        Ok(m)
+    }
+
     /// Steps Adam on Σ_k L_k (`losses` `[K]`), then the targets.
     pub fn step(&mut self, losses: &Tensor) {
         self.opt.backward_step(&losses.sum(losses.kind()));
@@ -240,31 +260,22 @@ impl CqlBatch {
         })
     }
 
+    fn extra(&self) -> IftExtra {
+        IftExtra::Cql {
+            alpha: self.cfg.alpha,
+            smoothing: self.cfg.label_smoothing,
+        }
+    }
+
     /// Every member's CQL loss (eq. 4) on its own rows of `b` (stacked, see [`stack`]).
     pub fn critic_loss(&self, b: &Batch) -> CriticLoss {
-        let terms = IftTerms {
-            boot: self
-                .critic
-                .double_q_boot(&b.next_obs, &b.terminal, self.cfg.gamma),
-            extra: IftExtra::Cql {
-                alpha: self.cfg.alpha,
-                smoothing: self.cfg.label_smoothing,
-            },
-        };
-        terms.parts_of(
-            &self.critic.q(&b.obs),
-            &b.action,
-            &b.reward,
-            Reduce::PerMember,
-        )
+        self.critic.member_losses(b, self.cfg.gamma, self.extra())
     }
 
     /// One gradient step of every member; metrics per member.
     pub fn update(&mut self, b: &Batch) -> Result<Vec<UpdateMetrics>> {
-        let loss = self.critic_loss(b);
-        let m = metrics(&loss)?;
-        self.critic.step(&loss.total);
-        Ok(m)
+        let extra = self.extra();
+        self.critic.update(b, self.cfg.gamma, extra)
     }
 
     /// The batched critic.
@@ -291,26 +302,12 @@ impl DoubleDqnBatch {
 
     /// Every member's squared TD error to its double-Q target.
     pub fn critic_loss(&self, b: &Batch) -> CriticLoss {
-        let terms = IftTerms {
-            boot: self
-                .critic
-                .double_q_boot(&b.next_obs, &b.terminal, self.cfg.gamma),
-            extra: IftExtra::None,
-        };
-        terms.parts_of(
-            &self.critic.q(&b.obs),
-            &b.action,
-            &b.reward,
-            Reduce::PerMember,
-        )
+        self.critic.member_losses(b, self.cfg.gamma, IftExtra::None)
     }
 
     /// One gradient step of every member; metrics per member.
     pub fn update(&mut self, b: &Batch) -> Result<Vec<UpdateMetrics>> {
-        let loss = self.critic_loss(b);
-        let m = metrics(&loss)?;
-        self.critic.step(&loss.total);
-        Ok(m)
+        self.critic.update(b, self.cfg.gamma, IftExtra::None)
     }
 
     /// The batched critic.

@@ -1,7 +1,6 @@
 //! A member of a batched O2O run against its K = 1 run, bit for bit.
 
 use super::*;
-use crate::agents::DiscreteAgent;
 use crate::train::Preset;
 
 fn cfg() -> TrainConfig {
