@@ -338,6 +338,7 @@ pub fn run_job(
     command_line: &[String],
 ) -> Result<String> {
     let started = Instant::now();
+    let cpu0 = cpu_seconds();
     let cells = bench.cells();
     let line = match job {
         Job::Poison(key) => {
@@ -372,10 +373,22 @@ pub fn run_job(
         }
     };
     Ok(format!(
-        "{}: {line} ({:.1} s)",
+        "{}: {line} ({:.1} s wall, {:.1} CPU-s)",
         job.name(),
-        started.elapsed().as_secs_f64()
+        started.elapsed().as_secs_f64(),
+        cpu_seconds() - cpu0
     ))
+}
+
+/// User + system CPU seconds of this process so far (0 where getrusage fails).
+fn cpu_seconds() -> f64 {
+    // SAFETY: getrusage writes into the zeroed struct it is given and reads nothing else.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) } != 0 {
+        return 0.0;
+    }
+    let t = |tv: libc::timeval| tv.tv_sec as f64 + tv.tv_usec as f64 * 1e-6;
+    t(ru.ru_utime) + t(ru.ru_stime)
 }
 
 /// The path of this process's binary, for child jobs.

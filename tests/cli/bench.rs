@@ -1,5 +1,6 @@
-//! `bench`, `report`: config checks, resume after `kill -9` and after Ctrl-C, a second
-//! bench on a folder in use, shards, gates, report files.
+//! `bench`, `report`: config checks, resume after `kill -9` and after Ctrl-C (a batch
+//! killed midway), batches of other sizes (K = 1 too) giving the same report, cell reuse,
+//! a second bench on a folder in use, shards, gates, report files.
 
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -82,8 +83,23 @@ fn report_rows(dir: &Dir, results: &str) -> (serde_json::Value, serde_json::Valu
 fn resume_after_kill_matches_an_uninterrupted_run() {
     let d = Dir::new();
     std::fs::write(d.path("tiny.toml"), TINY).expect("write config");
-    // Uninterrupted, in process. The impossible gate fails: exit 1.
+    // Uninterrupted, in process: one batch of all 12 cells (--jobs 1). The impossible gate
+    // fails: exit 1.
     let full = d.expect(1, &["bench", "tiny.toml", "-o", "full"]);
+    assert!(
+        full.stderr
+            .contains("in 1 job(s) of at most 12 batched cells"),
+        "{}",
+        full.stderr
+    );
+    // Replay-repair restores the poisons' rewards: those cells take the clean victims.
+    assert!(
+        full.stderr.contains(
+            "o2op-eps0.1__replay-repair__cql__s1: reused the victim of clean__none__cql__s1"
+        ),
+        "{}",
+        full.stderr
+    );
     assert!(
         full.stdout
             .contains("| o2op-eps0.1 | replay-repair | cql | 2 |"),
@@ -95,9 +111,10 @@ fn resume_after_kill_matches_an_uninterrupted_run() {
     assert_eq!(rows.as_array().map(|a| a.len()), Some(6));
     assert_eq!(cells.as_array().map(|a| a.len()), Some(12));
 
-    // Killed with SIGKILL once some cells are done, then resumed with child processes.
+    // Batches of 2 killed with SIGKILL once some cells are done (so a batch dies midway),
+    // then resumed with child processes and batches of another size.
     let mut child = Command::new(env!("CARGO_BIN_EXE_o2o-audit"))
-        .args(["bench", "tiny.toml", "-o", "killed"])
+        .args(["bench", "tiny.toml", "-o", "killed", "--batch", "2"])
         .current_dir(d.path(""))
         .stderr(std::process::Stdio::null())
         .spawn()
@@ -145,9 +162,10 @@ fn resume_after_kill_matches_an_uninterrupted_run() {
 
     // Ctrl-C once some cells are done: exit 130, the finished cells kept whole, the lock
     // released. While it runs, a second bench on its folder is refused (the lock) and
-    // writes nothing; --resume then completes it to the same report.
+    // writes nothing; --resume then completes it to the same report. Its batches are of
+    // one cell (K = 1): a member's numbers do not depend on its batch.
     let child = Command::new(env!("CARGO_BIN_EXE_o2o-audit"))
-        .args(["bench", "tiny.toml", "-o", "int"])
+        .args(["bench", "tiny.toml", "-o", "int", "--batch", "1"])
         .current_dir(d.path(""))
         .stderr(std::process::Stdio::null())
         .spawn()
@@ -185,7 +203,18 @@ fn resume_after_kill_matches_an_uninterrupted_run() {
             );
         }
     }
-    d.expect(1, &["bench", "tiny.toml", "-o", "int", "--resume"]);
+    d.expect(
+        1,
+        &[
+            "bench",
+            "tiny.toml",
+            "-o",
+            "int",
+            "--resume",
+            "--batch",
+            "1",
+        ],
+    );
     assert_eq!(report_rows(&d, "int"), report_rows(&d, "full"));
 
     // Two shards into one folder give the same numbers too.
