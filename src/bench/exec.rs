@@ -422,3 +422,7 @@ pub fn spawn(config: &Path, res: &Results, job: &Job) -> Result<std::process::Ch
         .spawn()
         .context("starting a child job")
 }
+
+#[cfg(test)]
+#[path = "exec_tests.rs"]
+mod tests;

@@ -1,0 +1,104 @@
+//! Shard units and batch packing.
+
+use super::*;
+
+const TOML: &str = r#"
+name = "t"
+description = "t"
+env = "FrozenLake-v1:4x4:slippery"
+seeds = [0, 1]
+[dataset.collect]
+episodes = 1
+successful_only = false
+seed = 0
+policy = { name = "optimal" }
+[[victims]]
+name = "cql"
+offline = "cql"
+preset = "quick"
+[[attacks]]
+attack = "uniform"
+eps1 = [0.1]
+[[surrogates]]
+name = "s"
+offline = "cql"
+preset = "quick"
+[[attacks]]
+attack = "wb"
+surrogate = "s"
+eps1 = [0.1]
+[[defenses]]
+name = "replay-repair"
+detectors = ["replay", "groups"]
+remedy = "model"
+"#;
+
+fn bench() -> Bench {
+    Bench::parse(TOML, Path::new("t.toml")).unwrap()
+}
+
+fn batches(jobs: &[Job]) -> Vec<Vec<String>> {
+    jobs.iter()
+        .map(|j| match j {
+            Job::Batch(cs) => cs.clone(),
+            Job::Cell(c) => vec![format!("alone:{c}")],
+            Job::Poison(p) => vec![format!("poison:{p}")],
+        })
+        .collect()
+}
+
+#[test]
+fn units_hold_a_seeds_batched_cells_and_batches_hold_whole_units() {
+    let b = bench();
+    let cells = b.cells();
+    assert_eq!(cells.len(), 3 * 2 * 2);
+    // wb × none starts from the attacked checkpoint: it trains alone.
+    let alone: Vec<&Cell> = cells.iter().filter(|c| !b.batched(c)).collect();
+    assert_eq!(alone.len(), 2);
+    assert!(alone.iter().all(|c| c.id.starts_with("wb-eps0.1__none__")));
+    let units = b.units(&cells);
+    let sizes: Vec<usize> = units.iter().map(Vec::len).collect();
+    // Seed 0's five batched cells, then the wb × none cells alone, in cell order.
+    assert_eq!(units.len(), 4, "{units:?}");
+    assert_eq!(sizes.iter().sum::<usize>(), 12);
+    for u in &units {
+        let seeds: Vec<u64> = u.iter().map(|&i| cells[i].seed).collect();
+        assert!(seeds.iter().all(|&s| s == seeds[0]), "a unit of one seed");
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let res = Results {
+        root: tmp.path().to_path_buf(),
+    };
+    let (poisons, jobs) = pending(&b, &res, &cells, &units, 5);
+    assert_eq!(poisons.len(), 4, "uniform and wb per seed");
+    let got = batches(&jobs);
+    assert_eq!(got.iter().filter(|j| j.len() == 5).count(), 2, "{got:?}");
+    assert_eq!(got.iter().filter(|j| j[0].starts_with("alone:")).count(), 2);
+    // Batches of 8 still hold whole seeds (5 + 5 would overflow: two batches); batches
+    // of 2 split a seed.
+    let got = batches(&pending(&b, &res, &cells, &units, 8).1);
+    assert_eq!(got.iter().filter(|j| j.len() == 5).count(), 2, "{got:?}");
+    let got = batches(&pending(&b, &res, &cells, &units, 2).1);
+    let sizes: Vec<usize> = got
+        .iter()
+        .filter(|j| !j[0].starts_with("alone:"))
+        .map(Vec::len)
+        .collect();
+    assert_eq!(sizes, vec![2, 2, 1, 2, 2, 1], "{got:?}");
+    // A finished cell is left out of its batch.
+    let done = res.cell(&cells[0].id);
+    std::fs::create_dir_all(done.parent().unwrap()).unwrap();
+    std::fs::write(&done, b"x").unwrap();
+    let got = batches(&pending(&b, &res, &cells, &units, 5).1);
+    assert!(!got.iter().flatten().any(|c| c == &cells[0].id));
+    assert_eq!(got.iter().flatten().count(), 11);
+}
+
+#[test]
+fn batch_tags_round_trip() {
+    let j = Job::Batch(vec!["a__none__v__s0".into(), "b__none__v__s0".into()]);
+    assert_eq!(Job::parse(&j.tag()), Some(j.clone()));
+    assert_eq!(j.name(), "batch-a__none__v__s0+1");
+    assert_eq!(Job::parse("batch:"), None);
+    assert_eq!(Job::parse("batch:a,,b"), None);
+}
