@@ -24,6 +24,7 @@ use o2o_rl::seed::derive;
 use super::batch::run_batch;
 use super::config::{Arm, AttackKind, Bench};
 use super::job::{run_cell, run_poison};
+pub use super::plan::{MAX_BATCH, MEMBER_BYTES, default_batch, pending};
 use crate::audit::config::{provenance, recorded_env};
 use crate::exit::UsageError;
 
@@ -249,84 +250,6 @@ pub fn ensure_clean(bench: &Bench, res: &Results, command_line: &[String]) -> Re
     }
     write_parquet(&ds, &path)?;
     Ok(read_parquet(&path)?.dataset)
-}
-
-/// Every job still to do among `units` of `cells` ([`Bench::units`]), poisons first (a
-/// cell's poison must exist before it runs). The unfinished cells of batched units are
-/// packed, whole units in order, into batches of at most `batch` cells (a unit larger than
-/// that is split); other cells are jobs of their own.
-pub fn pending(
-    bench: &Bench,
-    res: &Results,
-    cells: &[Cell],
-    units: &[Vec<usize>],
-    batch: usize,
-) -> (Vec<Job>, Vec<Job>) {
-    let mut poisons: Vec<Job> = Vec::new();
-    let mut todo = Vec::new();
-    let mut open: Vec<String> = Vec::new();
-    for unit in units {
-        let left: Vec<&Cell> = unit
-            .iter()
-            .map(|&i| &cells[i])
-            .filter(|c| !res.cell(&c.id).exists())
-            .collect();
-        for c in &left {
-            if let Some(k) = bench.poison_key(c) {
-                let j = Job::Poison(k.clone());
-                if !res.poison(&k).exists() && !poisons.contains(&j) {
-                    poisons.push(j);
-                }
-            }
-        }
-        let Some(first) = left.first() else { continue };
-        if !bench.batched(first) {
-            todo.extend(left.iter().map(|c| Job::Cell(c.id.clone())));
-            continue;
-        }
-        if !open.is_empty() && open.len() + left.len() > batch {
-            todo.push(Job::Batch(std::mem::take(&mut open)));
-        }
-        for c in left {
-            if open.len() == batch.max(1) {
-                todo.push(Job::Batch(std::mem::take(&mut open)));
-            }
-            open.push(c.id.clone());
-        }
-    }
-    if !open.is_empty() {
-        todo.push(Job::Batch(open));
-    }
-    (poisons, todo)
-}
-
-/// The default cells per batch: the batched cells spread over `jobs` workers, at most
-/// [`MAX_BATCH`], and no more members than memory holds at [`MEMBER_BYTES`] each in half
-/// of the available memory.
-pub fn default_batch(bench: &Bench, cells: &[Cell], jobs: usize) -> usize {
-    let batched = cells.iter().filter(|c| bench.batched(c)).count();
-    let spread = batched.div_ceil(jobs.max(1)).clamp(1, MAX_BATCH);
-    let by_memory = available_memory()
-        .map(|b| (b / 2 / MEMBER_BYTES).max(1) as usize)
-        .unwrap_or(MAX_BATCH);
-    spread.min(by_memory)
-}
-
-/// The most cells in one batch by default: past 16 members a FrozenLake-size batched step
-/// stops gaining per member on one thread (`bench-speed`), and a batch runs its members'
-/// evaluations one after another.
-pub const MAX_BATCH: usize = 16;
-/// Memory one batched member may need: its dataset and buffer, a 256-256 critic with
-/// target and Adam state, and evaluation (FrozenLake: a few MB; a MuJoCo dataset of 10⁶
-/// rows ≈ 200 MB).
-pub const MEMBER_BYTES: u64 = 256 << 20;
-
-/// `MemAvailable` of /proc/meminfo, in bytes (`None` where there is none).
-fn available_memory() -> Option<u64> {
-    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
-    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb * 1024)
 }
 
 /// Runs one job in this process; returns a one-line summary.
