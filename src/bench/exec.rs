@@ -26,10 +26,14 @@ use o2o_rl::env::EnvSpec;
 use o2o_rl::seed::derive;
 
 #[cfg(feature = "train")]
+use super::batch::run_batch;
+#[cfg(feature = "train")]
 use super::config::Arm;
 use super::config::{AttackKind, Bench};
 #[cfg(feature = "train")]
 use super::job::{run_cell, run_poison};
+#[cfg(feature = "train")]
+pub use super::plan::{MAX_BATCH, MEMBER_BYTES, default_batch, pending};
 #[cfg(feature = "train")]
 use crate::audit::config::{provenance, recorded_env};
 #[cfg(feature = "train")]
@@ -50,27 +54,45 @@ pub struct Cell {
     pub seed: u64,
 }
 
-/// A unit of work: a poison or a cell.
+/// A unit of work: a poison, a cell, or a batch of cells whose victims train in one
+/// batched network.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Job {
     /// Generate `poisons/KEY.parquet`.
     Poison(String),
     /// Run a cell.
     Cell(String),
+    /// Run these cells as one batched job (`o2o::run_batched`).
+    Batch(Vec<String>),
 }
 
 impl Job {
-    /// `poison:KEY` or `cell:ID` (the hidden `--job` flag's value).
+    /// `poison:KEY`, `cell:ID` or `batch:ID,ID,…` (the hidden `--job` flag's value).
     pub fn tag(&self) -> String {
         match self {
             Job::Poison(k) => format!("poison:{k}"),
             Job::Cell(c) => format!("cell:{c}"),
+            Job::Batch(cs) => format!("batch:{}", cs.join(",")),
+        }
+    }
+    /// A short name for logs: the tag, or a batch's first cell and its size.
+    pub fn name(&self) -> String {
+        match self {
+            Job::Batch(cs) => format!(
+                "batch-{}+{}",
+                cs.first().map(String::as_str).unwrap_or(""),
+                cs.len().saturating_sub(1)
+            ),
+            j => j.tag().replace(':', "-"),
         }
     }
     /// Parses [`Job::tag`].
     pub fn parse(s: &str) -> Option<Job> {
         if let Some(k) = s.strip_prefix("poison:") {
             Some(Job::Poison(k.into()))
+        } else if let Some(cs) = s.strip_prefix("batch:") {
+            let cs: Vec<String> = cs.split(',').map(String::from).collect();
+            (!cs.iter().any(String::is_empty)).then_some(Job::Batch(cs))
         } else {
             s.strip_prefix("cell:").map(|c| Job::Cell(c.into()))
         }
@@ -110,6 +132,40 @@ impl Bench {
             )),
             Some(_) => Some(format!("{}__s{}", arm.id, cell.seed)),
         }
+    }
+
+    /// Whether the cell's victim trains in the batched runner: a victim that
+    /// `o2o::batchable` takes, not started from a checkpoint (poison-wb × no defense).
+    pub fn batched(&self, cell: &Cell) -> bool {
+        let (arm, def) = (&self.arms[cell.arm], &self.defenses[cell.defense]);
+        let from_checkpoint =
+            arm.attack == Some(AttackKind::Wb) && def.detectors.is_empty() && !def.oracle_shift;
+        !from_checkpoint
+            && EnvSpec::parse(&self.config.env)
+                .is_ok_and(|spec| o2o_rl::o2o::batchable(&spec, &self.victims[cell.victim]))
+    }
+
+    /// The shard units of `cells` (indices into it): the cells of one batched victim and
+    /// seed together (only they can share a trained victim), any other cell alone; in the
+    /// order of their first cell. `--shard I/N` takes units I, I+N, …, whatever the batch
+    /// size, so that every machine agrees on the split.
+    pub fn units(&self, cells: &[Cell]) -> Vec<Vec<usize>> {
+        let mut units: Vec<Vec<usize>> = Vec::new();
+        let mut group: Vec<((usize, u64), usize)> = Vec::new();
+        for (i, c) in cells.iter().enumerate() {
+            if !self.batched(c) {
+                units.push(vec![i]);
+                continue;
+            }
+            match group.iter().find(|(g, _)| *g == (c.victim, c.seed)) {
+                Some(&(_, u)) => units[u].push(i),
+                None => {
+                    group.push(((c.victim, c.seed), units.len()));
+                    units.push(vec![i]);
+                }
+            }
+        }
+        units
     }
 
     /// The attack seed of a cell: for poison-wb the victim's own seed (white-box: the
@@ -159,11 +215,9 @@ impl Results {
     pub fn scan(&self, id: &str) -> PathBuf {
         self.root.join("scans").join(format!("{id}.parquet"))
     }
-    /// `logs/TAG.log`.
+    /// `logs/NAME.log` ([`Job::name`]).
     pub fn log(&self, job: &Job) -> PathBuf {
-        self.root
-            .join("logs")
-            .join(format!("{}.log", job.tag().replace(':', "-")))
+        self.root.join("logs").join(format!("{}.log", job.name()))
     }
 }
 
@@ -211,25 +265,6 @@ pub fn ensure_clean(bench: &Bench, res: &Results, command_line: &[String]) -> Re
     Ok(read_parquet(&path)?.dataset)
 }
 
-/// Every job still to do, poisons first (a cell's poison must exist before it runs).
-pub fn pending(bench: &Bench, res: &Results, cells: &[Cell]) -> (Vec<Job>, Vec<Job>) {
-    let mut poisons: Vec<Job> = Vec::new();
-    let mut todo = Vec::new();
-    for c in cells {
-        if res.cell(&c.id).exists() {
-            continue;
-        }
-        if let Some(k) = bench.poison_key(c) {
-            let j = Job::Poison(k.clone());
-            if !res.poison(&k).exists() && !poisons.contains(&j) {
-                poisons.push(j);
-            }
-        }
-        todo.push(Job::Cell(c.id.clone()));
-    }
-    (poisons, todo)
-}
-
 /// Runs one job in this process; returns a one-line summary.
 #[cfg(feature = "train")]
 pub fn run_job(
@@ -240,6 +275,7 @@ pub fn run_job(
     command_line: &[String],
 ) -> Result<String> {
     let started = Instant::now();
+    let cpu0 = cpu_seconds();
     let cells = bench.cells();
     let line = match job {
         Job::Poison(key) => {
@@ -254,14 +290,42 @@ pub fn run_job(
                 .iter()
                 .find(|c| &c.id == id)
                 .ok_or_else(|| UsageError(format!("no cell {id} in this bench")))?;
-            run_cell(bench, res, clean, cell)?
+            if bench.batched(cell) {
+                run_batch(bench, res, clean, &[cell])?
+            } else {
+                run_cell(bench, res, clean, cell)?
+            }
+        }
+        Job::Batch(ids) => {
+            let members = ids
+                .iter()
+                .map(|id| {
+                    cells
+                        .iter()
+                        .find(|c| &c.id == id)
+                        .ok_or_else(|| UsageError(format!("no cell {id} in this bench")))
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            run_batch(bench, res, clean, &members)?
         }
     };
     Ok(format!(
-        "{}: {line} ({:.1} s)",
-        job.tag(),
-        started.elapsed().as_secs_f64()
+        "{}: {line} ({:.1} s wall, {:.1} CPU-s)",
+        job.name(),
+        started.elapsed().as_secs_f64(),
+        cpu_seconds() - cpu0
     ))
+}
+
+/// User + system CPU seconds of this process so far (0 where getrusage fails).
+fn cpu_seconds() -> f64 {
+    // SAFETY: getrusage writes into the zeroed struct it is given and reads nothing else.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) } != 0 {
+        return 0.0;
+    }
+    let t = |tv: libc::timeval| tv.tv_sec as f64 + tv.tv_usec as f64 * 1e-6;
+    t(ru.ru_utime) + t(ru.ru_stime)
 }
 
 /// The path of this process's binary, for child jobs.
@@ -295,3 +359,7 @@ pub fn spawn(config: &Path, res: &Results, job: &Job) -> Result<std::process::Ch
         .spawn()
         .context("starting a child job")
 }
+
+#[cfg(test)]
+#[path = "exec_tests.rs"]
+mod tests;
