@@ -136,6 +136,7 @@ impl Bench {
 
     /// Whether the cell's victim trains in the batched runner: a victim that
     /// `o2o::batchable` takes, not started from a checkpoint (poison-wb × no defense).
+    #[cfg(feature = "train")]
     pub fn batched(&self, cell: &Cell) -> bool {
         let (arm, def) = (&self.arms[cell.arm], &self.defenses[cell.defense]);
         let from_checkpoint =
@@ -149,6 +150,7 @@ impl Bench {
     /// seed together (only they can share a trained victim), any other cell alone; in the
     /// order of their first cell. `--shard I/N` takes units I, I+N, …, whatever the batch
     /// size, so that every machine agrees on the split.
+    #[cfg(feature = "train")]
     pub fn units(&self, cells: &[Cell]) -> Vec<Vec<usize>> {
         let mut units: Vec<Vec<usize>> = Vec::new();
         let mut group: Vec<((usize, u64), usize)> = Vec::new();
@@ -318,6 +320,7 @@ pub fn run_job(
 }
 
 /// User + system CPU seconds of this process so far (0 where getrusage fails).
+#[cfg(feature = "train")]
 fn cpu_seconds() -> f64 {
     // SAFETY: getrusage writes into the zeroed struct it is given and reads nothing else.
     let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
@@ -360,6 +363,6 @@ pub fn spawn(config: &Path, res: &Results, job: &Job) -> Result<std::process::Ch
         .context("starting a child job")
 }
 
-#[cfg(test)]
+#[cfg(all(test, feature = "train"))]
 #[path = "exec_tests.rs"]
 mod tests;
