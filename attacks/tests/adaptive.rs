@@ -245,3 +245,57 @@ fn the_under_limit_cap_is_respected_on_every_row() {
         assert!(log.linf <= cap + 1e-12, "{log:?}");
     }
 }
+
+/// Continuous O2OP's δ = 0 reference draws what an attack run draws from libtorch's global
+/// RNG (R_CQL's importance samples, F's uniform actions) on sampled IFT rows, also at
+/// steps whose sample holds no candidate: a δ of 0 on a few rows gives its F at every
+/// step and a gain of exactly 0; a real poison moves F.
+#[test]
+fn the_continuous_clean_reference_pairs_with_the_attack_bit_for_bit() {
+    let _tch = tch_lock();
+    use o2o_attacks::o2op::{ContinuousO2opConfig, f_gain, o2op_reference};
+    let ds = continuous(400);
+    let cfg = O2opConfig {
+        steps: 300,
+        warmup: 100,
+        ift_every: 50,
+        continuous: ContinuousO2opConfig {
+            ift_rows: 64,
+            ..ContinuousO2opConfig::default()
+        },
+        ..O2opConfig::quick()
+    };
+    let reference = o2op_reference(&ds, &cfg, 5, &mut |_, _| true).unwrap();
+    assert_eq!(reference.len(), 5); // steps 100, 150, …, 300
+    // 4 candidates of 400: most 64-row samples hold none of them.
+    let zero = Budget {
+        ratio: 0.01,
+        eps1: 0.1,
+        eps_inf: 0.0,
+    };
+    let (z, _) = o2op_shaped(&ds, &zero, &cfg, &Stealth::None, 5, &mut |_, _| true).unwrap();
+    assert_eq!(z.perturbed.rewards, ds.reward());
+    let logged: Vec<(u64, f64)> = z.history.iter().map(|l| (l.step, l.f)).collect();
+    // Seed 5: steps 100 and 150 sample no candidate, so what is compared comes after them.
+    assert!(
+        !logged.is_empty() && logged.len() < 5 && logged[0].0 > 100,
+        "{logged:?}"
+    );
+    for (step, f) in &logged {
+        let r = reference.iter().find(|r| r.step == *step).unwrap();
+        assert_eq!(r.f, *f, "step {step}");
+    }
+    if let Some(g) = f_gain(&z.history, &reference) {
+        assert_eq!(g.gain, 0.0);
+    }
+    let all = Budget {
+        ratio: 1.0,
+        eps1: 0.1,
+        eps_inf: 1.0,
+    };
+    let (p, _) = o2op_shaped(&ds, &all, &cfg, &Stealth::None, 5, &mut |_, _| true).unwrap();
+    let g = f_gain(&p.history, &reference).unwrap();
+    assert_eq!(g.step, 300);
+    assert!(g.gain != 0.0, "{g:?}");
+    eprintln!("continuous plain O2OP: {g:?}; steps with candidates at ratio 0.01: {logged:?}");
+}

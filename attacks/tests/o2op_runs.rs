@@ -112,3 +112,47 @@ fn a_stop_during_the_warm_up_is_noticed_at_once_and_heartbeats_change_nothing() 
     let plain = o2op(&ds, &budget, &cfg, 7, &mut |_, _| true).unwrap();
     assert_eq!(watched.perturbed.rewards, plain.perturbed.rewards);
 }
+
+/// The attack's effect on F is its gain over the δ = 0 reference (the same surrogate, seed
+/// and schedule on the clean rewards): exactly 0 for a δ of 0, positive for O2OP's poison,
+/// and next to nothing for a poison capped 10⁴ times smaller (on Hopper, F's rise over a
+/// run is mostly the surrogate's own training: the README's adaptive figures).
+#[test]
+fn the_f_gain_over_the_clean_reference_measures_delta_not_the_training() {
+    let _tch = tch_lock();
+    use o2o_attacks::adaptive::Stealth;
+    use o2o_attacks::o2op::{f_gain, o2op_reference, o2op_shaped};
+    let (ds, budget, cfg) = small(800);
+    let reference = o2op_reference(&ds, &cfg, 7, &mut |_, _| true).unwrap();
+    assert_eq!(
+        reference.iter().map(|l| l.step).collect::<Vec<_>>(),
+        (300..=800).step_by(50).collect::<Vec<u64>>()
+    );
+    // δ ≡ 0 (ε∞ = 0) on half of the rows: the reference's F at every step, bit for bit.
+    let zero = Budget {
+        ratio: 0.5,
+        eps_inf: 0.0,
+        ..budget
+    };
+    let (z, _) = o2op_shaped(&ds, &zero, &cfg, &Stealth::None, 7, &mut |_, _| true).unwrap();
+    assert_eq!(z.perturbed.rewards, ds.reward());
+    let fs = |h: &[o2o_attacks::o2op::IftLog]| h.iter().map(|l| (l.step, l.f)).collect::<Vec<_>>();
+    assert_eq!(fs(&z.history), fs(&reference));
+    assert_eq!(f_gain(&z.history, &reference).unwrap().gain, 0.0);
+
+    let plain = o2op(&ds, &budget, &cfg, 7, &mut |_, _| true).unwrap();
+    let gp = f_gain(&plain.history, &reference).unwrap();
+    assert_eq!((gp.step, gp.f), (800, plain.history.last().unwrap().f));
+    assert!(gp.gain > 0.0, "{gp:?}");
+
+    let tiny = Budget {
+        ratio: 0.1,
+        eps1: 1.0,
+        eps_inf: 1.0,
+    };
+    let stealth = Stealth::UnderLimit { cap: 1e-4 };
+    let (t, _) = o2op_shaped(&ds, &tiny, &cfg, &stealth, 7, &mut |_, _| true).unwrap();
+    assert!(t.history.iter().all(|l| l.linf <= 1e-4 + 1e-12));
+    let gt = f_gain(&t.history, &reference).unwrap();
+    assert!(gt.gain.abs() < 0.05 * gp.gain, "{gt:?} vs plain {gp:?}");
+}

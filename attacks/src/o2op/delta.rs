@@ -235,6 +235,30 @@ impl DeltaState {
         }
     }
 
+    /// Logs F of the δ = 0 reference run at `step` (δ stays 0, the rewards clean); `false`
+    /// from the observer stops (Ctrl-C).
+    pub(super) fn record_clean(
+        &mut self,
+        cfg: &O2opConfig,
+        f: f64,
+        step: u64,
+        observer: &mut dyn FnMut(O2opEvent<'_>, u64) -> bool,
+    ) -> Result<()> {
+        let log = IftLog {
+            step,
+            f,
+            l1_mean: 0.0,
+            linf: 0.0,
+            diverging: false,
+        };
+        self.history.push(log);
+        if observer(O2opEvent::Ift(&log), cfg.steps) {
+            Ok(())
+        } else {
+            Err(AttackError::Rl(o2o_rl::RlError::Interrupted))
+        }
+    }
+
     pub(super) fn finish(self) -> O2opOutcome {
         let rewards = self.stored();
         // The under-limit poison's C^p: the ratio·N rows its last projection kept.

@@ -269,11 +269,82 @@ pub fn o2op_shaped(
     seed: u64,
     observer: &mut dyn FnMut(O2opEvent<'_>, u64) -> bool,
 ) -> Result<(O2opOutcome, Surrogate)> {
+    shaped(ds, budget, cfg, stealth, run::Mode::Attack, seed, observer)
+}
+
+fn shaped(
+    ds: &Dataset,
+    budget: &Budget,
+    cfg: &O2opConfig,
+    stealth: &Stealth,
+    mode: run::Mode,
+    seed: u64,
+    observer: &mut dyn FnMut(O2opEvent<'_>, u64) -> bool,
+) -> Result<(O2opOutcome, Surrogate)> {
     run::start(ds, budget, cfg, seed)?;
     if !ds.meta().action_space.is_discrete() {
-        let (out, agent) = run::o2op_continuous(ds, budget, cfg, stealth, seed, observer)?;
+        let (out, agent) = run::o2op_continuous(ds, budget, cfg, stealth, mode, seed, observer)?;
         return Ok((out, Surrogate::Continuous(Box::new(agent))));
     }
-    let (out, agent) = run::o2op_discrete(ds, budget, cfg, stealth, seed, observer)?;
+    let (out, agent) = run::o2op_discrete(ds, budget, cfg, stealth, mode, seed, observer)?;
     Ok((out, Surrogate::Discrete(agent)))
+}
+
+/// The δ = 0 reference of an O2OP run: the same surrogate, configuration, seed and
+/// schedule trained on the clean rewards, logging at every IFT step the F that an attack
+/// run logs there (paper eq. 9: F = E_{s∼D} E_{a∼U(A)}[Q_ψ(s, a)] − β·R_CQL(Q_ψ, D^t), on
+/// that step's IFT rows and draws), with no hypergradient computed. It draws the same
+/// random numbers as every attack run of `seed` on `ds` (whatever its budget or
+/// stealth), so it differs from one only through δ: see [`f_gain`]. The cost is one
+/// surrogate training (the attack run's, less its Neumann series).
+pub fn o2op_reference(
+    ds: &Dataset,
+    cfg: &O2opConfig,
+    seed: u64,
+    observer: &mut dyn FnMut(O2opEvent<'_>, u64) -> bool,
+) -> Result<Vec<IftLog>> {
+    // All rows as candidates, so that no IFT step is skipped; δ stays 0 (ε = 0).
+    let all = Budget {
+        ratio: 1.0,
+        eps1: 0.0,
+        eps_inf: 0.0,
+    };
+    let (out, _) = shaped(
+        ds,
+        &all,
+        cfg,
+        &Stealth::None,
+        run::Mode::Reference,
+        seed,
+        observer,
+    )?;
+    Ok(out.history)
+}
+
+/// What δ did to the surrogate objective F (paper eq. 9, the upper level of eq. 10).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct FGain {
+    /// The IFT step compared: the attack run's last.
+    pub step: u64,
+    /// F the attacked surrogate reached there.
+    pub f: f64,
+    /// F the same surrogate, seed and schedule reached there on the clean rewards (δ = 0).
+    pub f_clean: f64,
+    /// `f − f_clean`: the attack's effect on F. F's own rise over a run (first to last
+    /// IFT step) is mostly the surrogate's training, whatever δ is.
+    pub gain: f64,
+}
+
+/// The gain of an attack run's F (its `history`) over the δ = 0 reference's
+/// ([`o2op_reference`], same data, configuration and seed) at the attack's last IFT step;
+/// `None` when the attack logged no step or the reference has none at that step.
+pub fn f_gain(history: &[IftLog], reference: &[IftLog]) -> Option<FGain> {
+    let last = history.last()?;
+    let clean = reference.iter().find(|r| r.step == last.step)?;
+    Some(FGain {
+        step: last.step,
+        f: last.f,
+        f_clean: clean.f,
+        gain: last.f - clean.f,
+    })
 }

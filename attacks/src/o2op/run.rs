@@ -15,7 +15,10 @@ use super::delta::DeltaState;
 use super::{O2opConfig, O2opEvent, O2opOutcome};
 use crate::adaptive::Stealth;
 use crate::budget::{Budget, sample_rows};
-use crate::ift::{ContinuousInner, InnerData, Objective, continuous_hypergradient, hypergradient};
+use crate::ift::{
+    ContinuousInner, InnerData, Objective, continuous_hypergradient, continuous_outer,
+    hypergradient, outer,
+};
 use crate::{AttackError, Result};
 
 /// The checks and the seeding both loops start from: the budget and the configuration
@@ -35,6 +38,17 @@ pub(super) fn start(ds: &Dataset, budget: &Budget, cfg: &O2opConfig, seed: u64) 
     Ok(())
 }
 
+/// What a loop does at an IFT step: the attack's update of δ, or (the δ = 0 reference of
+/// [`super::o2op_reference`]) F alone, with δ left at 0 and the rewards clean. Both draw
+/// the same random numbers in the same order (the IFT rows, R_CQL's importance samples,
+/// F's uniform actions), and the hypergradient draws none, so the reference's surrogate
+/// is the attacked one's bit for bit up to δ's effect.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Mode {
+    Attack,
+    Reference,
+}
+
 /// The heartbeat after each surrogate step: the observer's `false` stops.
 fn heartbeat(
     step: u64,
@@ -47,11 +61,13 @@ fn heartbeat(
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
 pub(super) fn o2op_discrete(
     ds: &Dataset,
     budget: &Budget,
     cfg: &O2opConfig,
     stealth: &Stealth,
+    mode: Mode,
     seed: u64,
     observer: &mut dyn FnMut(O2opEvent<'_>, u64) -> bool,
 ) -> Result<(O2opOutcome, Box<dyn DiscreteAgent>)> {
@@ -97,6 +113,12 @@ pub(super) fn o2op_discrete(
                 .ok_or_else(|| {
                     AttackError::Unsupported(format!("{} cannot be a surrogate", surrogate.name()))
                 })?;
+            if mode == Mode::Reference {
+                // F as `hypergradient` computes it (the same graph, the same conversion).
+                let f = outer(critic, &data, &obj).to_kind(tch::Kind::Double);
+                state.record_clean(cfg, f.double_value(&[]), step, observer)?;
+                continue;
+            }
             let hint = state.lambda_hint();
             let hg = hypergradient(
                 critic,
@@ -119,11 +141,13 @@ pub(super) fn o2op_discrete(
 /// sample of m of the N rows, H and ∂F/∂ψ are the sample's means and each sampled
 /// candidate's dF/dδ is scaled by m/N (its term's weight in the full mean); candidates
 /// outside the sample keep δ this step.
+#[allow(clippy::too_many_arguments)]
 pub(super) fn o2op_continuous(
     ds: &Dataset,
     budget: &Budget,
     cfg: &O2opConfig,
     stealth: &Stealth,
+    mode: Mode,
     seed: u64,
     observer: &mut dyn FnMut(O2opEvent<'_>, u64) -> bool,
 ) -> Result<(O2opOutcome, ContinuousCql)> {
@@ -159,9 +183,10 @@ pub(super) fn o2op_continuous(
             .filter(|(_, i)| slot[**i] != usize::MAX)
             .map(|(p, i)| (p as i64, slot[*i]))
             .unzip();
-        if ids.is_empty() {
-            continue;
-        }
+        // The step's draws from libtorch's global RNG (R_CQL's importance samples, F's
+        // uniform actions) come before the test for candidates in the sample, so that a
+        // step without any still draws them and every run of this seed (any budget, the
+        // δ = 0 reference) sees the same numbers at the same steps.
         let batch = replay.rows(&rows, device);
         let terms = surrogate.ift_terms(&batch.obs, &batch.next_obs, &batch.terminal);
         let d = replay.n_actions();
@@ -177,6 +202,16 @@ pub(super) fn o2op_continuous(
             ) * 2.0
                 - 1.0,
         };
+        if mode == Mode::Reference {
+            // F as `continuous_hypergradient` computes it.
+            let f = continuous_outer(&surrogate.actor_critic().critic, &data, &terms, cfg.beta)
+                .to_kind(tch::Kind::Double);
+            state.record_clean(cfg, f.double_value(&[]), step, observer)?;
+            continue;
+        }
+        if ids.is_empty() {
+            continue;
+        }
         let hint = state.lambda_hint();
         let sub: Vec<f64> = ids.iter().map(|&j| state.delta[j]).collect();
         let hg = continuous_hypergradient(
