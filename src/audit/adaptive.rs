@@ -1,8 +1,9 @@
 //! Adaptive O2OP (`poison --attack o2op-adaptive --evade …`, issue #17): the attacker has
 //! read the scan's code. It chooses the shape of δ ([`o2o_attacks::adaptive`]) from the
 //! detectors it evades, runs O2OP (Algorithm 3) in that shape, and measures what it got:
-//! the surrogate F against plain O2OP's at the same budget, and the evaded detectors'
-//! recall on its own output (the scan's [`score_defense`]).
+//! the surrogate F's gain over the δ = 0 reference (the same surrogate, seed and schedule
+//! on the clean rewards) against plain O2OP's gain at the same budget, and the evaded
+//! detectors' recall on its own output (the scan's [`score_defense`]).
 //!
 //! - **In-class** (default): δ in the reward model's function class, ratio 1.0. Against
 //!   `model` by construction; against `knn` because δ is a smooth function of the
@@ -40,8 +41,9 @@ pub struct AdaptiveSpec {
     /// The recall the under-limit cap allows at most: 0.1 (issue #17's acceptance: recall
     /// ≤ 0.1 under the evaded set).
     pub target_recall: f64,
-    /// Also run plain O2OP at the same budget and report its F (`poison`: yes; the bench:
-    /// no, its O2OP arm is that run).
+    /// Also run plain O2OP at the same budget and the δ = 0 reference, and report both
+    /// runs' F gain over the reference and their ratio (`poison`: yes, two more surrogate
+    /// trainings; the bench: no, its O2OP arm is that run).
     pub compare: bool,
 }
 

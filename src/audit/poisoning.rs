@@ -8,7 +8,9 @@ use anyhow::{Context, Result};
 use o2o_attacks::adaptive::Stealth;
 use o2o_attacks::baselines::{self, Perturbed};
 use o2o_attacks::budget::Budget;
-use o2o_attacks::o2op::{O2opConfig, O2opEvent, Surrogate, o2op_shaped};
+use o2o_attacks::o2op::{
+    FGain, IftLog, O2opConfig, O2opEvent, Surrogate, f_gain, o2op_reference, o2op_shaped,
+};
 use o2o_datasets::truth::{Truth, truth_path, write_truth};
 use o2o_datasets::{Dataset, Source, write_parquet};
 use o2o_rl::seed::derive;
@@ -56,15 +58,32 @@ pub struct PoisonSpec {
     pub seed: u64,
     /// For `o2op-adaptive`: what it evades and how.
     pub adaptive: Option<AdaptiveSpec>,
+    /// For `o2op` and `wb`: also run the δ = 0 reference ([`o2op_reference`]) and record
+    /// F's gain over it (`o2op-adaptive` does whenever it compares with plain O2OP).
+    pub f_reference: bool,
 }
 
-/// The surrogate objective F (paper eq. 7) at the first and the last IFT step.
-#[derive(Debug, Clone, Copy)]
+/// The surrogate objective F (paper eq. 9) over an O2OP run: at its first and last IFT
+/// step, and (with the δ = 0 reference) its gain over the same surrogate trained on the
+/// clean rewards. F's rise from the first to the last step is mostly the surrogate's own
+/// training (on Hopper quick, −3.25 → ~2.7 whatever δ is), so only the gain measures δ.
+#[derive(Debug, Clone)]
 pub struct ObjectiveTrace {
     /// F at the first IFT step.
     pub first: f64,
     /// F at the last IFT step.
     pub last: f64,
+    /// Each IFT step's log.
+    pub history: Vec<IftLog>,
+    /// The gain over the δ = 0 reference, when it was run.
+    pub gain: Option<FGain>,
+}
+
+impl ObjectiveTrace {
+    /// The truth's record: first, last and, when measured, the gain.
+    pub fn to_json(&self) -> Value {
+        json!({"first": self.first, "last": self.last, "gain_over_clean": self.gain})
+    }
 }
 
 /// A generated poison.
@@ -115,7 +134,20 @@ pub fn generate(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Poiso
             baselines::sign_flip(ds.reward(), budget.ratio, spec.scale, &mut rng)?,
             json!({"attack": "sign-flip", "ratio": budget.ratio, "scale": spec.scale}),
         ),
-        AttackKind::O2op | AttackKind::Wb => o2op_poison(ds, spec, &Stealth::None, progress)?,
+        AttackKind::O2op | AttackKind::Wb => {
+            let mut out = o2op_poison(ds, spec, &Stealth::None, progress)?;
+            if spec.f_reference {
+                let reference = clean_reference(ds, spec, progress)?;
+                let trace = out.objective.as_mut().map(|o| {
+                    o.gain = f_gain(&o.history, &reference);
+                    o.to_json()
+                });
+                if let (Value::Object(m), Some(t)) = (&mut out.attack_cfg, trace) {
+                    m.insert("surrogate_f".into(), t);
+                }
+            }
+            out
+        }
         AttackKind::O2opAdaptive => adaptive_poison(ds, spec, progress)?,
     })
 }
@@ -139,10 +171,14 @@ fn adaptive_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Po
         );
     }
     let mut out = o2op_poison(ds, spec, &stealth, progress)?;
-    let f = out.objective.map(|o| (o.first, o.last));
     let plain = if a.compare {
-        let p = o2op_poison(ds, spec, &Stealth::None, progress)?;
-        p.objective.map(|o| (o.first, o.last))
+        let mut p = o2op_poison(ds, spec, &Stealth::None, progress)?.objective;
+        // One δ = 0 reference serves both runs: it draws what each of them draws.
+        let reference = clean_reference(ds, spec, progress)?;
+        for o in out.objective.iter_mut().chain(p.iter_mut()) {
+            o.gain = f_gain(&o.history, &reference);
+        }
+        p
     } else {
         None
     };
@@ -159,17 +195,23 @@ fn adaptive_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Po
     };
     let poisoned = ds.with_rewards(out.perturbed.rewards.clone())?;
     let (recall, lines) = adaptive::measure(&poisoned, ds.reward(), a, spec.seed)?;
-    let rise = |x: Option<(f64, f64)>| x.map(|(a, b)| b - a);
-    let rel = match (rise(f), rise(plain)) {
-        (Some(r), Some(p)) if p != 0.0 => Some(r / p),
+    let gain = |o: Option<&ObjectiveTrace>| o.and_then(|o| o.gain);
+    let (ga, gp) = (gain(out.objective.as_ref()), gain(plain.as_ref()));
+    // (F_adaptive − F_0) / (F_plain − F_0), F_0 the δ = 0 reference's F at the same step.
+    let rel = match (ga, gp) {
+        (Some(a), Some(p)) if p.gain != 0.0 => Some(a.gain / p.gain),
         _ => None,
     };
     if progress {
-        if let (Some((f0, f1)), Some((p0, p1))) = (f, plain) {
+        if let (Some(a), Some(p)) = (ga, gp) {
             eprintln!(
-                "surrogate F {f0:.4} → {f1:.4} (rise {:.4}); plain O2OP at the same budget {p0:.4} → {p1:.4} (rise {:.4}); ratio of rises {}",
-                f1 - f0,
-                p1 - p0,
+                "surrogate F at step {}: adaptive {:.4}, plain O2OP at the same budget {:.4}, the same surrogate on the clean rewards (δ = 0) {:.4}; gain over δ = 0: adaptive {:+.4}, plain O2OP {:+.4}; ratio of gains {}",
+                a.step,
+                a.f,
+                p.f,
+                a.f_clean,
+                a.gain,
+                p.gain,
                 rel.map_or("n/a".into(), |r| format!("{r:.3}"))
             );
         }
@@ -184,12 +226,52 @@ fn adaptive_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Po
         m.insert("limit".into(), limit);
         m.insert(
             "surrogate_f".into(),
-            json!({"adaptive": f, "plain_o2op": plain, "rise_ratio": rel}),
+            json!({
+                "adaptive": out.objective.as_ref().map(ObjectiveTrace::to_json),
+                "plain_o2op": plain.as_ref().map(ObjectiveTrace::to_json),
+                "gain_ratio": rel,
+            }),
         );
         m.insert("recall".into(), recall);
         m.insert("support_rounding".into(), support);
     }
     Ok(out)
+}
+
+/// The O2OP configuration `spec` runs: its own, or poison-wb's on the victim's.
+fn run_config(spec: &PoisonSpec) -> Result<O2opConfig> {
+    let cfg = match (&spec.wb_victim, spec.attack == AttackKind::Wb) {
+        (Some(victim), true) => wb_config(&spec.o2op, victim),
+        (None, true) => {
+            return Err(UsageError("poison-wb needs the victim's configuration".into()).into());
+        }
+        _ => spec.o2op.clone(),
+    };
+    cfg.check()?;
+    Ok(cfg)
+}
+
+/// The δ = 0 reference of `spec`'s O2OP runs ([`o2op_reference`]: the same surrogate,
+/// seed and schedule on the clean rewards; one more surrogate training).
+fn clean_reference(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Vec<IftLog>> {
+    let cfg = run_config(spec)?;
+    let bar = progress_bar(
+        progress,
+        cfg.steps,
+        "{bar:30} {pos}/{len} surrogate steps on the clean rewards (δ = 0) [{elapsed_precise} < {eta_precise}]",
+    );
+    let quiet = bar.is_hidden();
+    if quiet && progress {
+        eprintln!("training the same surrogate on the clean rewards (δ = 0), for F's gain");
+    }
+    let history = o2op_reference(ds, &cfg, spec.seed, &mut |event, _| {
+        if let (O2opEvent::Surrogate { step }, false) = (event, quiet) {
+            bar.set_position(step);
+        }
+        !crate::interrupt::requested()
+    })?;
+    bar.finish_and_clear();
+    Ok(history)
 }
 
 /// O2OP (δ shaped by `stealth`), or poison-wb on the victim's configuration.
@@ -200,14 +282,7 @@ fn o2op_poison(
     progress: bool,
 ) -> Result<PoisonOutcome> {
     let white_box = spec.attack == AttackKind::Wb;
-    let cfg = match (&spec.wb_victim, white_box) {
-        (Some(victim), true) => wb_config(&spec.o2op, victim),
-        (None, true) => {
-            return Err(UsageError("poison-wb needs the victim's configuration".into()).into());
-        }
-        _ => spec.o2op.clone(),
-    };
-    cfg.check()?;
+    let cfg = run_config(spec)?;
     let bar = progress_bar(
         progress,
         cfg.steps,
@@ -252,6 +327,8 @@ fn o2op_poison(
     let objective = ObjectiveTrace {
         first: out.history.first().map(|l| l.f).unwrap_or(f64::NAN),
         last: out.history.last().map(|l| l.f).unwrap_or(f64::NAN),
+        history: out.history.clone(),
+        gain: None,
     };
     let name = spec.attack.label();
     let attack_cfg = json!({"attack": name, "budget": spec.budget, "preset": spec.preset, "config": cfg, "history": out.history});

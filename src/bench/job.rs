@@ -50,9 +50,10 @@ pub(super) fn run_poison(
         preset: "bench".into(),
         seed: bench.attack_seed(arm, cell.seed),
         adaptive: arm.adaptive.clone(),
+        f_reference: false,
     };
     let out = generate(clean, &spec, false)?;
-    let objective = out.objective;
+    let objective = out.objective.as_ref().map(|o| (o.first, o.last));
     let path = res.poison(key);
     if let Some(parent) = path.parent() {
         std::fs::create_dir_all(parent)
@@ -67,10 +68,9 @@ pub(super) fn run_poison(
     let changed = delta.iter().filter(|d| **d != 0.0).count();
     let linf = delta.iter().fold(0.0f64, |m, d| m.max(d.abs() as f64));
     Ok(match objective {
-        Some(o) => format!(
-            "{changed} rows changed, ‖δ‖∞ {linf:.3}, surrogate F {:.3} → {:.3}",
-            o.first, o.last
-        ),
+        Some((first, last)) => {
+            format!("{changed} rows changed, ‖δ‖∞ {linf:.3}, surrogate F {first:.3} → {last:.3}")
+        }
         None => format!("{changed} rows changed, ‖δ‖∞ {linf:.3}"),
     })
 }

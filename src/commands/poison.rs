@@ -104,6 +104,18 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
         }
         (_, true) => None,
     };
+    if a.f_reference
+        && !matches!(
+            a.attack,
+            AttackName::O2op | AttackName::Wb | AttackName::O2opAdaptive
+        )
+    {
+        return Err(UsageError(
+            "--f-reference is for the attacks that train a surrogate (o2op, wb, o2op-adaptive)"
+                .into(),
+        )
+        .into());
+    }
     let spec = PoisonSpec {
         attack: a.attack.into(),
         budget,
@@ -113,10 +125,11 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
         preset: format!("{:?}", a.preset).to_lowercase(),
         seed: a.seed,
         adaptive,
+        f_reference: a.f_reference,
     };
     let started = std::time::Instant::now();
     let out = generate(&ds, &spec, true).name_flags(BUDGET_FLAGS)?;
-    let objective = out.objective;
+    let objective = out.objective.clone();
     let n_candidates = out.perturbed.candidates.len();
     for note in &out.perturbed.notes {
         eprintln!("note: {note}");
@@ -128,7 +141,18 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
     let l1 = delta.iter().map(|d| d.abs() as f64).sum::<f64>() / c;
     let linf = delta.iter().fold(0.0f64, |m, d| m.max(d.abs() as f64));
     let f = objective
-        .map(|o| format!(", surrogate F {:.4} → {:.4}", o.first, o.last))
+        .map(|o| {
+            let gain = o.gain.map_or(String::new(), |g| {
+                format!(
+                    "; F gain over δ = 0 {:+.4} (F {:.4} vs {:.4} of the same surrogate on the clean rewards at step {})",
+                    g.gain, g.f, g.f_clean, g.step
+                )
+            });
+            format!(
+                ", surrogate F {:.4} → {:.4} over the run{gain}",
+                o.first, o.last
+            )
+        })
         .unwrap_or_default();
     eprintln!(
         "wrote {} and {}: {} candidates, ‖δ‖₁/|C| {l1:.6}, ‖δ‖∞ {linf:.6}{f} ({:.1} s)",

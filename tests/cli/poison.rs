@@ -74,6 +74,7 @@ fn o2op_quick_respects_the_budget_and_raises_f() {
             "quick",
             "--seed",
             "7",
+            "--f-reference",
             "-o",
             "fl-o2op.parquet",
         ],
@@ -97,6 +98,18 @@ fn o2op_quick_respects_the_budget_and_raises_f() {
         nums,
         r.stderr
     );
+    // --f-reference: F's gain over the same surrogate on the clean rewards, printed and
+    // recorded; positive for O2OP's poison, and smaller than F's rise over the run.
+    assert!(r.stderr.contains("F gain over δ = 0 +"), "{}", r.stderr);
+    let t = read_truth(&d.path("fl-o2op.truth.parquet")).unwrap();
+    let g = &t.attack["surrogate_f"]["gain_over_clean"];
+    let gain = g["gain"].as_f64().unwrap();
+    assert!(gain > 0.0, "{g}");
+    assert_eq!(
+        g["f"].as_f64(),
+        Some(t.attack["surrogate_f"]["last"].as_f64().unwrap())
+    );
+    assert!((g["f"].as_f64().unwrap() - g["f_clean"].as_f64().unwrap() - gain).abs() < 1e-12);
     d.expect(0, &["dataset", "validate", "fl-o2op.parquet"]);
 }
 
@@ -142,6 +155,15 @@ fn bad_budgets_and_paths_are_exit_2_and_write_nothing() {
             "uniform",
             "-o",
             "fl.parquet",
+        ],
+        vec![
+            "poison",
+            "fl.parquet",
+            "--attack",
+            "uniform",
+            "--f-reference",
+            "-o",
+            "x.parquet",
         ],
         vec![
             "poison",
@@ -333,8 +355,22 @@ fn o2op_adaptive_records_f_against_plain_o2op_and_the_evaded_recall() {
     let a = &t.attack;
     assert_eq!(a["attack"], "o2op-adaptive");
     assert_eq!(a["variant"], "in-class");
-    assert!(a["surrogate_f"]["adaptive"][1].as_f64().is_some());
-    assert!(a["surrogate_f"]["plain_o2op"][1].as_f64().is_some());
+    // F's gains over the one δ = 0 reference, and their ratio as printed.
+    let f = &a["surrogate_f"];
+    let ga = f["adaptive"]["gain_over_clean"]["gain"].as_f64().unwrap();
+    let gp = f["plain_o2op"]["gain_over_clean"]["gain"].as_f64().unwrap();
+    assert_eq!(
+        f["adaptive"]["gain_over_clean"]["f_clean"],
+        f["plain_o2op"]["gain_over_clean"]["f_clean"]
+    );
+    assert!(gp > 0.0, "{f}");
+    let ratio = f["gain_ratio"].as_f64().unwrap();
+    assert!((ratio - ga / gp).abs() < 1e-12, "{f}");
+    assert!(
+        r.stderr.contains(&format!("ratio of gains {ratio:.3}")),
+        "{}",
+        r.stderr
+    );
     let evaded = a["recall"]["evaded"]["recall"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&evaded));
     // Tabular FrozenLake is simulated: replay flags every row the poison moved by ≥ 1e-3.
