@@ -489,6 +489,11 @@ pub struct PoisonArgs {
     /// --ratio rows of largest hypergradient.
     #[arg(long)]
     pub under_limit: bool,
+    /// For o2op and wb: also train the same surrogate, seed and schedule on the clean
+    /// rewards (δ = 0; one more surrogate run) and report F's gain over it, the attack's
+    /// effect on F (o2op-adaptive always does, for itself and plain O2OP).
+    #[arg(long)]
+    pub f_reference: bool,
     /// For the in-class o2op-adaptive poison: how δ is kept in the budget.
     #[arg(long, value_enum, default_value_t = BudgetModeName::Project)]
     pub budget_mode: BudgetModeName,
