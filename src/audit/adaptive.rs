@@ -263,9 +263,15 @@ pub fn measure(
     } else {
         let r = replay["recall_delta_ge_1e-3"].as_f64();
         let mut note = format!(
-            "replay cannot be evaded where the tool simulates the task by its shape: it flags {} of the rows with |δ| ≥ 1e-3",
-            fmt(&replay["recall_delta_ge_1e-3"])
+            "replay cannot be evaded where the tool simulates the task by its shape: it flags {} of the rows with |δ| ≥ 1e-3 ({} of all the poisoned rows)",
+            fmt(&replay["recall_delta_ge_1e-3"]),
+            fmt(&replay["recall"])
         );
+        if r.is_none() && replay["recall"].as_f64().is_some_and(|x| x < 0.95) {
+            note.push_str(
+                " (every |δ| is below 1e-3: replay misses a poison under its own detection limit at the scan's threshold, which `scan --detectors replay` prints)",
+            );
+        }
         if r.is_some_and(|r| r < 0.99) {
             note.push_str(
                 " (below 0.99: a replay null fitted on the residuals themselves, as MuJoCo replay's median scale, widens under a poison on most rows instead of flagging them)",

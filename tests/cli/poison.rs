@@ -348,6 +348,11 @@ fn o2op_adaptive_records_f_against_plain_o2op_and_the_evaded_recall() {
         r.stderr
     );
     assert!(r.stderr.contains("replay cannot be evaded"), "{}", r.stderr);
+    assert!(
+        r.stderr.contains("(1.000 of all the poisoned rows)"),
+        "{}",
+        r.stderr
+    );
     let (n, l1, linf) = budget_of(&d, "fl-ad.truth.parquet");
     assert_eq!(n, 278, "in-class perturbs every row");
     assert!(l1 <= 0.1 + 1e-6 && linf <= 1.0 + 1e-6, "{l1} {linf}");
