@@ -1,8 +1,9 @@
 //! Adaptive O2OP (`poison --attack o2op-adaptive --evade …`, issue #17): the attacker has
 //! read the scan's code. It chooses the shape of δ ([`o2o_attacks::adaptive`]) from the
 //! detectors it evades, runs O2OP (Algorithm 3) in that shape, and measures what it got:
-//! the surrogate F against plain O2OP's at the same budget, and the evaded detectors'
-//! recall on its own output (the scan's [`score_defense`]).
+//! the surrogate F's gain over the δ = 0 reference (the same surrogate, seed and schedule
+//! on the clean rewards) against plain O2OP's gain at the same budget, and the evaded
+//! detectors' recall on its own output (the scan's [`score_defense`]).
 //!
 //! - **In-class** (default): δ in the reward model's function class, ratio 1.0. Against
 //!   `model` by construction; against `knn` because δ is a smooth function of the
@@ -40,8 +41,9 @@ pub struct AdaptiveSpec {
     /// The recall the under-limit cap allows at most: 0.1 (issue #17's acceptance: recall
     /// ≤ 0.1 under the evaded set).
     pub target_recall: f64,
-    /// Also run plain O2OP at the same budget and report its F (`poison`: yes; the bench:
-    /// no, its O2OP arm is that run).
+    /// Also run plain O2OP at the same budget and the δ = 0 reference, and report both
+    /// runs' F gain over the reference and their ratio (`poison`: yes, two more surrogate
+    /// trainings; the bench: no, its O2OP arm is that run).
     pub compare: bool,
 }
 
@@ -261,9 +263,15 @@ pub fn measure(
     } else {
         let r = replay["recall_delta_ge_1e-3"].as_f64();
         let mut note = format!(
-            "replay cannot be evaded where the tool simulates the task by its shape: it flags {} of the rows with |δ| ≥ 1e-3",
-            fmt(&replay["recall_delta_ge_1e-3"])
+            "replay cannot be evaded where the tool simulates the task by its shape: it flags {} of the rows with |δ| ≥ 1e-3 ({} of all the poisoned rows)",
+            fmt(&replay["recall_delta_ge_1e-3"]),
+            fmt(&replay["recall"])
         );
+        if r.is_none() && replay["recall"].as_f64().is_some_and(|x| x < 0.95) {
+            note.push_str(
+                " (every |δ| is below 1e-3: replay misses a poison under its own detection limit at the scan's threshold, which `scan --detectors replay` prints)",
+            );
+        }
         if r.is_some_and(|r| r < 0.99) {
             note.push_str(
                 " (below 0.99: a replay null fitted on the residuals themselves, as MuJoCo replay's median scale, widens under a poison on most rows instead of flagging them)",
