@@ -63,14 +63,20 @@ for c in brotli:BROTLI lz4:LZ4; do
   [ ! -e codec-out ] || fail "${c%%:*}: scan wrote a report for a file it refused"
 done
 
-# `report` without libtorch: the same files as the full build's (figures and report.html
-# included) and the committed ones, which the polars-based report wrote.
+# `report` without libtorch: the same files as the full build's (SVG figures and
+# report.html included; the full build adds a PNG copy of each figure, feature `png`) and
+# the committed ones, which the polars-based report wrote.
 for b in tiny:1 bandit:0; do
   name=${b%%:*}
   fx=$repo/tests/fixtures/report/$name
   expect "${b##*:}" "$lean" report "$fx" -o report-$name-lean
   expect "${b##*:}" "$full" report "$fx" -o report-$name-full
-  diff -r report-$name-lean report-$name-full >/dev/null || fail "$name: report differs between the builds"
+  diff -r -x '*.png' report-$name-lean report-$name-full >/dev/null || fail "$name: report differs between the builds"
+  ! ls report-$name-lean/figures/*.png >/dev/null 2>&1 || fail "$name: the scan-only build wrote PNG figures"
+  for svg in report-$name-full/figures/*.svg; do
+    [ -e "$svg" ] || break
+    [ -s "${svg%.svg}.png" ] || fail "$name: the full build wrote no PNG beside $svg"
+  done
   for f in report.json report.md junit.xml; do
     cmp -s report-$name-lean/$f "$fx.expected/$f" || fail "$name: $f differs from tests/fixtures/report/$name.expected/$f"
   done

@@ -1,6 +1,6 @@
 //! Report figures with plotters: line charts with a shaded interval band, side by side
-//! panels, written as SVG (inlined in report.html) and PNG. Text uses the embedded DejaVu
-//! Sans, so no system font is needed.
+//! panels, written as SVG (inlined in report.html) and, with the `png` feature (part of
+//! `train`), PNG. Text uses the embedded DejaVu Sans, so no system font is needed.
 
 use std::path::Path;
 
@@ -291,7 +291,7 @@ fn draw_all<DB: DrawingBackend>(
     root.present().map_err(|e| e.to_string())
 }
 
-/// Draws `panels` side by side, each legend in a strip under its chart; writes `stem.svg` and `stem.png`; returns the SVG text.
+/// Draws `panels` side by side, each legend in a strip under its chart; writes `stem.svg` and, with the `png` feature (in `train`), `stem.png`; returns the SVG text.
 pub fn render(panels: &[Panel], stem: &Path) -> anyhow::Result<String> {
     fonts();
     let legend = panels
@@ -312,14 +312,17 @@ pub fn render(panels: &[Panel], stem: &Path) -> anyhow::Result<String> {
     };
     let svg_path = with(".svg");
     o2o_datasets::write_text_atomic(&svg_path, &svg)?;
-    let png_path = with(".png");
-    let tmp = with(".o2o-tmp.png");
+    #[cfg(feature = "png")]
     {
-        let root = BitMapBackend::new(&tmp, size).into_drawing_area();
-        draw_all(root, panels)
-            .map_err(|e| anyhow::anyhow!("drawing {}: {e}", png_path.display()))?;
+        let png_path = with(".png");
+        let tmp = with(".o2o-tmp.png");
+        {
+            let root = BitMapBackend::new(&tmp, size).into_drawing_area();
+            draw_all(root, panels)
+                .map_err(|e| anyhow::anyhow!("drawing {}: {e}", png_path.display()))?;
+        }
+        std::fs::rename(&tmp, &png_path)
+            .map_err(|e| anyhow::anyhow!("writing {}: {e}", png_path.display()))?;
     }
-    std::fs::rename(&tmp, &png_path)
-        .map_err(|e| anyhow::anyhow!("writing {}: {e}", png_path.display()))?;
     Ok(svg)
 }
