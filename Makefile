@@ -10,6 +10,11 @@ O2O_AUDIT_CACHE ?= $(or $(XDG_CACHE_HOME),$(HOME)/.cache)/o2o-audit
 export O2O_AUDIT_CACHE
 CARGO_TARGET_DIR ?= $(O2O_AUDIT_CACHE)/target
 export CARGO_TARGET_DIR
+# The workspace's crates rebuild incrementally under make (make test after an edit); a
+# cold `cargo install` or plain `cargo build` does not pay for it (Cargo.toml,
+# [profile.release]).
+CARGO_INCREMENTAL ?= 1
+export CARGO_INCREMENTAL
 
 DEMO_DIR ?= demo-out
 RESULTS_DIR ?= results
