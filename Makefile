@@ -53,15 +53,22 @@ build-lean: bootstrap-lean
 
 # One profile (release) for tests, demo and `cargo run --release`: torch-sys's C++ and
 # the Arrow/Parquet crates compile once.
-# `pip install o2o-audit`: the scan build without MuJoCo (no library to bundle) as a
-# maturin `bindings = "bin"` wheel with the o2o_audit module (pyproject.toml, python/).
+# `pip install o2o-audit`: the scan build with MuJoCo as a maturin `bindings = "bin"`
+# wheel with the o2o_audit module (pyproject.toml, python/). It depends on the `mujoco`
+# and `gymnasium` wheels: the binary finds libmujoco.so.3.17.0 in the mujoco package of
+# its own environment (PREFIX/bin/o2o-audit, PREFIX/lib/python3.N/{site,dist}-packages/
+# mujoco, through the rpath entries below, for the Pythons mujoco 3.17.0 has wheels for),
+# and the MJCF files in gymnasium's (o2o_envs::assets). `--auditwheel warn`: libmujoco is
+# a dependency's library, not bundled. Its own target folder, since its RUSTFLAGS differ.
 # maturin: MATURIN=/path/to/maturin to use your own; otherwise the pinned one that
 # scripts/bootstrap-maturin.sh installs into a venv of the user cache on first use.
 MATURIN ?=
-wheel:
+WHEEL_RPATH := $(foreach n,10 11 12 13 14,$(foreach p,site-packages dist-packages,-C link-arg=-Wl,-rpath,$$ORIGIN/../lib/python3.$(n)/$(p)/mujoco))
+wheel: bootstrap-lean
 	@m="$(MATURIN)"; [ -n "$$m" ] || m=$$(scripts/bootstrap-maturin.sh) || exit 2; \
-	  echo "$$m build --release --locked --out target/wheels"; \
-	  "$$m" build --release --locked --out target/wheels
+	  echo "$$m build --release --locked --auditwheel warn --out target/wheels"; \
+	  RUSTFLAGS='$(WHEEL_RPATH)' CARGO_TARGET_DIR='$(CARGO_TARGET_DIR)/wheel' \
+	  "$$m" build --release --locked --auditwheel warn --out target/wheels
 
 wheel-test: wheel
 	scripts/wheel-test.sh

@@ -3,14 +3,18 @@
 //!
 //! Lookup, first hit wins:
 //! 1. the environment variable `O2O_AUDIT_GYM_ASSETS` at run time;
-//! 2. the same variable as it was when this crate was compiled: `make bootstrap` writes it
+//! 2. the gymnasium of the Python environment the executable is installed in: the wheel
+//!    (`pip install o2o-audit`) puts the binary in `PREFIX/bin/` and its dependency
+//!    `gymnasium==1.4.0` in `PREFIX/lib/python3.N/{site,dist}-packages/` (a venv, a conda
+//!    environment, `pip install --user`, Debian's `/usr/local`); the folder must hold `file`;
+//! 3. the same variable as it was when this crate was compiled: `make bootstrap` writes it
 //!    into the generated `.cargo/config.toml` (`[env]`), so `cargo build`, `cargo test` and
 //!    `cargo install --path .` from the repository bake in the venv's assets folder.
 //!
 //! A missing folder or file is an [`EnvError::Mujoco`] that names the path, where it came
 //! from and the fix (`make bootstrap`).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use crate::{EnvError, Result};
 
@@ -19,11 +23,37 @@ pub const ASSETS_VAR: &str = "O2O_AUDIT_GYM_ASSETS";
 
 /// The full path of the Gymnasium asset `file` (e.g. `hopper.xml`), checked to exist.
 pub fn gym_asset(file: &str) -> Result<PathBuf> {
-    resolve(
-        file,
-        std::env::var_os(ASSETS_VAR).map(PathBuf::from),
-        option_env!("O2O_AUDIT_GYM_ASSETS"),
-    )
+    let runtime = std::env::var_os(ASSETS_VAR).map(PathBuf::from);
+    let beside = || {
+        let exe = std::env::current_exe().ok()?;
+        beside_executable(exe.parent()?.parent()?, file)
+    };
+    let runtime = runtime
+        .filter(|d| !d.as_os_str().is_empty())
+        .or_else(beside);
+    resolve(file, runtime, option_env!("O2O_AUDIT_GYM_ASSETS"))
+}
+
+/// The assets folder of a gymnasium installed under `prefix` (the executable's `bin/`'s
+/// parent) that holds `file`: `prefix/lib/python3.N/{site,dist}-packages/gymnasium/envs/
+/// mujoco/assets`, the highest N first.
+fn beside_executable(prefix: &Path, file: &str) -> Option<PathBuf> {
+    let mut pythons: Vec<(u32, PathBuf)> = std::fs::read_dir(prefix.join("lib"))
+        .ok()?
+        .filter_map(|e| {
+            let e = e.ok()?;
+            let name = e.file_name().into_string().ok()?;
+            let minor = name.strip_prefix("python3.")?.parse().ok()?;
+            Some((minor, e.path()))
+        })
+        .collect();
+    pythons.sort_by(|a, b| b.0.cmp(&a.0));
+    pythons.into_iter().find_map(|(_, lib)| {
+        ["site-packages", "dist-packages"].iter().find_map(|pkgs| {
+            let dir = lib.join(pkgs).join("gymnasium/envs/mujoco/assets");
+            dir.join(file).is_file().then_some(dir)
+        })
+    })
 }
 
 /// [`gym_asset`] with the run-time and build-time settings passed in.
@@ -32,7 +62,11 @@ fn resolve(file: &str, runtime: Option<PathBuf>, built_in: Option<&str>) -> Resu
         venv) and rebuild, or set O2O_AUDIT_GYM_ASSETS to the gymnasium/envs/mujoco/assets \
         folder of an installed gymnasium 1.4.0";
     let configured = match runtime.filter(|d| !d.as_os_str().is_empty()) {
-        Some(dir) => Some((dir, "the environment variable O2O_AUDIT_GYM_ASSETS")),
+        Some(dir) => Some((
+            dir,
+            "the environment variable O2O_AUDIT_GYM_ASSETS, or the gymnasium installed beside \
+             the executable",
+        )),
         None => built_in
             .filter(|d| !d.is_empty())
             .map(|d| (PathBuf::from(d), "the path built in by `make bootstrap`")),
@@ -86,5 +120,31 @@ mod tests {
             e.contains("no Gymnasium assets folder") && e.contains("make bootstrap"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn the_gymnasium_beside_the_executable_is_found_in_a_venv_layout() {
+        let prefix = tempfile::tempdir().unwrap();
+        assert_eq!(beside_executable(prefix.path(), "hopper.xml"), None);
+        // A python3.9 without the file, then a python3.12 whose gymnasium has it.
+        let old = prefix
+            .path()
+            .join("lib/python3.9/site-packages/gymnasium/envs/mujoco/assets");
+        std::fs::create_dir_all(&old).unwrap();
+        assert_eq!(beside_executable(prefix.path(), "hopper.xml"), None);
+        let new = prefix
+            .path()
+            .join("lib/python3.12/dist-packages/gymnasium/envs/mujoco/assets");
+        std::fs::create_dir_all(&new).unwrap();
+        std::fs::write(new.join("hopper.xml"), "<mujoco/>").unwrap();
+        std::fs::write(old.join("hopper.xml"), "<mujoco/>").unwrap();
+        assert_eq!(
+            beside_executable(prefix.path(), "hopper.xml"),
+            Some(new.clone())
+        );
+        assert_eq!(beside_executable(prefix.path(), "walker2d_v5.xml"), None);
+        // Only the older Python's gymnasium has the file: that one.
+        std::fs::remove_file(new.join("hopper.xml")).unwrap();
+        assert_eq!(beside_executable(prefix.path(), "hopper.xml"), Some(old));
     }
 }

@@ -12,6 +12,7 @@ a comma-separated string), ``fdr``, ``contamination``, ``fail_on``, ``seed``, ``
 not an error; bad input raises :class:`O2oAuditError` with the tool's message.
 """
 
+import importlib.util
 import json
 import os
 import shutil
@@ -59,8 +60,36 @@ def _flags(options):
     return args
 
 
+def _package_dir(name):
+    """The folder of the installed package ``name`` (not imported), or None."""
+    try:
+        spec = importlib.util.find_spec(name)
+    except (ImportError, ValueError):
+        return None
+    locations = getattr(spec, "submodule_search_locations", None) if spec else None
+    return list(locations)[0] if locations else None
+
+
+def _environment():
+    """The binary's environment: where this interpreter's ``mujoco`` and ``gymnasium``
+    packages are, for MuJoCo env-replay in layouts the binary's own lookup (rpath entries
+    and ``PREFIX/lib/python3.N/site-packages``) does not cover. Settings already made win."""
+    env = dict(os.environ)
+    mujoco = _package_dir("mujoco")
+    if mujoco:
+        path = env.get("LD_LIBRARY_PATH")
+        env["LD_LIBRARY_PATH"] = mujoco + (os.pathsep + path if path else "")
+    gymnasium = _package_dir("gymnasium")
+    assets = gymnasium and os.path.join(gymnasium, "envs", "mujoco", "assets")
+    if assets and os.path.isdir(assets) and not env.get("O2O_AUDIT_GYM_ASSETS"):
+        env["O2O_AUDIT_GYM_ASSETS"] = assets
+    return env
+
+
 def _run(args, ok_codes):
-    proc = subprocess.run([binary()] + args, capture_output=True, text=True)
+    proc = subprocess.run(
+        [binary()] + args, capture_output=True, text=True, env=_environment()
+    )
     if proc.returncode not in ok_codes:
         raise O2oAuditError(proc.returncode, proc.stderr.strip())
     return json.loads(proc.stdout)
