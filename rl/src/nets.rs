@@ -134,6 +134,12 @@ impl BatchedMlp {
         });
     }
 
+    /// The parameter tensors, `l0.weight`, `l0.bias`, `l1.weight`, … (shallow: they share
+    /// the VarStore's storage).
+    pub fn params(&self) -> Vec<&Tensor> {
+        self.layers.iter().flat_map(|(w, b)| [w, b]).collect()
+    }
+
     /// Member-wise forward: `[K, B, in]` → `[K, B, out]`.
     pub fn forward(&self, xs: &Tensor) -> Tensor {
         let last = self.layers.len() - 1;

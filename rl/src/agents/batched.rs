@@ -7,20 +7,22 @@
 //!   Σ_k L_k, whose gradient for member k's weights is ∂L_k/∂ψ_k exactly (the sum's
 //!   derivative is 1 per term, and no term reads another member's weights).
 //! - **Adam.** tch 0.26 reaches libtorch's C++ `torch::optim::Adam` only (no `_foreach_`
-//!   or `_fused_adam_` bindings), which loops over parameters. With one `[K, …]` tensor per
-//!   layer its op count does not grow with K, and Adam's update is element-wise with one
-//!   step count, so it is member k's own Adam: the same math as K separate optimisers.
-//! - **Targets.** Polyak averaging is element-wise too.
+//!   or `_fused_adam_` bindings), whose ~7 passes per tensor and temporaries cost ~45 % of
+//!   a K = 16 step; [`FusedAdam`] does Adam and the target update in one pass per
+//!   `[K, …]` tensor. Adam's update is element-wise with one step count, so it is member
+//!   k's own Adam: the same math as K separate optimisers.
+//! - **Targets.** Polyak averaging is element-wise too, in the same pass.
 //!
 //! The test in `tests.rs` checks that a member's loss curve and weights are bit-identical
 //! at K = 1 and among K = 3 on CPU.
 
-use tch::{Device, Kind, Tensor, nn, nn::OptimizerConfig};
+use tch::{Device, Kind, Tensor, nn};
 
+use super::batched_adam::{Follow, FusedAdam};
 use super::{
     CqlConfig, CriticLoss, DoubleDqnConfig, IftExtra, IftTerms, Reduce, TargetUpdate, UpdateMetrics,
 };
-use crate::nets::{BatchedMlp, Hidden, polyak};
+use crate::nets::{BatchedMlp, Hidden};
 use crate::replay::Batch;
 use crate::{Result, RlError};
 
@@ -34,7 +36,7 @@ pub struct BatchedCritic {
     pub target_vs: nn::VarStore,
     /// The target network.
     pub target: BatchedMlp,
-    opt: nn::Optimizer,
+    opt: FusedAdam,
     update: TargetUpdate,
     steps: u64,
     input: i64,
@@ -70,7 +72,7 @@ impl BatchedCritic {
         let target = BatchedMlp::new(&(target_vs.root() / "critic"), k, input, hidden, n_actions);
         target_vs.copy(&vs)?;
         target_vs.freeze();
-        let opt = nn::Adam::default().build(&vs, lr)?;
+        let opt = FusedAdam::new(&net.params(), lr);
         Ok(BatchedCritic {
             vs,
             net,
@@ -107,7 +109,7 @@ impl BatchedCritic {
             from.n_actions,
         );
         let mut c = BatchedCritic {
-            opt: nn::Adam::default().build(&vs, lr)?,
+            opt: FusedAdam::new(&net.params(), lr),
             vs,
             net,
             target_vs: nn::VarStore::new(device),
@@ -165,22 +167,24 @@ impl BatchedCritic {
     pub fn update(&mut self, b: &Batch, gamma: f64, extra: IftExtra) -> Result<Vec<UpdateMetrics>> {
         let loss = self.member_losses(b, gamma, extra);
         let m = metrics(&loss)?;
-        self.step(&loss.total);
+        self.step(&loss.total)?;
         Ok(m)
     }
 
-    /// Steps Adam on Σ_k L_k (`losses` `[K]`), then the targets.
-    pub fn step(&mut self, losses: &Tensor) {
-        self.opt.backward_step(&losses.sum(losses.kind()));
+    /// Steps Adam on Σ_k L_k (`losses` `[K]`), then the targets, in one pass per tensor
+    /// ([`FusedAdam`]).
+    pub fn step(&mut self, losses: &Tensor) -> Result<()> {
+        let params = self.net.params();
+        let grads = Tensor::f_run_backward(&[losses.sum(losses.kind())], &params, false, false)?;
         self.steps += 1;
-        match self.update {
-            TargetUpdate::Polyak { tau } => polyak(&self.target_vs, &self.vs, tau),
-            TargetUpdate::Hard { every } => {
-                if self.steps.is_multiple_of(every) {
-                    polyak(&self.target_vs, &self.vs, 1.0);
-                }
-            }
-        }
+        let follow = match self.update {
+            TargetUpdate::Polyak { tau } if tau >= 1.0 => Follow::Copy,
+            TargetUpdate::Polyak { tau } => Follow::Polyak(tau as f32),
+            TargetUpdate::Hard { every } if self.steps.is_multiple_of(every) => Follow::Copy,
+            TargetUpdate::Hard { .. } => Follow::Keep,
+        };
+        self.opt
+            .step(&params, &grads, &self.target.params(), follow)
     }
 }
 

@@ -165,3 +165,52 @@ fn stacking_refuses_uneven_batches() {
     assert!(stack(&[a, b]).is_err());
     assert!(stack(&[]).is_err());
 }
+
+#[test]
+fn fused_adam_follows_libtorchs_adam_and_polyak_to_rounding() {
+    // An independent reference: libtorch's C++ Adam (tch's nn::Adam, defaults) and the
+    // Polyak formula ψ̄·(1 − τ) + τ·ψ as tensor ops, on the same quadratic loss.
+    use super::super::batched_adam::{Follow, FusedAdam};
+    use tch::nn::OptimizerConfig;
+    let _tch = crate::tch_lock();
+    tch::manual_seed(7);
+    let centre = Tensor::randn([3, 17], (tch::Kind::Float, Device::Cpu));
+    let scale = Tensor::rand([3, 17], (tch::Kind::Float, Device::Cpu)) * 4.0;
+    let loss = |p: &Tensor| ((p - &centre).square() * &scale).sum(tch::Kind::Float);
+    let vs = tch::nn::VarStore::new(Device::Cpu);
+    let p_ref = vs.root().zeros("p", &[3, 17]);
+    let mut opt = tch::nn::Adam::default().build(&vs, 1e-2).unwrap();
+    let vs2 = tch::nn::VarStore::new(Device::Cpu);
+    let p = vs2.root().zeros("p", &[3, 17]);
+    let (t_ref, t) = (
+        Tensor::zeros([3, 17], (tch::Kind::Float, Device::Cpu)),
+        p_ref.zeros_like(),
+    );
+    let mut fused = FusedAdam::new(&[&p], 1e-2);
+    let tau = 0.05;
+    let mut worst = 0.0f64;
+    for _ in 0..200 {
+        opt.backward_step(&loss(&p_ref));
+        tch::no_grad(|| {
+            t_ref
+                .shallow_clone()
+                .copy_(&(&t_ref * (1.0 - tau) + &p_ref * tau))
+        });
+        let g = Tensor::run_backward(&[loss(&p)], &[&p], false, false);
+        fused
+            .step(&[&p], &g, &[&t], Follow::Polyak(tau as f32))
+            .unwrap();
+        let rel = |a: &Tensor, b: &Tensor| {
+            ((a - b).abs().max().double_value(&[])) / b.abs().max().double_value(&[]).max(1e-12)
+        };
+        worst = worst.max(rel(&p, &p_ref)).max(rel(&t, &t_ref));
+    }
+    eprintln!("fused Adam vs libtorch Adam: max relative difference {worst:.3e} over 200 steps");
+    assert!(
+        worst > 0.0 || p.equal(&p_ref),
+        "a comparison that cannot fail"
+    );
+    assert!(worst < 1e-5, "fused Adam drifted {worst:e} from libtorch's");
+    // It moved towards the centre (the update has the right sign and size).
+    assert!(loss(&p).double_value(&[]) < 0.5 * loss(&Tensor::zeros_like(&p)).double_value(&[]));
+}

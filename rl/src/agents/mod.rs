@@ -3,6 +3,7 @@
 //! and the continuous-action ones ([`continuous`]: CQL(H) and SAC-v2).
 
 pub mod batched;
+mod batched_adam;
 mod brac;
 pub mod continuous;
 mod cql;
