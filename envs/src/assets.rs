@@ -47,7 +47,7 @@ fn beside_executable(prefix: &Path, file: &str) -> Option<PathBuf> {
             Some((minor, e.path()))
         })
         .collect();
-    pythons.sort_by(|a, b| b.0.cmp(&a.0));
+    pythons.sort_by_key(|p| std::cmp::Reverse(p.0));
     pythons.into_iter().find_map(|(_, lib)| {
         ["site-packages", "dist-packages"].iter().find_map(|pkgs| {
             let dir = lib.join(pkgs).join("gymnasium/envs/mujoco/assets");
