@@ -56,17 +56,14 @@ fn beside_executable(prefix: &Path, file: &str) -> Option<PathBuf> {
     })
 }
 
-/// [`gym_asset`] with the run-time and build-time settings passed in.
+/// [`gym_asset`] with the run-time and build-time settings passed in. A `runtime` folder
+/// found beside the executable holds `file` already, so a miss there is the variable's.
 fn resolve(file: &str, runtime: Option<PathBuf>, built_in: Option<&str>) -> Result<PathBuf> {
     const FIX: &str = "run `make bootstrap` (it installs gymnasium==1.4.0 into the cache's \
         venv) and rebuild, or set O2O_AUDIT_GYM_ASSETS to the gymnasium/envs/mujoco/assets \
         folder of an installed gymnasium 1.4.0";
     let configured = match runtime.filter(|d| !d.as_os_str().is_empty()) {
-        Some(dir) => Some((
-            dir,
-            "the environment variable O2O_AUDIT_GYM_ASSETS, or the gymnasium installed beside \
-             the executable",
-        )),
+        Some(dir) => Some((dir, "the environment variable O2O_AUDIT_GYM_ASSETS")),
         None => built_in
             .filter(|d| !d.is_empty())
             .map(|d| (PathBuf::from(d), "the path built in by `make bootstrap`")),

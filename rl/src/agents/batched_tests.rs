@@ -206,10 +206,6 @@ fn fused_adam_follows_libtorchs_adam_and_polyak_to_rounding() {
         worst = worst.max(rel(&p, &p_ref)).max(rel(&t, &t_ref));
     }
     eprintln!("fused Adam vs libtorch Adam: max relative difference {worst:.3e} over 200 steps");
-    assert!(
-        worst > 0.0 || p.equal(&p_ref),
-        "a comparison that cannot fail"
-    );
     assert!(worst < 1e-5, "fused Adam drifted {worst:e} from libtorch's");
     // It moved towards the centre (the update has the right sign and size).
     assert!(loss(&p).double_value(&[]) < 0.5 * loss(&Tensor::zeros_like(&p)).double_value(&[]));
