@@ -142,6 +142,7 @@ fn calls_per_second(f: &mut dyn FnMut() -> Result<()>, warmup: u32, steps: u32) 
 /// includes the K mini-batches' sampling and stacking.
 fn batched_table(steps: u32, members: usize) -> Result<()> {
     use o2o_rl::agents::batched::{CqlBatch, DoubleDqnBatch, stack};
+    use o2o_rl::agents::batched_brac::BracBatch;
     let device = o2o_rl::device::default_device();
     let cfg = TrainConfig::preset(Preset::Paper, OfflineAlgo::Cql);
     let replays = (0..members as u64)
@@ -219,12 +220,35 @@ fn batched_table(steps: u32, members: usize) -> Result<()> {
             r,
             r * k as f64
         );
+        // BRAC: its critic, actor and (pre-trained, here fresh) behaviour policy.
+        let brac_cfg = TrainConfig::preset(Preset::Paper, OfflineAlgo::Brac)
+            .offline
+            .brac;
+        let mut brac = BracBatch::new(&brac_cfg, input, actions, &seeds, device)?;
+        let b = brac_cfg.batch_size;
+        let r = calls_per_second(
+            &mut || {
+                brac.update(&sample(b)?)?;
+                Ok(())
+            },
+            50,
+            steps,
+        )?;
+        println!(
+            "{:<10} {:>6} {:>8} {:>12} {:>16.0} {:>18.0}",
+            "brac",
+            k,
+            b,
+            net,
+            r,
+            r * k as f64
+        );
     }
     Ok(())
 }
 
 /// Prints steps/s for CQL, BRAC, PBRL and DoubleDQN with the paper preset's networks,
-/// then for the batched CQL and DoubleDQN at K = 1 and K = `members` (unless `members` is 0),
+/// then for the batched CQL, DoubleDQN and BRAC at K = 1 and K = `members` (unless `members` is 0),
 /// then for continuous CQL(H) and SAC at Hopper size (unless `continuous_steps` is 0),
 /// then env steps/s for Hopper-v5, HalfCheetah-v5 and Walker2d-v5 (unless `env_steps` is 0).
 pub fn run(

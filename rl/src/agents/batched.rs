@@ -212,7 +212,7 @@ pub fn stack(batches: &[Batch]) -> Result<Batch> {
 }
 
 /// Per-member metrics of one batched step.
-fn metrics(loss: &CriticLoss) -> Result<Vec<UpdateMetrics>> {
+pub(super) fn metrics(loss: &CriticLoss) -> Result<Vec<UpdateMetrics>> {
     let v = |t: &Tensor| -> Result<Vec<f64>> {
         Ok(Vec::<f64>::try_from(
             t.to_kind(Kind::Double).to_device(Device::Cpu),
@@ -297,10 +297,16 @@ pub struct DoubleDqnBatch {
 impl DoubleDqnBatch {
     /// Starts every member from its offline critic and target (Algorithm 1, line 10).
     pub fn from_offline(cfg: &DoubleDqnConfig, offline: &CqlBatch) -> Result<Self> {
+        Self::from_critic(cfg, &offline.critic)
+    }
+
+    /// Starts every member from an offline learner's critic and target (CQL's or BRAC's;
+    /// Algorithm 1, line 10).
+    pub fn from_critic(cfg: &DoubleDqnConfig, critic: &BatchedCritic) -> Result<Self> {
         cfg.check()?;
         Ok(DoubleDqnBatch {
             cfg: cfg.clone(),
-            critic: BatchedCritic::handed_over(&offline.critic, cfg.learning_rate, cfg.target)?,
+            critic: BatchedCritic::handed_over(critic, cfg.learning_rate, cfg.target)?,
         })
     }
 

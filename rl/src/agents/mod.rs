@@ -4,6 +4,7 @@
 
 pub mod batched;
 mod batched_adam;
+pub mod batched_brac;
 mod brac;
 pub mod continuous;
 mod cql;

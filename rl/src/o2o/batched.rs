@@ -1,5 +1,5 @@
-//! Algorithm 1 for K discrete CQL → DoubleDQN victims at once (DESIGN.md, "Batched
-//! victims"): one [`CqlBatch`] then one [`DoubleDqnBatch`] of K members, each member with
+//! Algorithm 1 for K discrete CQL or BRAC → DoubleDQN victims at once (DESIGN.md, "Batched
+//! victims"): one [`CqlBatch`] or [`BracBatch`] then one [`DoubleDqnBatch`] of K members, each member with
 //! its own dataset and buffer, its own seed streams (named as [`super::run`] names them),
 //! its own online environment and its own evaluation, curves and checkpoints.
 //!
@@ -21,6 +21,7 @@ use super::files::{RunDir, write_curves, write_json};
 use super::schedule::{MetricSum, summarize};
 use super::{CurveRow, Phase, RunSummary};
 use crate::agents::batched::{BatchedCritic, CqlBatch, DoubleDqnBatch, stack};
+use crate::agents::batched_brac::BracBatch;
 use crate::agents::{UpdateMetrics, scalar_of};
 use crate::env::{Env, EnvSpec};
 use crate::replay::Replay;
@@ -43,10 +44,12 @@ pub struct BatchMember<'a> {
 /// Progress after every epoch of member `k`: its row and the epochs done; `false` stops.
 pub type BatchObserver<'a> = dyn FnMut(usize, &CurveRow, u32) -> bool + 'a;
 
-/// Whether `cfg` in `spec` runs batched: discrete CQL → DoubleDQN outside the toy bandit
-/// (whose probes observe one agent).
+/// Whether `cfg` in `spec` runs batched: discrete CQL or BRAC → DoubleDQN outside the toy
+/// bandit (whose probes observe one agent). PBRL trains alone.
 pub fn batchable(spec: &EnvSpec, cfg: &TrainConfig) -> bool {
-    if cfg.offline.algo != OfflineAlgo::Cql || matches!(spec, EnvSpec::ToyBandit { .. }) {
+    if !matches!(cfg.offline.algo, OfflineAlgo::Cql | OfflineAlgo::Brac)
+        || matches!(spec, EnvSpec::ToyBandit { .. })
+    {
         return false;
     }
     spec.build()
@@ -76,7 +79,7 @@ pub fn run_batched(
     cfg.check()?;
     if !batchable(spec, cfg) {
         return Err(RlError::Config(format!(
-            "offline.algo {} in {} does not run batched (discrete cql only)",
+            "offline.algo {} in {} does not run batched (discrete cql and brac only)",
             cfg.offline.algo,
             spec.canonical_id()
         )));
@@ -117,7 +120,34 @@ pub fn run_batched(
         .iter()
         .map(|m| derive(m.seed, "torch") as i64)
         .collect();
-    let mut cql = CqlBatch::new(&cfg.offline.cql, input, n_actions, &seeds, device)?;
+    let mut offline = match cfg.offline.algo {
+        OfflineAlgo::Brac => {
+            let mut brac = BracBatch::new(&cfg.offline.brac, input, n_actions, &seeds, device)?;
+            // π_b's behaviour cloning on each member's own "offline/prepare" stream, as the
+            // K = 1 run's `prepare`.
+            let mut prep: Vec<ChaCha8Rng> = members
+                .iter()
+                .map(|m| ChaCha8Rng::seed_from_u64(derive(m.seed, "offline/prepare")))
+                .collect();
+            let bs = cfg.offline.brac.batch_size;
+            brac.prepare(&mut || {
+                let b: Vec<_> = st
+                    .iter()
+                    .zip(prep.iter_mut())
+                    .map(|(s, r)| s.replay.sample(bs, r, device))
+                    .collect();
+                stack(&b)
+            })?;
+            Offline::Brac(brac)
+        }
+        _ => Offline::Cql(CqlBatch::new(
+            &cfg.offline.cql,
+            input,
+            n_actions,
+            &seeds,
+            device,
+        )?),
+    };
     let mut grad_steps = 0u64;
     let mut done = 0u32;
     let nan = MetricSum::default().mean();
@@ -132,7 +162,7 @@ pub fn run_batched(
     let a0 = at(Phase::Offline, 0, 0, 0, 0);
     record(
         &mut st,
-        cql.critic(),
+        &offline.policy(),
         spec,
         cfg,
         a0,
@@ -148,19 +178,28 @@ pub fn run_batched(
                 .iter_mut()
                 .map(|s| s.replay.sample(bs, &mut s.batches, device))
                 .collect();
-            add(&mut sums, &cql.update(&stack(&b)?)?);
+            add(&mut sums, &offline.update(&stack(&b)?)?);
             grad_steps += 1;
         }
         done = epoch;
         let ms: Vec<UpdateMetrics> = sums.iter().map(MetricSum::mean).collect();
         let a = at(Phase::Offline, epoch, grad_steps, 0, done);
-        record(&mut st, cql.critic(), spec, cfg, a, &ms, f64::NAN, observer)?;
+        record(
+            &mut st,
+            &offline.policy(),
+            spec,
+            cfg,
+            a,
+            &ms,
+            f64::NAN,
+            observer,
+        )?;
     }
     for (k, m) in members.iter().enumerate() {
-        save_member(cql.critic(), k as i64, m, "checkpoints/offline")?;
+        save_member(&offline.policy(), k as i64, m, "checkpoints/offline")?;
     }
-    let mut ddqn = DoubleDqnBatch::from_offline(&cfg.online, &cql)?;
-    drop(cql);
+    let mut ddqn = DoubleDqnBatch::from_critic(&cfg.online, offline.critic())?;
+    drop(offline);
 
     // Online: each member from its offline agent, on its carried-over buffer.
     let mut envs: Vec<Box<dyn Env>> = st
@@ -233,12 +272,79 @@ pub fn run_batched(
         }
         let ms: Vec<UpdateMetrics> = sums.iter().map(MetricSum::mean).collect();
         let a = at(Phase::Online, epoch, grad_steps, env_steps, done + epoch);
-        record(&mut st, ddqn.critic(), spec, cfg, a, &ms, eps, observer)?;
+        record(
+            &mut st,
+            &Acting::Critic(ddqn.critic()),
+            spec,
+            cfg,
+            a,
+            &ms,
+            eps,
+            observer,
+        )?;
     }
     for (k, m) in members.iter().enumerate() {
-        save_member(ddqn.critic(), k as i64, m, "checkpoints/online")?;
+        save_member(
+            &Acting::Critic(ddqn.critic()),
+            k as i64,
+            m,
+            "checkpoints/online",
+        )?;
     }
     Ok(st.into_iter().map(|s| summarize(s.rows)).collect())
+}
+
+/// The offline learners of a batched run.
+enum Offline {
+    Cql(CqlBatch),
+    Brac(BracBatch),
+}
+
+impl Offline {
+    fn update(&mut self, b: &crate::replay::Batch) -> Result<Vec<UpdateMetrics>> {
+        match self {
+            Offline::Cql(c) => c.update(b),
+            Offline::Brac(c) => c.update(b),
+        }
+    }
+
+    fn critic(&self) -> &BatchedCritic {
+        match self {
+            Offline::Cql(c) => c.critic(),
+            Offline::Brac(c) => c.critic(),
+        }
+    }
+
+    fn policy(&self) -> Acting<'_> {
+        match self {
+            Offline::Cql(c) => Acting::Critic(c.critic()),
+            Offline::Brac(c) => Acting::Actor(c),
+        }
+    }
+}
+
+/// What a member acts by and what its checkpoint holds: the greedy critic (CQL,
+/// DoubleDQN), or BRAC's actor, with the critic for the Q statistics.
+enum Acting<'a> {
+    Critic(&'a BatchedCritic),
+    Actor(&'a BracBatch),
+}
+
+impl Acting<'_> {
+    fn critic(&self) -> &BatchedCritic {
+        match self {
+            Acting::Critic(c) => c,
+            Acting::Actor(b) => b.critic(),
+        }
+    }
+
+    /// Member `k`'s action scores (argmax = its greedy action) on `[B, in]`.
+    fn scores(&self, k: i64, x: &Tensor) -> Tensor {
+        match self {
+            Acting::Critic(c) => tch::no_grad(|| c.net.forward_member(k, x)),
+            Acting::Actor(b) => b.policy_member(k, x),
+        }
+    }
 }
 
 /// Where a curve row stands in the schedule.
@@ -261,7 +367,7 @@ fn add(sums: &mut [MetricSum], ms: &[UpdateMetrics]) {
 #[allow(clippy::too_many_arguments)]
 fn record(
     st: &mut [State<'_>],
-    critic: &BatchedCritic,
+    acting: &Acting<'_>,
     spec: &EnvSpec,
     cfg: &TrainConfig,
     at: At,
@@ -269,6 +375,7 @@ fn record(
     epsilon: f64,
     observer: &mut BatchObserver<'_>,
 ) -> Result<()> {
+    let critic = acting.critic();
     let device = critic.vs.device();
     let start = action_start_of(spec.build()?.as_ref());
     for (k, s) in st.iter_mut().enumerate() {
@@ -280,7 +387,8 @@ fn record(
             derive(s.m.seed, "eval"),
             device,
             &|x| {
-                let acts = Vec::<i64>::try_from(q(x).argmax(-1, false).to_device(Device::Cpu))?;
+                let scores = acting.scores(k as i64, x);
+                let acts = Vec::<i64>::try_from(scores.argmax(-1, false).to_device(Device::Cpu))?;
                 Ok(acts
                     .into_iter()
                     .map(|a| Value::Discrete(a + start))
@@ -314,14 +422,20 @@ fn record(
 
 /// Saves member `k`'s online and target weights into `m.dir/sub` as a K = 1 critic
 /// (`critic.safetensors`, `target.safetensors`: `critic.q0.lI.weight` `[out, in]` and
-/// `.bias` `[out]`), with its `config.json`.
-fn save_member(critic: &BatchedCritic, k: i64, m: &BatchMember<'_>, sub: &str) -> Result<()> {
+/// `.bias` `[out]`), BRAC's actor and behaviour policy as a K = 1 BRAC has them
+/// (`actor.safetensors`: `actor.lI.weight`, …), with its `config.json`.
+fn save_member(acting: &Acting<'_>, k: i64, m: &BatchMember<'_>, sub: &str) -> Result<()> {
+    let critic = acting.critic();
     let dir = m.dir.path().join(sub);
     std::fs::create_dir_all(&dir).map_err(|e| RlError::Output {
         path: dir.clone(),
         message: e.to_string(),
     })?;
-    for (name, vs) in [("critic", &critic.vs), ("target", &critic.target_vs)] {
+    let mut stores = vec![("critic", &critic.vs), ("target", &critic.target_vs)];
+    if let Acting::Actor(b) = acting {
+        stores.extend(b.policy_stores());
+    }
+    for (name, vs) in stores {
         let mut vars: Vec<(String, Tensor)> = vs
             .variables()
             .into_iter()
@@ -332,7 +446,12 @@ fn save_member(critic: &BatchedCritic, k: i64, m: &BatchMember<'_>, sub: &str) -
                 } else {
                     one
                 };
-                (n.replacen("critic.", "critic.q0.", 1), one.contiguous())
+                let n = if name == "critic" || name == "target" {
+                    n.replacen("critic.", "critic.q0.", 1)
+                } else {
+                    n
+                };
+                (n, one.contiguous())
             })
             .collect();
         vars.sort_by(|a, b| a.0.cmp(&b.0));

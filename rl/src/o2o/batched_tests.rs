@@ -4,8 +4,14 @@ use super::*;
 use crate::train::Preset;
 
 fn cfg() -> TrainConfig {
-    let mut c = TrainConfig::preset(Preset::Quick, OfflineAlgo::Cql);
+    cfg_of(OfflineAlgo::Cql)
+}
+
+fn cfg_of(algo: OfflineAlgo) -> TrainConfig {
+    let mut c = TrainConfig::preset(Preset::Quick, algo);
     c.offline.cql.hidden = crate::nets::Hidden(vec![32, 32]);
+    c.offline.brac.hidden = crate::nets::Hidden(vec![32, 32]);
+    c.offline.brac.bc_steps = 30;
     let p = &mut c.protocol;
     (p.offline_epochs, p.offline_steps_per_epoch) = (2, 40);
     (p.online_epochs, p.online_steps_per_epoch) = (2, 60);
@@ -16,6 +22,10 @@ fn cfg() -> TrainConfig {
 /// Runs members `ids` (dataset seed m, run seed 50 + m) in one batch; their curves'
 /// bits and their folders.
 fn run(ids: &[u64]) -> (Vec<Vec<Vec<u64>>>, Vec<tempfile::TempDir>) {
+    run_with(ids, &cfg())
+}
+
+fn run_with(ids: &[u64], cfg: &TrainConfig) -> (Vec<Vec<Vec<u64>>>, Vec<tempfile::TempDir>) {
     let spec = EnvSpec::parse("FrozenLake-v1:4x4:slippery").unwrap();
     let data: Vec<Dataset> = ids
         .iter()
@@ -37,7 +47,7 @@ fn run(ids: &[u64]) -> (Vec<Vec<Vec<u64>>>, Vec<tempfile::TempDir>) {
             run_config: &rc,
         })
         .collect();
-    let out = run_batched(&members, &spec, &cfg(), &mut |_, _, _| true).unwrap();
+    let out = run_batched(&members, &spec, cfg, &mut |_, _, _| true).unwrap();
     let bits = out
         .iter()
         .map(|s| {
@@ -50,6 +60,7 @@ fn run(ids: &[u64]) -> (Vec<Vec<Vec<u64>>>, Vec<tempfile::TempDir>) {
                         r.metrics.loss,
                         r.metrics.td_loss,
                         r.metrics.regularizer,
+                        r.metrics.actor_loss,
                         r.q_data_mean,
                         r.q_all_mean,
                         r.q_max_mean,
@@ -92,11 +103,35 @@ fn a_member_of_a_batched_run_matches_its_run_alone_bit_for_bit() {
 }
 
 #[test]
-fn batchable_takes_discrete_cql_only() {
+fn a_brac_member_of_a_batched_run_matches_its_run_alone_bit_for_bit() {
+    let _tch = crate::tch_lock();
+    let c = cfg_of(OfflineAlgo::Brac);
+    let (three, dirs) = run_with(&[0, 1, 2], &c);
+    let (one, _) = run_with(&[1], &c);
+    assert_eq!(one[0], three[1], "member 1's curve moved with K");
+    assert_ne!(
+        three[0], three[1],
+        "members with other data and seeds differ"
+    );
+    // BRAC's actor loss and KL are recorded offline (bits of a number, not NaN's).
+    let offline_row = &three[0][1];
+    assert_ne!(offline_row[5], f64::NAN.to_bits(), "actor loss recorded");
+    // The offline checkpoint loads into a K = 1 BRAC (critic, target, actor, behaviour
+    // policy), the online one into a DoubleDQN.
+    let mut agent = c.offline.build(16, 4, tch::Device::Cpu).unwrap();
+    super::super::load_checkpoint(agent.as_mut(), &dirs[2].path().join("checkpoints/offline"))
+        .unwrap();
+    assert_eq!(agent.name(), "brac");
+}
+
+#[test]
+fn batchable_takes_discrete_cql_and_brac() {
     let fl = EnvSpec::parse("FrozenLake-v1:4x4:slippery").unwrap();
     assert!(batchable(&fl, &cfg()));
     let brac = TrainConfig::preset(Preset::Quick, OfflineAlgo::Brac);
-    assert!(!batchable(&fl, &brac));
+    assert!(batchable(&fl, &brac));
+    let pbrl = TrainConfig::preset(Preset::Quick, OfflineAlgo::Pbrl);
+    assert!(!batchable(&fl, &pbrl));
     let bandit = EnvSpec::parse("ToyBandit-v0").unwrap();
     assert!(!batchable(&bandit, &cfg()));
 }
