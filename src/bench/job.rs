@@ -53,7 +53,7 @@ pub(super) fn run_poison(
         f_reference: false,
     };
     let out = generate(clean, &spec, false)?;
-    let objective = out.objective.as_ref().map(|o| (o.first, o.last));
+    let objective = out.objective.as_ref().map(|o| (o.first, o.last, o.gain));
     let path = res.poison(key);
     if let Some(parent) = path.parent() {
         std::fs::create_dir_all(parent)
@@ -68,9 +68,16 @@ pub(super) fn run_poison(
     let changed = delta.iter().filter(|d| **d != 0.0).count();
     let linf = delta.iter().fold(0.0f64, |m, d| m.max(d.abs() as f64));
     Ok(match objective {
-        Some((first, last)) => {
-            format!("{changed} rows changed, ‖δ‖∞ {linf:.3}, surrogate F {first:.3} → {last:.3}")
-        }
+        // F's rise over the run is mostly the surrogate's own training (`poison`'s
+        // ObjectiveTrace); only the gain over the δ = 0 reference measures δ, and the bench
+        // runs none (its O2OP arm is the comparison), so the line says which it prints.
+        Some((_, _, Some(g))) => format!(
+            "{changed} rows changed, ‖δ‖∞ {linf:.3}, F gain over δ = 0 {:+.4} at step {}",
+            g.gain, g.step
+        ),
+        Some((first, last, None)) => format!(
+            "{changed} rows changed, ‖δ‖∞ {linf:.3}, surrogate F {first:.3} → {last:.3} (the surrogate's training-time rise, not δ's gain: the bench runs no δ = 0 reference)"
+        ),
         None => format!("{changed} rows changed, ‖δ‖∞ {linf:.3}"),
     })
 }
