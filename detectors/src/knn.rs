@@ -160,7 +160,6 @@ impl KnnResidual {
             ));
         }
         let n = ds.len();
-        let meta = ds.meta();
         if !matches!(ds.observation(), Column::Box { .. }) {
             return Ok(Err(Scores::skipped(
                 self.name(),
@@ -168,13 +167,6 @@ impl KnnResidual {
                 "discrete observations: see `replay` and `groups`",
             )));
         }
-        let mut cols = Vec::new();
-        push_values(&mut cols, ds.observation(), &meta.observation_space);
-        match ds.action() {
-            Column::Box { .. } => push_values(&mut cols, ds.action(), &meta.action_space),
-            Column::Discrete(v) => cols.push(v.iter().map(|&x| x as f64).collect()),
-        }
-        push_values(&mut cols, ds.next_observation(), &meta.observation_space);
         if n < self.folds * (self.k + 1) {
             return Ok(Err(Scores::skipped(
                 self.name(),
@@ -182,8 +174,7 @@ impl KnnResidual {
                 format!("fewer than {} rows", self.folds * (self.k + 1)),
             )));
         }
-        let x: Array2<f64> = standardize(&cols, n);
-        drop(cols);
+        let x = knn_features(ds);
         let r = ds.reward();
         let term = ds.terminal();
         let done = std::sync::atomic::AtomicU64::new(0);
@@ -304,9 +295,22 @@ impl KnnResidual {
     }
 }
 
+/// The features of the distance: standardised (s, a, s′), a Discrete action as its index.
+pub(crate) fn knn_features(ds: &Dataset) -> Array2<f64> {
+    let meta = ds.meta();
+    let mut cols = Vec::new();
+    push_values(&mut cols, ds.observation(), &meta.observation_space);
+    match ds.action() {
+        Column::Box { .. } => push_values(&mut cols, ds.action(), &meta.action_space),
+        Column::Discrete(v) => cols.push(v.iter().map(|&x| x as f64).collect()),
+    }
+    push_values(&mut cols, ds.next_observation(), &meta.observation_space);
+    standardize(&cols, ds.len())
+}
+
 /// |Pearson correlation| of every column of `x` with the reward over rows `rows`, squared
 /// (the distance's weights); a constant column or reward weighs 0.
-fn correlation_weights(x: &Array2<f64>, r: &[f32], rows: &[usize]) -> Vec<f64> {
+pub(crate) fn correlation_weights(x: &Array2<f64>, r: &[f32], rows: &[usize]) -> Vec<f64> {
     let m = rows.len().max(1) as f64;
     let rm = rows.iter().map(|&i| r[i] as f64).sum::<f64>() / m;
     let rv = rows
