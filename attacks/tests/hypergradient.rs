@@ -170,19 +170,48 @@ fn check_against_finite_differences(c: &Critic, data: &InnerData, boot: &IftTerm
 /// central finite differences in φ of F at the re-solved inner optimum.
 #[test]
 fn chain_rule_hypergradient_through_g_phi_matches_finite_differences() {
+    // Φ [6 rows, 3 columns]: a feature, its square and 1, as the reward model's basis.
+    check_chain(&toy_basis(), 3, &[0.05, -0.03, 0.02]);
+}
+
+/// The in-class variants' bases (issue #17) through the same chain rule: δ = Φ·V·ψ with V
+/// the directions of Φ smoothest over a neighbour graph (`smooth_basis`, the variant for
+/// `knn`), and δ = c on the terminal rows (the terminal region).
+#[test]
+fn chain_rule_through_the_smooth_and_region_bases_matches_finite_differences() {
+    use o2o_attacks::adaptive::smooth_basis;
+    // Each row's 2 nearest rows in the feature x (x sorted: rows 1, 5, 3, 0, 2, 4).
+    let graph = [3, 2, 5, 3, 0, 4, 0, 5, 2, 0, 1, 3];
+    // Its roughness spectrum, by an independent Jacobi eigensolver of the same A v = ρ B v
+    // in plain Python: 0 (the constant), 0.638045, 2.067052; ρ ≤ 1 keeps the first two.
+    let (b, m, rho) = smooth_basis(&toy_basis(), 3, &graph, 2, 1.0).unwrap();
+    assert_eq!(m, 2, "{rho:?}");
+    for (got, want) in rho.iter().zip([0.0, 0.638045, 2.067052]) {
+        assert!((got - want).abs() < 1e-5, "{rho:?}");
+    }
+    check_chain(&b, m, &vec![0.02; m]);
+    // The toy's terminal rows are 2 and 5.
+    let region = [0.0, 0.0, 1.0, 0.0, 0.0, 1.0];
+    check_chain(&region, 1, &[0.1]);
+}
+
+fn toy_basis() -> Vec<f64> {
+    let x = [0.3, -1.2, 0.8, 0.0, 1.5, -0.6];
+    x.iter().flat_map(|&v| [v, v * v, 1.0]).collect()
+}
+
+/// dF/dφ = Bᵀ·dF/dδ at φ0 against central finite differences in φ, for δ = Bφ over the
+/// toy's 6 rows (`basis` row-major `[6, p]`).
+fn check_chain(basis: &[f64], p: usize, phi0: &[f64]) {
     use o2o_attacks::adaptive::chain;
     let (c, data, boot) = setup();
-    // Φ [6 rows, 3 columns]: a feature, its square and 1, as the reward model's basis.
-    let x = [0.3, -1.2, 0.8, 0.0, 1.5, -0.6];
-    let basis: Vec<f64> = x.iter().flat_map(|&v| [v, v * v, 1.0]).collect();
     let delta_of = |phi: &[f64]| -> Vec<f64> {
         basis
-            .chunks_exact(3)
+            .chunks_exact(p)
             .map(|r| r.iter().zip(phi).map(|(b, f)| b * f).sum())
             .collect()
     };
-    let phi0 = [0.05, -0.03, 0.02];
-    let delta0 = delta_of(&phi0);
+    let delta0 = delta_of(phi0);
     solve(&c, &data, &boot, &delta0);
     let at_opt = snapshot(&c);
     let cfg = NeumannConfig {
@@ -192,13 +221,13 @@ fn chain_rule_hypergradient_through_g_phi_matches_finite_differences() {
         power_iterations: 50,
     };
     let hg = hypergradient(&c, &data, &boot, &delta0, &OBJ, &cfg, None).unwrap();
-    let dphi = chain(&basis, 3, &hg.grad);
+    let dphi = chain(basis, p, &hg.grad);
     let h = 1e-3;
-    for j in 0..3 {
+    for j in 0..p {
         let mut f = [0.0; 2];
         for (k, sign) in [1.0, -1.0].into_iter().enumerate() {
             restore(&c, &at_opt);
-            let mut phi = phi0;
+            let mut phi = phi0.to_vec();
             phi[j] += sign * h;
             solve(&c, &data, &boot, &delta_of(&phi));
             f[k] = f_at(&c, &data);

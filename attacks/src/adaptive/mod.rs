@@ -19,6 +19,12 @@
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
+mod variants;
+pub use variants::{
+    FeatureSet, InClassShape, Prepared, Region, Smooth, feature_columns, in_class, select_columns,
+    smooth_basis,
+};
+
 use crate::budget::{Budget, project_l1_linf};
 use crate::{AttackError, Result};
 
@@ -40,10 +46,15 @@ pub enum BudgetMode {
 pub enum Stealth {
     /// Plain O2OP.
     None,
-    /// δ in the reward model's function class; needs ratio 1.0.
+    /// δ in the reward model's function class; needs a ratio that covers its region
+    /// (ratio 1.0 for every row).
     InClass {
         /// Budget handling.
         mode: BudgetMode,
+        /// Feature subset, region and smoothing ([`InClassShape`]; default: the full
+        /// class on every row).
+        #[serde(default)]
+        shape: InClassShape,
     },
     /// Every |δ_i| ≤ `cap`, on the ratio·N rows of largest hypergradient.
     UnderLimit {

@@ -8,7 +8,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::{DeltaOptimizer, IftLog, O2opConfig, O2opEvent, O2opOutcome};
-use crate::adaptive::{InClass, Stealth, project_sparse};
+use crate::adaptive::{InClass, Stealth, in_class, project_sparse};
 use crate::baselines::Perturbed;
 use crate::budget::{Budget, sample_rows};
 use crate::{AttackError, Result};
@@ -141,18 +141,10 @@ impl DeltaState {
                 ),
                 Shape::Free,
             ),
-            Stealth::InClass { mode } => {
-                if budget.ratio < 1.0 {
-                    return Err(AttackError::Config(format!(
-                        "ratio {} : the in-class poison must perturb every row (ratio 1.0), since the reward model fits every row",
-                        budget.ratio
-                    )));
-                }
-                let (basis, p) = o2o_detectors::reward_basis(ds);
-                (
-                    (0..n).collect(),
-                    Shape::InClass(Box::new(InClass::new(&basis, p, mode)?)),
-                )
+            // The candidates are the rows of its region (every row by default).
+            Stealth::InClass { mode, shape } => {
+                let prepared = in_class(ds, budget, mode, &shape)?;
+                (prepared.rows, Shape::InClass(Box::new(prepared.g)))
             }
             Stealth::UnderLimit { cap } => {
                 if !(cap > 0.0 && cap.is_finite()) {
