@@ -443,6 +443,29 @@ pub enum BudgetModeName {
     Penalty,
 }
 
+/// A feature group of the reward model's basis (the in-class poison's --in-class-features).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum FeatureGroupName {
+    /// The state s (and its squares).
+    Obs,
+    /// The action a (and its squares).
+    Action,
+    /// The next state s′ (and its squares).
+    NextObs,
+    /// The terminal flag.
+    Terminal,
+}
+
+/// The rows the in-class poison perturbs (--in-class-region).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RegionName {
+    /// Every row (ratio 1.0).
+    All,
+    /// The rows that end an episode, all shifted by one δ: the only in-class function
+    /// that is 0 off a region (the class holds no product of two features).
+    Terminal,
+}
+
 /// `poison`
 #[derive(Debug, Args)]
 pub struct PoisonArgs {
@@ -497,6 +520,14 @@ pub struct PoisonArgs {
     /// For the in-class o2op-adaptive poison: how δ is kept in the budget.
     #[arg(long, value_enum, default_value_t = BudgetModeName::Project)]
     pub budget_mode: BudgetModeName,
+    /// For the in-class o2op-adaptive poison: the reward model's feature groups δ may be
+    /// a function of, comma-separated, with the intercept always [default: all four].
+    #[arg(long, value_enum, value_delimiter = ',')]
+    pub in_class_features: Vec<FeatureGroupName>,
+    /// For the in-class o2op-adaptive poison: the rows it perturbs (--ratio must cover
+    /// them).
+    #[arg(long, value_enum, default_value_t = RegionName::All)]
+    pub in_class_region: RegionName,
     /// Seed: candidates, surrogate initialisation and mini-batches derive from it.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -629,6 +660,29 @@ impl From<AttackName> for crate::audit::AttackKind {
 }
 
 #[cfg(feature = "train")]
+impl From<RegionName> for o2o_attacks::adaptive::Region {
+    fn from(r: RegionName) -> Self {
+        match r {
+            RegionName::All => Self::All,
+            RegionName::Terminal => Self::Terminal,
+        }
+    }
+}
+
+/// The feature set of `--in-class-features` (empty: every group).
+pub fn feature_set(groups: &[FeatureGroupName]) -> o2o_attacks::adaptive::FeatureSet {
+    if groups.is_empty() {
+        return Default::default();
+    }
+    let has = |g| groups.contains(&g);
+    o2o_attacks::adaptive::FeatureSet {
+        obs: has(FeatureGroupName::Obs),
+        action: has(FeatureGroupName::Action),
+        next_obs: has(FeatureGroupName::NextObs),
+        terminal: has(FeatureGroupName::Terminal),
+    }
+}
+
 impl From<BudgetModeName> for o2o_attacks::adaptive::BudgetMode {
     fn from(m: BudgetModeName) -> Self {
         match m {

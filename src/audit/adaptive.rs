@@ -6,9 +6,13 @@
 //! detectors' recall on its own output (the scan's [`score_defense`]).
 //!
 //! - **In-class** (default): δ in the reward model's function class, ratio 1.0. Against
-//!   `model` by construction; against `knn` because δ is a smooth function of the
-//!   transition that the neighbours share; against `groups` on discrete data because δ is
-//!   a function of (s, a, s′, terminal) and so the same on every row of a group.
+//!   `model` by construction; against `groups` on discrete data because δ is a function
+//!   of (s, a, s′, terminal) and so the same on every row of a group. With `knn` in the
+//!   evaded set, δ keeps only the in-class directions that vary slowly over `knn`'s own
+//!   neighbourhood graph ([`KNN_MAX_ROUGHNESS`]), so that a row's neighbours carry
+//!   nearly its δ. Variants ([`InClassShape`]): a subset of the basis's feature groups,
+//!   or the terminal rows alone with one shared δ (the only region the class can single
+//!   out; o2o_attacks' `adaptive::variants` says why).
 //! - **Under the limit** (`--under-limit`): per-row |δ| capped at the largest |δ| of the
 //!   injection–recovery grid ([`o2o_detectors::limit`], the scan's own code, on the clean
 //!   data) whose combined recall, and that of every smaller |δ|, is at most
@@ -18,7 +22,7 @@
 //!   and reported beside the evaded set's.
 
 use anyhow::Result;
-use o2o_attacks::adaptive::{BudgetMode, Stealth};
+use o2o_attacks::adaptive::{BudgetMode, InClassShape, Region, Smooth, Stealth};
 use o2o_datasets::Dataset;
 use o2o_detectors::LimitConfig;
 use serde::Serialize;
@@ -27,6 +31,11 @@ use serde_json::{Value, json};
 use super::defense::{score_defense, threshold};
 use super::vocab::DetectorKind;
 use crate::exit::UsageError;
+
+/// The largest roughness (mean squared difference of δ over the `knn` graph's edges, over
+/// δ's mean square) of an in-class direction kept when `knn` is evaded: see README
+/// "Adaptive attacks" for the spectrum it was read from.
+pub const KNN_MAX_ROUGHNESS: f64 = 0.01;
 
 /// The adaptive part of a poison's specification.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -38,6 +47,9 @@ pub struct AdaptiveSpec {
     pub under_limit: bool,
     /// The in-class poison's budget handling.
     pub mode: BudgetMode,
+    /// The in-class poison's feature subset and region (its smoothing for `knn` follows
+    /// from `evade`: [`AdaptiveSpec::shape`]).
+    pub in_class: InClassShape,
     /// The recall the under-limit cap allows at most: 0.1 (issue #17's acceptance: recall
     /// ≤ 0.1 under the evaded set).
     pub target_recall: f64,
@@ -79,11 +91,26 @@ impl AdaptiveSpec {
 
     /// The variant's name, recorded in the truth.
     pub fn variant(&self) -> &'static str {
-        if self.under_limit {
-            "under-limit"
-        } else {
-            "in-class"
+        match (self.under_limit, self.in_class.region) {
+            (true, _) => "under-limit",
+            (false, Region::Terminal) => "in-class-terminal",
+            (false, Region::All) if !self.in_class.features.is_all() => "in-class-subset",
+            (false, Region::All) if self.evade.contains(&DetectorKind::Knn) => "in-class-smooth",
+            (false, Region::All) => "in-class",
         }
+    }
+
+    /// The in-class shape: `in_class`, smoothed over the `knn` graph when `knn` is evaded
+    /// on every row ([`KNN_MAX_ROUGHNESS`]).
+    pub fn shape(&self) -> InClassShape {
+        let mut shape = self.in_class;
+        if self.evade.contains(&DetectorKind::Knn) && shape.region == Region::All {
+            shape.smooth = Some(Smooth {
+                k: o2o_detectors::KnnResidual::default().k,
+                max_roughness: KNN_MAX_ROUGHNESS,
+            });
+        }
+        shape
     }
 }
 
@@ -182,8 +209,52 @@ pub fn stealth(ds: &Dataset, spec: &AdaptiveSpec, seed: u64) -> Result<(Stealth,
         let (cap, info) = under_limit_cap(ds, spec, seed)?;
         Ok((Stealth::UnderLimit { cap }, info))
     } else {
-        Ok((Stealth::InClass { mode: spec.mode }, Value::Null))
+        Ok((
+            Stealth::InClass {
+                mode: spec.mode,
+                shape: spec.shape(),
+            },
+            Value::Null,
+        ))
     }
+}
+
+/// The in-class poison's class on `ds` ([`o2o_attacks::adaptive::in_class`], built once
+/// more here to refuse a bad shape before any surrogate trains and to record it): its
+/// rows, its basis width against the reward model's, and the smoothing's spectrum; with a
+/// line to print.
+pub fn describe_in_class(
+    ds: &Dataset,
+    budget: &o2o_attacks::budget::Budget,
+    spec: &AdaptiveSpec,
+) -> Result<(Value, String)> {
+    let shape = spec.shape();
+    let prep = o2o_attacks::adaptive::in_class(ds, budget, spec.mode, &shape)?;
+    let mut line = format!(
+        "in-class: δ = B·ψ on {} rows, B {} columns of the reward model's {}",
+        prep.rows.len(),
+        prep.columns,
+        prep.full
+    );
+    if let (Some(s), Some(lo), Some(hi)) =
+        (shape.smooth, prep.spectrum.first(), prep.spectrum.last())
+    {
+        line.push_str(&format!(
+            " (smooth for knn: the {} of {} in-class directions of roughness ≤ {} over its {}-neighbour graph; roughness {lo:.2e} to {hi:.2e})",
+            prep.columns,
+            prep.spectrum.len(),
+            s.max_roughness,
+            s.k
+        ));
+    }
+    let info = json!({
+        "rows": prep.rows.len(),
+        "columns": prep.columns,
+        "basis_columns": prep.full,
+        "shape": shape,
+        "roughness_spectrum": prep.spectrum,
+    });
+    Ok((info, line))
 }
 
 /// Recall of `detectors` on the poisoned rows of `poisoned` (rows with δ ≠ 0, and those

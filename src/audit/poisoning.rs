@@ -170,6 +170,15 @@ fn adaptive_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Po
                 .map_or("none".into(), |l| format!("{l:.3e}"))
         );
     }
+    let class = if a.under_limit {
+        Value::Null
+    } else {
+        let (info, line) = adaptive::describe_in_class(ds, &spec.budget, a)?;
+        if progress {
+            eprintln!("{line}");
+        }
+        info
+    };
     let mut out = o2op_poison(ds, spec, &stealth, progress)?;
     let plain = if a.compare {
         let mut p = o2op_poison(ds, spec, &Stealth::None, progress)?.objective;
@@ -224,6 +233,7 @@ fn adaptive_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Po
         m.insert("variant".into(), json!(a.variant()));
         m.insert("stealth".into(), json!(stealth));
         m.insert("limit".into(), limit);
+        m.insert("in_class".into(), class);
         m.insert(
             "surrogate_f".into(),
             json!({

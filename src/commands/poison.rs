@@ -1,6 +1,7 @@
 //! `poison`: write a poisoned dataset and its truth sidecar.
 
 use anyhow::{Context, Result};
+use o2o_attacks::adaptive::InClassShape;
 use o2o_attacks::budget::Budget;
 use o2o_attacks::o2op::O2opConfig;
 use o2o_datasets::read_parquet;
@@ -8,7 +9,7 @@ use o2o_datasets::truth::truth_path;
 use o2o_rl::env::EnvSpec;
 use o2o_rl::train::{OfflineAlgo, Preset, TrainConfig};
 
-use crate::args::{AttackName, PoisonArgs};
+use crate::args::{AttackName, PoisonArgs, RegionName, feature_set};
 use crate::audit::adaptive::AdaptiveSpec;
 use crate::audit::config::{o2op_preset, overlay, parquet_source, recorded_env};
 use crate::audit::poisoning::{PoisonSpec, generate, write_outputs};
@@ -84,12 +85,24 @@ pub fn run(a: PoisonArgs, command_line: &[String]) -> Result<u8> {
         // The victim's own CQL and schedule (`train --preset`), attacked while it trains.
         TrainConfig::preset_for(preset, algo, !ds.meta().action_space.is_discrete())
     });
+    let in_class_flags = !a.in_class_features.is_empty() || a.in_class_region != RegionName::All;
+    if in_class_flags && (a.attack != AttackName::O2opAdaptive || a.under_limit) {
+        return Err(UsageError(
+            "--in-class-features and --in-class-region are for the in-class --attack o2op-adaptive (without --under-limit)".into(),
+        )
+        .into());
+    }
     let adaptive = match (a.attack, a.evade.is_empty() && !a.under_limit) {
         (AttackName::O2opAdaptive, _) => {
             let spec = AdaptiveSpec {
                 evade: a.evade.iter().map(|&d| d.into()).collect(),
                 under_limit: a.under_limit,
                 mode: a.budget_mode.into(),
+                in_class: InClassShape {
+                    features: feature_set(&a.in_class_features),
+                    region: a.in_class_region.into(),
+                    smooth: None,
+                },
                 target_recall: 0.1,
                 compare: true,
             };

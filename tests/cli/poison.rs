@@ -420,6 +420,35 @@ fn o2op_adaptive_refuses_what_it_cannot_do_with_exit_2() {
             ],
             "ratio 1.0",
         ),
+        (
+            vec!["--attack", "o2op", "--in-class-region", "terminal"],
+            "are for the in-class --attack o2op-adaptive",
+        ),
+        (
+            vec![
+                "--attack",
+                "o2op-adaptive",
+                "--evade",
+                "model",
+                "--under-limit",
+                "--in-class-features",
+                "action",
+            ],
+            "are for the in-class --attack o2op-adaptive",
+        ),
+        (
+            vec![
+                "--attack",
+                "o2op-adaptive",
+                "--evade",
+                "model",
+                "--in-class-region",
+                "terminal",
+                "--in-class-features",
+                "action",
+            ],
+            "does not apply",
+        ),
     ] {
         let mut a = vec![
             "poison",

@@ -443,6 +443,7 @@ fn adaptive_spec(
         evade,
         under_limit: a.under_limit,
         mode: a.budget_mode.unwrap_or(super::BudgetMode::Project),
+        in_class: Default::default(),
         target_recall: 0.1,
         compare: false,
     };
