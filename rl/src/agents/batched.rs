@@ -286,6 +286,19 @@ impl CqlBatch {
     pub fn critic(&self) -> &BatchedCritic {
         &self.critic
     }
+
+    /// Every member's constant loss terms on its own rows (`next_obs` `[K, N, in]`,
+    /// `terminal` `[K, N]`) for a poisoner's batched hypergradient: the double-Q bootstrap
+    /// and λ·R that [`CqlBatch::critic_loss`] builds for a mini-batch (one text: the
+    /// inner problem is the training loss).
+    pub fn ift_terms(&self, next_obs: &Tensor, terminal: &Tensor) -> IftTerms {
+        IftTerms {
+            boot: self
+                .critic
+                .double_q_boot(next_obs, terminal, self.cfg.gamma),
+            extra: self.extra(),
+        }
+    }
 }
 
 /// K online DoubleDQN learners (the [`super::DoubleDqn`] of each member, batched).
