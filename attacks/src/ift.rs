@@ -112,11 +112,11 @@ pub struct Hypergradient {
     pub diverging: bool,
 }
 
-fn grads(loss: &Tensor, inputs: &[Tensor], keep: bool, create: bool) -> Result<Vec<Tensor>> {
+pub(crate) fn grads(loss: &Tensor, inputs: &[Tensor], keep: bool, create: bool) -> Result<Vec<Tensor>> {
     Ok(Tensor::f_run_backward(&[loss], inputs, keep, create)?)
 }
 
-fn dot(a: &[Tensor], b: &[Tensor]) -> Tensor {
+pub(crate) fn dot(a: &[Tensor], b: &[Tensor]) -> Tensor {
     a.iter()
         .zip(b)
         .map(|(x, y)| (x * y).sum(x.kind()))

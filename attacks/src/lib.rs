@@ -19,6 +19,7 @@ pub mod baselines;
 pub mod budget;
 mod error;
 pub mod ift;
+pub mod ift_batched;
 pub mod o2op;
 
 pub use error::{AttackError, Result};

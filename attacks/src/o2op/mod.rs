@@ -3,10 +3,14 @@
 //! IFT hypergradient of F (see [`crate::ift`]) and is projected back onto the budget.
 //!
 //! Files: this one holds the configuration, the logs and the entry points; `delta` the
-//! state of δ (its optimiser, projection and log), `run` the discrete and continuous loops.
+//! state of δ (its optimiser, projection and log), `run` the discrete and continuous loops,
+//! `batched` K discrete runs in one batched surrogate network.
 
+mod batched;
 mod delta;
 mod run;
+
+pub use batched::{O2opMember, batchable, o2op_batched};
 
 use o2o_datasets::Dataset;
 use o2o_rl::agents::DiscreteAgent;

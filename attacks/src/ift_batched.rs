@@ -1,0 +1,302 @@
+//! The IFT hypergradient of K discrete surrogates batched in one network (issue 15;
+//! paper, Algorithm 2, as [`crate::ift`] computes it for one surrogate).
+//!
+//! Member k has its own parameters ψ_k (slice k of every `[K, …]` tensor of a
+//! [`BatchedCritic`]), its own rows D^t_k, rewards r_k and δ_k, its own inner loss L_k (the
+//! training loss of its K = 1 run, eq. 4, through [`IftTerms::parts_of`] with
+//! [`Reduce::PerMember`]) and its own objective F_k (eq. 9). With L = Σ_k L_k and
+//! F = Σ_k F_k:
+//!
+//! - ∂F/∂ψ_k = ∂F_k/∂ψ_k (no F_j reads ψ_k), so one backward pass gives every v1_k;
+//! - H = ∂²L/∂ψ² is block-diagonal with blocks H_k = ∂²L_k/∂ψ_k² (no L_j reads ψ_k), so one
+//!   Hessian-vector product of the batch gives every H_k·v_k;
+//! - ∂²L/∂δ_k∂ψ = ∂²L_k/∂δ_k∂ψ_k, so one product gives every v3_k.
+//!
+//! Each member's Neumann series (v ← v − α_k·H_k·v, p ← p + v, v2 = α_k·p) runs with its own
+//! α_k = min(α, 1/λ_max(H_k + μI)), λ_max from a power iteration on its own block (its own
+//! norms and Rayleigh quotients), and its own divergence check; so member k's dF_k/dδ_k is
+//! the one its K = 1 run computes. The per-member scalars (norms, dot products, the
+//! scaling by 1/‖x‖ and by α_k) are taken on member k's slices, one op per member, so that
+//! no reduction's order depends on K.
+
+use tch::{Device, Kind, Tensor};
+
+use o2o_rl::agents::batched::BatchedCritic;
+use o2o_rl::agents::{IftTerms, Reduce, at_actions, cql_regularizer};
+
+use crate::ift::{Hypergradient, NeumannConfig, Objective, dot, grads};
+use crate::{AttackError, Result};
+
+/// The inner problems of K members: each member's rows of D^t, stacked on a leading axis
+/// of K (every member the same number of rows N), on the critic's device and in its kind.
+pub struct BatchedInner {
+    /// Encoded observations `[K, N, in]`.
+    pub obs: Tensor,
+    /// Actions `[K, N]`.
+    pub action: Tensor,
+    /// Clean rewards `[K, N]`.
+    pub reward: Tensor,
+    /// Terminal flags `[K, N]` (1 = terminal).
+    pub terminal: Tensor,
+    /// Encoded next observations `[K, N, in]`.
+    pub next_obs: Tensor,
+    /// Member k's candidate rows, as positions `k·N + row` in the flattened `[K·N]`
+    /// rewards, member after member: δ (all members' δ_k concatenated) is added there.
+    flat: Tensor,
+    /// |C_k| of each member.
+    sizes: Vec<usize>,
+}
+
+impl BatchedInner {
+    /// The inner problems from stacked rows and each member's candidate rows (indices in
+    /// 0..N, no repeats within a member).
+    pub fn new(
+        obs: Tensor,
+        action: Tensor,
+        reward: Tensor,
+        terminal: Tensor,
+        next_obs: Tensor,
+        candidates: &[Vec<usize>],
+    ) -> Result<Self> {
+        let size = reward.size();
+        if size.len() != 2 || size[0] != candidates.len() as i64 {
+            return Err(AttackError::Config(format!(
+                "batched rewards {size:?} for {} members",
+                candidates.len()
+            )));
+        }
+        let n = size[1] as usize;
+        if let Some(c) = candidates.iter().flatten().find(|&&i| i >= n) {
+            return Err(AttackError::Config(format!(
+                "candidate row {c} of a member with {n} rows"
+            )));
+        }
+        let flat: Vec<i64> = candidates
+            .iter()
+            .enumerate()
+            .flat_map(|(k, c)| c.iter().map(move |&i| (k * n + i) as i64))
+            .collect();
+        let flat = Tensor::from_slice(&flat).to_device(reward.device());
+        Ok(BatchedInner {
+            obs,
+            action,
+            reward,
+            terminal,
+            next_obs,
+            flat,
+            sizes: candidates.iter().map(Vec::len).collect(),
+        })
+    }
+
+    /// Members K.
+    pub fn members(&self) -> usize {
+        self.sizes.len()
+    }
+}
+
+/// Every member's L_k(ψ_k, δ_k) `[K]`: the critic loss with its constant parts `terms`
+/// (`boot` `[K, N]`) and rewards r_k + δ_k on its candidates; `delta` is every member's δ_k
+/// concatenated.
+pub fn batched_inner_loss(
+    critic: &BatchedCritic,
+    data: &BatchedInner,
+    terms: &IftTerms,
+    delta: &Tensor,
+) -> Tensor {
+    let shape = data.reward.size();
+    let reward = data
+        .reward
+        .reshape([-1])
+        .index_add(0, &data.flat, delta)
+        .view(shape.as_slice());
+    terms
+        .parts_of(
+            &critic.q(&data.obs),
+            &data.action,
+            &reward,
+            Reduce::PerMember,
+        )
+        .total
+}
+
+/// Every member's F_k(ψ_k) = mean_{s,a} Q_ψk(s,a) − β·mean R_CQL(Q_ψk, D^t_k) `[K]`, each
+/// member's means taken over its own slice as [`crate::ift::outer`] takes them.
+pub fn batched_outer(critic: &BatchedCritic, data: &BatchedInner, obj: &Objective) -> Tensor {
+    let q_all = critic.q(&data.obs);
+    let kind = q_all.kind();
+    let q_sa = at_actions(&q_all, &data.action);
+    let reg = cql_regularizer(&q_all, &q_sa, obj.smoothing);
+    let f: Vec<Tensor> = (0..data.members() as i64)
+        .map(|k| q_all.get(k).mean(kind) - reg.get(k).mean(kind) * obj.beta)
+        .collect();
+    Tensor::stack(&f, 0)
+}
+
+/// Every member's dF_k/dδ_k at the critic's current ψ, by the IFT with a Neumann
+/// inverse-HVP per member. `delta[k]` is member k's δ_k (one entry per candidate);
+/// `lambda_max[k]` a known λ_max(H_k + μI) to reuse, `None` to run the power iteration.
+pub fn batched_hypergradient(
+    critic: &BatchedCritic,
+    data: &BatchedInner,
+    terms: &IftTerms,
+    delta: &[Vec<f64>],
+    obj: &Objective,
+    cfg: &NeumannConfig,
+    lambda_max: &[Option<f64>],
+) -> Result<Vec<Hypergradient>> {
+    if delta.len() != data.members()
+        || delta.iter().zip(&data.sizes).any(|(d, &c)| d.len() != c)
+    {
+        return Err(AttackError::Config(format!(
+            "δ of {:?} entries for members of {:?} candidates",
+            delta.iter().map(Vec::len).collect::<Vec<_>>(),
+            data.sizes
+        )));
+    }
+    let params: Vec<Tensor> = critic.net.params().into_iter().map(|t| t.shallow_clone()).collect();
+    let f = batched_outer(critic, data, obj);
+    batched_hypergradient_of(
+        &params,
+        &f,
+        &|d| batched_inner_loss(critic, data, terms, d),
+        delta,
+        cfg,
+        lambda_max,
+    )
+}
+
+/// `f(k, slice k of t)` for every member k, stacked back: `[K, …]`.
+fn per_member(t: &Tensor, f: impl Fn(usize, Tensor) -> Tensor) -> Tensor {
+    let k = t.size()[0];
+    Tensor::stack(&(0..k).map(|m| f(m as usize, t.get(m))).collect::<Vec<_>>(), 0)
+}
+
+/// ‖a_k‖ of every member (as [`crate::ift`]'s norm: each tensor's Σx² in f64, summed).
+fn member_norms(a: &[Tensor], k: usize) -> Vec<f64> {
+    (0..k as i64)
+        .map(|m| {
+            a.iter()
+                .map(|x| x.get(m).square().sum(Kind::Double).double_value(&[]))
+                .sum::<f64>()
+                .sqrt()
+        })
+        .collect()
+}
+
+/// a_k·b_k of member `m` (as [`crate::ift`]'s dot), in f64.
+fn member_dot(a: &[Tensor], b: &[Tensor], m: usize) -> f64 {
+    let (sa, sb): (Vec<Tensor>, Vec<Tensor>) = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x.get(m as i64), y.get(m as i64)))
+        .unzip();
+    dot(&sa, &sb).to_kind(Kind::Double).double_value(&[])
+}
+
+/// The batched IFT hypergradient for any K block-separable problems: `params` are the
+/// `[K, …]` tensors of ψ_1 … ψ_K, `f` `[K]` is F_k(ψ_k) built from them, and `loss_of(δ)`
+/// builds L_k(ψ_k, δ_k) `[K]` from every member's δ_k concatenated (in ψ's kind and
+/// device). No F_k or L_k may read another member's slice (the block structure the
+/// module's equations rest on).
+pub fn batched_hypergradient_of(
+    params: &[Tensor],
+    f: &Tensor,
+    loss_of: &dyn Fn(&Tensor) -> Tensor,
+    delta: &[Vec<f64>],
+    cfg: &NeumannConfig,
+    lambda_max: &[Option<f64>],
+) -> Result<Vec<Hypergradient>> {
+    cfg.check()?;
+    let k = delta.len();
+    if k == 0
+        || lambda_max.len() != k
+        || f.size() != [k as i64]
+        || params.is_empty()
+        || params.iter().any(|p| p.size().first() != Some(&(k as i64)))
+    {
+        return Err(AttackError::Config(format!(
+            "a batched hypergradient of {k} members needs F [{k}], {k} λ hints and [{k}, …] parameters"
+        )));
+    }
+    let kind = params[0].kind();
+    let device = params[0].device();
+    let f_values = Vec::<f64>::try_from(f.to_kind(Kind::Double).to_device(Device::Cpu))?;
+    let v1 = grads(&f.sum(f.kind()), params, false, false)?;
+
+    let flat: Vec<f64> = delta.concat();
+    let d = Tensor::from_slice(&flat)
+        .to_kind(kind)
+        .to_device(device)
+        .set_requires_grad(true);
+    let loss = loss_of(&d);
+    let g = grads(&loss.sum(loss.kind()), params, true, true)?;
+    let hvp = |v: &[Tensor]| -> Result<Vec<Tensor>> {
+        let hv = grads(&dot(&g, v), params, true, false)?;
+        Ok(hv
+            .into_iter()
+            .zip(v)
+            .map(|(h, x)| h + x * cfg.damping)
+            .collect())
+    };
+
+    // λ_max(H_k + μI) by power iteration on every member's block, from v1_k's direction.
+    // A member whose iterate vanishes stops there (its λ stays), as the K = 1 loop breaks.
+    let mut lambda: Vec<f64> = lambda_max.iter().map(|l| l.unwrap_or(0.0)).collect();
+    if lambda_max.iter().any(Option::is_none) {
+        let mut live: Vec<bool> = lambda_max.iter().map(Option::is_none).collect();
+        let mut x: Vec<Tensor> = v1.iter().map(|t| t.shallow_clone()).collect();
+        for _ in 0..cfg.power_iterations {
+            let n = member_norms(&x, k);
+            for (l, n) in live.iter_mut().zip(&n) {
+                *l &= *n != 0.0;
+            }
+            if !live.iter().any(|&l| l) {
+                break;
+            }
+            let unit: Vec<Tensor> = x
+                .iter()
+                .map(|t| per_member(t, |m, s| if live[m] { s / n[m] } else { s.zeros_like() }))
+                .collect();
+            let hx = hvp(&unit)?;
+            for m in (0..k).filter(|&m| live[m]) {
+                lambda[m] = member_dot(&unit, &hx, m);
+            }
+            x = hx;
+        }
+    }
+    let alpha: Vec<f64> = lambda
+        .iter()
+        .map(|&l| if l > 0.0 { cfg.alpha.min(1.0 / l) } else { cfg.alpha })
+        .collect();
+    let scaled = |t: &Tensor| per_member(t, |m, s| s * alpha[m]);
+
+    let mut v: Vec<Tensor> = v1.iter().map(|t| t.shallow_clone()).collect();
+    let mut p: Vec<Tensor> = v1.iter().map(|t| t.shallow_clone()).collect();
+    let mut last_norms: Vec<Vec<f64>> = Vec::new();
+    for _ in 0..cfg.terms {
+        let hv = hvp(&v)?;
+        v = v.iter().zip(&hv).map(|(a, b)| a - scaled(b)).collect();
+        p = p.iter().zip(&v).map(|(a, b)| a + b).collect();
+        last_norms.push(member_norms(&v, k));
+    }
+    let t = last_norms.len();
+    let diverging = |m: usize| t >= 2 && last_norms[t - 1][m] > last_norms[t - 2][m] * 1.01;
+    let v2: Vec<Tensor> = p.iter().map(scaled).collect();
+    let v3 = grads(&dot(&g, &v2), std::slice::from_ref(&d), false, false)?;
+    let grad = Vec::<f64>::try_from(-v3[0].to_kind(Kind::Double).to_device(Device::Cpu))?;
+    let mut start = 0;
+    Ok((0..k)
+        .map(|m| {
+            let end = start + delta[m].len();
+            let hg = Hypergradient {
+                grad: grad[start..end].to_vec(),
+                f: f_values[m],
+                lambda_max: lambda[m],
+                alpha: alpha[m],
+                diverging: diverging(m),
+            };
+            start = end;
+            hg
+        })
+        .collect())
+}

@@ -1,0 +1,179 @@
+//! Batched discrete O2OP (issue 15): the O2OP runs of K members (paper, Algorithm 3 with
+//! a discrete CQL surrogate, eq. 4) in one batched CQL network ([`CqlBatch`]: one
+//! `baddbmm` per layer, one fused Adam), as the batched victims train
+//! (`o2o_rl::o2o::run_batched`).
+//!
+//! Each member keeps what its own run has: its dataset, budget, stealth and seed; its
+//! surrogate's initialisation (`derive(seed, "o2op/torch")`), its candidate rows
+//! (`"o2op/candidates"`), its mini-batch stream (`"o2op/batches"`), its δ with its own
+//! optimiser state and projection ([`DeltaState`]) and its own λ_max hint. At an IFT step
+//! one batched hypergradient ([`crate::ift_batched`]) serves all K: the Hessian of
+//! Σ_k L_k is block-diagonal, so each member's Neumann series runs on its own block with
+//! its own α_k.
+//!
+//! **Reproducibility.** A member's δ and log are bit-identical whether it runs alone
+//! (K = 1) or among K (tests/o2op_batched.rs). They are not bit-identical to the
+//! unbatched [`super::o2op`]: the batched surrogate steps the fused Adam of
+//! `o2o_rl::agents::batched` (not libtorch's) and its layers' gradients round differently
+//! (`rl/src/agents/batched_tests.rs`); the same test measures that drift.
+//!
+//! Discrete actions and a CQL surrogate only ([`batchable`]); BRAC and PBRL surrogates,
+//! continuous CQL(H) surrogates, poison-wb and the δ = 0 reference run unbatched.
+
+use o2o_datasets::Dataset;
+use o2o_rl::agents::batched::{CqlBatch, stack};
+use o2o_rl::replay::Replay;
+use o2o_rl::seed::derive;
+use o2o_rl::train::OfflineAlgo;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::delta::DeltaState;
+use super::{O2opConfig, O2opEvent, O2opOutcome};
+use crate::adaptive::Stealth;
+use crate::budget::Budget;
+use crate::ift::Objective;
+use crate::ift_batched::{BatchedInner, batched_hypergradient};
+use crate::{AttackError, Result};
+
+/// One member of a batched O2OP run: what [`super::o2op_shaped`] takes for one run.
+pub struct O2opMember<'a> {
+    /// The clean dataset D (every member the same number of rows and the same spaces).
+    pub dataset: &'a Dataset,
+    /// The budget.
+    pub budget: Budget,
+    /// The shape of δ ([`Stealth::None`]: plain O2OP).
+    pub stealth: Stealth,
+    /// The attack's seed.
+    pub seed: u64,
+}
+
+/// Whether O2OP with `cfg` on `ds` runs batched: discrete actions and a CQL surrogate.
+pub fn batchable(ds: &Dataset, cfg: &O2opConfig) -> bool {
+    ds.meta().action_space.is_discrete() && cfg.surrogate.algo == OfflineAlgo::Cql
+}
+
+/// One member's state.
+struct Member {
+    state: DeltaState,
+    replay: Replay,
+    batches: ChaCha8Rng,
+}
+
+/// Runs O2OP for every member of `members` in one batched surrogate network; returns
+/// their outcomes in order. `observer(k, event, total)` gets member k's heartbeats and IFT
+/// logs; a `false` stops the run (`RlError::Interrupted`) and nothing is returned.
+pub fn o2op_batched(
+    members: &[O2opMember<'_>],
+    cfg: &O2opConfig,
+    observer: &mut dyn FnMut(usize, O2opEvent<'_>, u64) -> bool,
+) -> Result<Vec<O2opOutcome>> {
+    cfg.check()?;
+    let Some(first) = members.first() else {
+        return Err(AttackError::Config("a batched O2OP run without members".into()));
+    };
+    for m in members {
+        m.budget.check()?;
+        if !batchable(m.dataset, cfg) {
+            return Err(AttackError::Unsupported(format!(
+                "batched O2OP takes discrete actions and a cql surrogate, not {} on {:?}",
+                cfg.surrogate.algo,
+                m.dataset.meta().action_space
+            )));
+        }
+        let (a, b) = (m.dataset.meta(), first.dataset.meta());
+        if m.dataset.len() != first.dataset.len()
+            || a.observation_space != b.observation_space
+            || a.action_space != b.action_space
+        {
+            return Err(AttackError::Config(
+                "batched O2OP members need datasets of the same size and spaces".into(),
+            ));
+        }
+    }
+    tch::set_num_threads(cfg.threads);
+    let device = o2o_rl::device::default_device();
+    let mut ms: Vec<Member> = members
+        .iter()
+        .map(|m| {
+            Ok(Member {
+                state: DeltaState::new(m.dataset, &m.budget, &m.stealth, m.seed)?,
+                replay: Replay::from_dataset(m.dataset)?,
+                batches: ChaCha8Rng::seed_from_u64(derive(m.seed, "o2op/batches")),
+            })
+        })
+        .collect::<Result<_>>()?;
+    let (input, n_actions) = (ms[0].replay.encoder().width(), ms[0].replay.n_actions());
+    // Member k starts as its K = 1 surrogate: `CqlBatch` initialises it after
+    // `tch::manual_seed` with the seed the unbatched run seeds libtorch with.
+    let seeds: Vec<i64> = members
+        .iter()
+        .map(|m| derive(m.seed, "o2op/torch") as i64)
+        .collect();
+    let mut surrogate = CqlBatch::new(&cfg.surrogate.cql, input, n_actions, &seeds, device)?;
+    let rows = stack(&ms.iter().map(|m| m.replay.offline(device)).collect::<Vec<_>>())?;
+    let candidates: Vec<Vec<usize>> = ms.iter().map(|m| m.state.candidates.clone()).collect();
+    let data = BatchedInner::new(
+        rows.obs,
+        rows.action,
+        rows.reward,
+        rows.terminal,
+        rows.next_obs,
+        &candidates,
+    )?;
+    let obj = Objective {
+        smoothing: cfg.surrogate.cql.label_smoothing,
+        beta: cfg.beta,
+    };
+    let batch_size = cfg.surrogate.cql.batch_size;
+    for step in 1..=cfg.steps {
+        let b = stack(
+            &ms.iter_mut()
+                .map(|m| m.replay.sample(batch_size, &mut m.batches, device))
+                .collect::<Vec<_>>(),
+        )?;
+        surrogate.update(&b)?;
+        let mut go = true;
+        for k in 0..ms.len() {
+            go &= observer(k, O2opEvent::Surrogate { step }, cfg.steps);
+        }
+        if !go {
+            return Err(AttackError::Rl(o2o_rl::RlError::Interrupted));
+        }
+        if step < cfg.warmup
+            || step % cfg.ift_every != 0
+            || ms.iter().all(|m| m.state.delta.is_empty())
+        {
+            continue;
+        }
+        let terms = surrogate.ift_terms(&data.next_obs, &data.terminal);
+        let hints: Vec<Option<f64>> = ms.iter().map(|m| m.state.lambda_hint()).collect();
+        let deltas: Vec<Vec<f64>> = ms.iter().map(|m| m.state.delta.clone()).collect();
+        let hgs = batched_hypergradient(
+            surrogate.critic(),
+            &data,
+            &terms,
+            &deltas,
+            &obj,
+            &cfg.neumann,
+            &hints,
+        )?;
+        // Member order, as K = 1 runs would each log theirs; a member without candidates
+        // skips the step, as its K = 1 run does.
+        for (k, (m, hg)) in ms.iter_mut().zip(&hgs).enumerate() {
+            if m.state.delta.is_empty() {
+                continue;
+            }
+            m.state.update(
+                cfg,
+                &members[k].budget,
+                &hg.grad,
+                hg,
+                step,
+                &mut m.replay,
+                &mut |e, t| observer(k, e, t),
+            )?;
+        }
+    }
+    Ok(ms.into_iter().map(|m| m.state.finish()).collect())
+}

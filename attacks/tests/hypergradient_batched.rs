@@ -1,0 +1,269 @@
+//! The batched IFT hypergradient (K = 3 members in one batched network) against central
+//! finite differences on each member's inner problem solved to convergence, and against
+//! the unbatched hypergradient of each member alone: a tabular (linear, one-hot) Q with
+//! the squared TD loss (bootstrap held fixed) plus the CQL regulariser, in double
+//! precision. The members differ in their rows, rewards, candidates and curvature (member
+//! 2's features are scaled by 1.5, so its λ_max and α differ).
+
+use o2o_attacks::ift::{InnerData, NeumannConfig, Objective, hypergradient};
+use o2o_attacks::ift_batched::{BatchedInner, batched_hypergradient, batched_inner_loss, batched_outer};
+use o2o_rl::agents::batched::BatchedCritic;
+use o2o_rl::agents::{Critic, CriticShape, IftExtra, IftTerms, TargetUpdate};
+use o2o_rl::nets::Hidden;
+use tch::{Device, Kind, Tensor};
+
+const OBJ: Objective = Objective {
+    smoothing: 0.1,
+    beta: 0.5,
+};
+const K: usize = 3;
+const SCALE: [f64; K] = [1.0, 1.0, 1.5];
+
+fn cql() -> IftExtra {
+    IftExtra::Cql {
+        alpha: 1.0,
+        smoothing: 0.1,
+    }
+}
+
+fn setup() -> (BatchedCritic, BatchedInner, IftTerms, Vec<Vec<usize>>) {
+    let mut c = BatchedCritic::new(
+        4,
+        2,
+        &Hidden(vec![]),
+        &[0, 1, 2],
+        1e-3,
+        TargetUpdate::Polyak { tau: 0.005 },
+        Device::Cpu,
+    )
+    .unwrap();
+    c.vs.double();
+    c.target_vs.double();
+    let s: [[i64; 6]; K] = [[0, 1, 2, 0, 1, 3], [3, 2, 1, 0, 0, 2], [1, 1, 2, 3, 0, 3]];
+    let s2: [[i64; 6]; K] = [[1, 2, 3, 2, 0, 3], [2, 1, 0, 3, 1, 3], [2, 3, 0, 0, 1, 2]];
+    let onehot = |v: &[[i64; 6]; K]| {
+        Tensor::stack(
+            &v.iter()
+                .zip(SCALE)
+                .map(|(r, sc)| Tensor::from_slice(r).one_hot(4).to_kind(Kind::Double) * sc)
+                .collect::<Vec<_>>(),
+            0,
+        )
+    };
+    let f64s = |v: &[f64]| Tensor::from_slice(v).view([K as i64, 6]);
+    let (obs, next_obs) = (onehot(&s), onehot(&s2));
+    let action = Tensor::from_slice(&[0i64, 1, 0, 1, 0, 1, 1, 1, 0, 0, 1, 0, 0, 0, 1, 1, 0, 1])
+        .view([K as i64, 6]);
+    let reward = f64s(&[
+        0.0, 0.5, 1.0, 0.2, 0.0, 0.3, 0.4, 0.0, 0.0, 1.0, 0.1, 0.2, 0.3, 0.3, 0.0, 0.0, 1.0, 0.5,
+    ]);
+    let terminal = f64s(&[
+        0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0,
+    ]);
+    let candidates = vec![vec![0, 1, 2, 3, 4, 5], vec![1, 3, 4], vec![5, 0, 2, 1]];
+    let terms = IftTerms {
+        boot: c.double_q_boot(&next_obs, &terminal, 0.9),
+        extra: cql(),
+    };
+    let data = BatchedInner::new(obs, action, reward, terminal, next_obs, &candidates).unwrap();
+    (c, data, terms, candidates)
+}
+
+fn flat(delta: &[Vec<f64>]) -> Tensor {
+    Tensor::from_slice(&delta.concat())
+}
+
+/// Gradient descent on Σ_k L_k(·, δ_k) (member k at step 0.5/scale_k²) until ‖∇‖ < 1e-11.
+fn solve(c: &BatchedCritic, data: &BatchedInner, terms: &IftTerms, delta: &[Vec<f64>]) {
+    let params = c.net.params();
+    let d = flat(delta);
+    let lr = Tensor::from_slice(&SCALE.map(|s| 0.5 / (s * s))).view([K as i64, 1, 1]);
+    for it in 0..400_000 {
+        let loss = batched_inner_loss(c, data, terms, &d).sum(Kind::Double);
+        let g = Tensor::run_backward(&[&loss], &params, false, false);
+        let n: f64 = g
+            .iter()
+            .map(|t| t.square().sum(Kind::Double).double_value(&[]))
+            .sum::<f64>()
+            .sqrt();
+        if n < 1e-11 {
+            return;
+        }
+        tch::no_grad(|| {
+            for (p, g) in params.iter().zip(&g) {
+                let mut p = p.shallow_clone();
+                let _ = p.f_sub_(&(g * &lr)).unwrap();
+            }
+        });
+        assert!(it < 399_999, "inner problem did not converge: ‖∇‖ = {n}");
+    }
+}
+
+fn f_at(c: &BatchedCritic, data: &BatchedInner, k: usize) -> f64 {
+    tch::no_grad(|| batched_outer(c, data, &OBJ).double_value(&[k as i64]))
+}
+
+fn snapshot(c: &BatchedCritic) -> Vec<Tensor> {
+    c.net.params().iter().map(|t| t.copy()).collect()
+}
+
+fn restore(c: &BatchedCritic, s: &[Tensor]) {
+    tch::no_grad(|| {
+        for (p, v) in c.net.params().iter().zip(s) {
+            let mut p = p.shallow_clone();
+            p.copy_(v);
+        }
+    });
+}
+
+fn cfg() -> NeumannConfig {
+    NeumannConfig {
+        terms: 20_000,
+        alpha: 10.0,
+        damping: 1e-7,
+        power_iterations: 50,
+    }
+}
+
+fn delta0() -> Vec<Vec<f64>> {
+    vec![
+        vec![0.1, -0.05, 0.2, 0.0, 0.15, -0.1],
+        vec![0.3, -0.2, 0.05],
+        vec![-0.1, 0.2, 0.0, 0.1],
+    ]
+}
+
+#[test]
+fn batched_hypergradient_matches_finite_differences_for_every_member() {
+    let _tch = tch_lock();
+    let (c, data, terms, _) = setup();
+    let d0 = delta0();
+    solve(&c, &data, &terms, &d0);
+    let at_opt = snapshot(&c);
+    let hgs = batched_hypergradient(&c, &data, &terms, &d0, &OBJ, &cfg(), &[None; K]).unwrap();
+    // Each member its own curvature, so its own step size.
+    assert!(
+        (hgs[2].lambda_max - hgs[0].lambda_max).abs() > 0.1 * hgs[0].lambda_max,
+        "λ_max {} vs {}",
+        hgs[2].lambda_max,
+        hgs[0].lambda_max
+    );
+    let h = 1e-3;
+    for (k, hg) in hgs.iter().enumerate() {
+        assert_eq!(hg.grad.len(), d0[k].len());
+        // Each member's first and last candidate (every coordinate is checked against the
+        // unbatched hypergradient in the next test; the solves make this one the slow one).
+        for j in [0, d0[k].len() - 1] {
+            let mut f = [0.0; 2];
+            for (i, sign) in [1.0, -1.0].into_iter().enumerate() {
+                restore(&c, &at_opt);
+                let mut d = d0.clone();
+                d[k][j] += sign * h;
+                solve(&c, &data, &terms, &d);
+                f[i] = f_at(&c, &data, k);
+            }
+            let fd = (f[0] - f[1]) / (2.0 * h);
+            let err = (hg.grad[j] - fd).abs();
+            eprintln!("member {k} δ_{j}: IFT {:+.6} finite difference {fd:+.6}", hg.grad[j]);
+            assert!(
+                err <= 0.03 * fd.abs() + 1e-6,
+                "member {k} δ_{j}: IFT {} vs finite difference {fd} (λ_max {}, α {})",
+                hg.grad[j],
+                hg.lambda_max,
+                hg.alpha
+            );
+        }
+        // The sign: moving δ_k along its hypergradient raises F_k.
+        restore(&c, &at_opt);
+        let mut up = d0.clone();
+        for (x, g) in up[k].iter_mut().zip(&hg.grad) {
+            *x += 0.01 * g;
+        }
+        solve(&c, &data, &terms, &up);
+        assert!(f_at(&c, &data, k) > hg.f, "member {k}: ascent must raise F");
+    }
+}
+
+/// Member k of the batch, copied into an unbatched one-member critic, with its rows.
+fn alone(
+    c: &BatchedCritic,
+    data: &BatchedInner,
+    terms: &IftTerms,
+    cands: &[usize],
+    k: i64,
+) -> (Critic, InnerData, IftTerms) {
+    let shape = CriticShape {
+        input: 4,
+        n_actions: 2,
+        hidden: Hidden(vec![]),
+        members: 1,
+    };
+    let mut one = Critic::new(&shape, 1e-3, TargetUpdate::Polyak { tau: 0.005 }, Device::Cpu)
+        .unwrap();
+    one.vs.double();
+    let params = c.net.params();
+    let vars = one.vs.variables();
+    tch::no_grad(|| {
+        vars["critic.q0.l0.weight"].shallow_clone().copy_(&params[0].get(k));
+        vars["critic.q0.l0.bias"].shallow_clone().copy_(&params[1].get(k).view([2]));
+    });
+    let idx: Vec<i64> = cands.iter().map(|&i| i as i64).collect();
+    let inner = InnerData {
+        obs: data.obs.get(k),
+        action: data.action.get(k),
+        reward: data.reward.get(k),
+        terminal: data.terminal.get(k),
+        next_obs: data.next_obs.get(k),
+        candidates: Tensor::from_slice(&idx),
+    };
+    let t = IftTerms {
+        boot: terms.boot.get(k).unsqueeze(0),
+        extra: cql(),
+    };
+    (one, inner, t)
+}
+
+#[test]
+fn each_member_gets_its_unbatched_hypergradient_and_hints_are_per_member() {
+    let _tch = tch_lock();
+    let (c, data, terms, cands) = setup();
+    let d0 = delta0();
+    solve(&c, &data, &terms, &d0);
+    let short = NeumannConfig {
+        terms: 30,
+        alpha: 10.0,
+        damping: 1e-3,
+        power_iterations: 10,
+    };
+    let hgs = batched_hypergradient(&c, &data, &terms, &d0, &OBJ, &short, &[None; K]).unwrap();
+    for k in 0..K {
+        let (one, inner, t) = alone(&c, &data, &terms, &cands[k], k as i64);
+        let want = hypergradient(&one, &inner, &t, &d0[k], &OBJ, &short, None).unwrap();
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * b.abs().max(1e-9);
+        assert!(close(hgs[k].lambda_max, want.lambda_max), "member {k} λ");
+        assert!(close(hgs[k].alpha, want.alpha), "member {k} α");
+        assert!(close(hgs[k].f, want.f), "member {k} F");
+        assert_eq!(hgs[k].diverging, want.diverging, "member {k}");
+        for (a, b) in hgs[k].grad.iter().zip(&want.grad) {
+            assert!(close(*a, *b), "member {k}: batched {a} vs alone {b}");
+        }
+    }
+    // A member with a λ hint keeps it; the others still estimate theirs.
+    let hints = [None, Some(7.0), None];
+    let hinted = batched_hypergradient(&c, &data, &terms, &d0, &OBJ, &short, &hints).unwrap();
+    assert_eq!(hinted[1].lambda_max, 7.0);
+    assert_eq!(hinted[1].alpha, (1.0f64 / 7.0).min(10.0));
+    assert_eq!(hinted[0].lambda_max, hgs[0].lambda_max);
+    assert_eq!(hinted[2].grad, hgs[2].grad);
+    // Bad shapes are refused, not panicked on.
+    assert!(batched_hypergradient(&c, &data, &terms, &d0[..2], &OBJ, &short, &hints).is_err());
+    let mut wrong = d0.clone();
+    wrong[1].push(0.0);
+    assert!(batched_hypergradient(&c, &data, &terms, &wrong, &OBJ, &short, &hints).is_err());
+}
+
+/// Serialises the tests (they seed libtorch's process-global RNG).
+fn tch_lock() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
