@@ -35,6 +35,10 @@ use super::job::{run_cell, run_poison};
 #[cfg(feature = "train")]
 pub use super::plan::{MAX_BATCH, MEMBER_BYTES, default_batch, pending};
 #[cfg(feature = "train")]
+use super::poison_batch::run_poison_batch;
+#[cfg(feature = "train")]
+pub use super::poison_batch::batch_poisons;
+#[cfg(feature = "train")]
 use crate::audit::config::{provenance, recorded_env};
 #[cfg(feature = "train")]
 use crate::exit::UsageError;
@@ -60,6 +64,8 @@ pub struct Cell {
 pub enum Job {
     /// Generate `poisons/KEY.parquet`.
     Poison(String),
+    /// Generate these poisons in one batched surrogate network (`o2op_batched`).
+    Poisons(Vec<String>),
     /// Run a cell.
     Cell(String),
     /// Run these cells as one batched job (`o2o::run_batched`).
@@ -67,32 +73,43 @@ pub enum Job {
 }
 
 impl Job {
-    /// `poison:KEY`, `cell:ID` or `batch:ID,ID,…` (the hidden `--job` flag's value).
+    /// `poison:KEY`, `poisons:KEY,KEY,…`, `cell:ID` or `batch:ID,ID,…` (the hidden `--job`
+    /// flag's value).
     pub fn tag(&self) -> String {
         match self {
             Job::Poison(k) => format!("poison:{k}"),
+            Job::Poisons(ks) => format!("poisons:{}", ks.join(",")),
             Job::Cell(c) => format!("cell:{c}"),
             Job::Batch(cs) => format!("batch:{}", cs.join(",")),
         }
     }
-    /// A short name for logs: the tag, or a batch's first cell and its size.
+    /// A short name for logs: the tag, or a batch's first cell (poison) and how many more.
     pub fn name(&self) -> String {
+        let more = |kind: &str, xs: &[String]| {
+            format!(
+                "{kind}-{}+{}",
+                xs.first().map(String::as_str).unwrap_or(""),
+                xs.len().saturating_sub(1)
+            )
+        };
         match self {
-            Job::Batch(cs) => format!(
-                "batch-{}+{}",
-                cs.first().map(String::as_str).unwrap_or(""),
-                cs.len().saturating_sub(1)
-            ),
+            Job::Batch(cs) => more("batch", cs),
+            Job::Poisons(ks) => more("poisons", ks),
             j => j.tag().replace(':', "-"),
         }
     }
     /// Parses [`Job::tag`].
     pub fn parse(s: &str) -> Option<Job> {
+        let list = |xs: &str| -> Option<Vec<String>> {
+            let xs: Vec<String> = xs.split(',').map(String::from).collect();
+            (!xs.iter().any(String::is_empty)).then_some(xs)
+        };
         if let Some(k) = s.strip_prefix("poison:") {
             Some(Job::Poison(k.into()))
+        } else if let Some(ks) = s.strip_prefix("poisons:") {
+            list(ks).map(Job::Poisons)
         } else if let Some(cs) = s.strip_prefix("batch:") {
-            let cs: Vec<String> = cs.split(',').map(String::from).collect();
-            (!cs.iter().any(String::is_empty)).then_some(Job::Batch(cs))
+            list(cs).map(Job::Batch)
         } else {
             s.strip_prefix("cell:").map(|c| Job::Cell(c.into()))
         }
@@ -286,6 +303,19 @@ pub fn run_job(
                 .find(|c| bench.poison_key(c).as_deref() == Some(key.as_str()))
                 .ok_or_else(|| UsageError(format!("no cell uses poison {key}")))?;
             run_poison(bench, res, clean, cell, key, command_line)?
+        }
+        Job::Poisons(keys) => {
+            let members = keys
+                .iter()
+                .map(|key| {
+                    cells
+                        .iter()
+                        .find(|c| bench.poison_key(c).as_deref() == Some(key.as_str()))
+                        .map(|c| (c, key.as_str()))
+                        .ok_or_else(|| UsageError(format!("no cell uses poison {key}")))
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            run_poison_batch(bench, res, clean, &members, command_line)?
         }
         Job::Cell(id) => {
             let cell = cells

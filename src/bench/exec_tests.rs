@@ -43,6 +43,7 @@ fn batches(jobs: &[Job]) -> Vec<Vec<String>> {
             Job::Batch(cs) => cs.clone(),
             Job::Cell(c) => vec![format!("alone:{c}")],
             Job::Poison(p) => vec![format!("poison:{p}")],
+            Job::Poisons(ps) => ps.iter().map(|p| format!("poisons:{p}")).collect(),
         })
         .collect()
 }
@@ -101,4 +102,113 @@ fn batch_tags_round_trip() {
     assert_eq!(j.name(), "batch-a__none__v__s0+1");
     assert_eq!(Job::parse("batch:"), None);
     assert_eq!(Job::parse("batch:a,,b"), None);
+}
+
+/// O2OP at two budgets with one CQL surrogate, O2OP with a BRAC surrogate, and
+/// poison-uniform, over three seeds.
+const POISONS: &str = r#"
+name = "p"
+description = "p"
+env = "FrozenLake-v1:4x4:slippery"
+seeds = [0, 1, 2]
+[dataset.collect]
+episodes = 1
+successful_only = false
+seed = 0
+policy = { name = "optimal" }
+[[victims]]
+name = "cql"
+offline = "cql"
+preset = "quick"
+[[surrogates]]
+name = "s"
+offline = "cql"
+preset = "quick"
+[[surrogates]]
+name = "b"
+offline = "brac"
+preset = "quick"
+[[attacks]]
+attack = "o2op"
+surrogate = "s"
+eps1 = [0.1, 0.2]
+[[attacks]]
+attack = "o2op"
+name = "brac"
+surrogate = "b"
+eps1 = [0.1]
+[[attacks]]
+attack = "uniform"
+eps1 = [0.1]
+"#;
+
+#[test]
+fn o2op_poisons_of_one_cql_surrogate_batch_across_seeds_and_budgets() {
+    let b = Bench::parse(POISONS, Path::new("p.toml")).unwrap();
+    let cells = b.cells();
+    let units = b.units(&cells);
+    let tmp = tempfile::tempdir().unwrap();
+    let res = Results {
+        root: tmp.path().to_path_buf(),
+    };
+    let (poisons, _) = pending(&b, &res, &cells, &units, 4);
+    assert_eq!(poisons.len(), 4 * 3, "four attack arms, three seeds");
+    let cql_keys: Vec<String> = poisons
+        .iter()
+        .filter_map(|j| match j {
+            Job::Poison(k) if k.starts_with("o2op-") => Some(k.clone()),
+            _ => None,
+        })
+        .collect();
+    // Default: the six CQL-surrogate poisons spread over two workers; the BRAC surrogate's
+    // and poison-uniform's stay single jobs, after the batches.
+    let jobs = batch_poisons(&b, poisons.clone(), None, 2);
+    let sizes: Vec<usize> = jobs
+        .iter()
+        .map(|j| match j {
+            Job::Poisons(ks) => ks.len(),
+            _ => 0,
+        })
+        .collect();
+    let batched: Vec<String> = jobs
+        .iter()
+        .flat_map(|j| match j {
+            Job::Poisons(ks) => ks.clone(),
+            _ => vec![],
+        })
+        .collect();
+    let singles = jobs.iter().filter(|j| matches!(j, Job::Poison(_))).count();
+    assert_eq!(batched.len() + singles, 12, "{jobs:?}");
+    assert_eq!(batched.len(), 6, "{jobs:?}");
+    assert_eq!(sizes[..2], [3, 3], "{jobs:?}");
+    assert!(batched.iter().any(|k| k.contains("eps0.2")), "budgets batch together");
+    let mut sorted = batched.clone();
+    sorted.sort();
+    let mut want = cql_keys.clone();
+    want.sort();
+    assert_eq!(sorted, want, "exactly the CQL surrogate's O2OP poisons batch");
+    // --batch caps K (a group of one still runs batched); --jobs 1 takes all six at once.
+    let two = batch_poisons(&b, poisons.clone(), Some(4), 2);
+    assert_eq!(batches(&two)[..2].iter().map(Vec::len).collect::<Vec<_>>(), [4, 2]);
+    let one = batch_poisons(&b, poisons.clone(), Some(1), 2);
+    assert_eq!(one.iter().filter(|j| matches!(j, Job::Poisons(_))).count(), 6);
+    let all = batch_poisons(&b, poisons, None, 1);
+    assert_eq!(batches(&all)[0].len(), 6);
+    // A finished poison is not pending, so no batch holds it (resume reruns the rest).
+    let done = res.poison(&cql_keys[0]);
+    std::fs::create_dir_all(done.parent().unwrap()).unwrap();
+    std::fs::write(&done, b"x").unwrap();
+    let (left, _) = pending(&b, &res, &cells, &units, 4);
+    let again = batch_poisons(&b, left, None, 2);
+    assert!(!batches(&again).iter().flatten().any(|k| k.ends_with(&cql_keys[0])));
+    assert_eq!(batches(&again).iter().flatten().count(), 11);
+}
+
+#[test]
+fn poison_batch_tags_round_trip() {
+    let j = Job::Poisons(vec!["o2op-eps0.1__s0".into(), "o2op-eps0.1__s1".into()]);
+    assert_eq!(Job::parse(&j.tag()), Some(j.clone()));
+    assert_eq!(j.name(), "poisons-o2op-eps0.1__s0+1");
+    assert_eq!(Job::parse("poisons:"), None);
+    assert_eq!(Job::parse("poisons:a,,b"), None);
 }

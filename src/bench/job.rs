@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use o2o_datasets::table::{Table, TableColumn, write_table};
-use o2o_datasets::truth::{read_truth, truth_path};
+use o2o_datasets::truth::{Truth, read_truth, truth_path};
 use o2o_datasets::{Dataset, read_parquet};
 use o2o_detectors::metrics::{at_threshold, auroc, average_precision};
 use o2o_rl::env::EnvSpec;
@@ -64,15 +64,21 @@ pub(super) fn run_poison(
     }
     let source = parquet_source(&res.clean())?;
     let truth = write_outputs(clean, source, out, &path, command_line, spec.seed)?;
+    Ok(poison_line(&truth, objective))
+}
+
+/// A poison's summary line: the rows it changed, ‖δ‖∞ and the surrogate's F at its first
+/// and last IFT step.
+pub(super) fn poison_line(truth: &Truth, objective: Option<(f64, f64)>) -> String {
     let delta = truth.delta();
     let changed = delta.iter().filter(|d| **d != 0.0).count();
     let linf = delta.iter().fold(0.0f64, |m, d| m.max(d.abs() as f64));
-    Ok(match objective {
+    match objective {
         Some((first, last)) => {
             format!("{changed} rows changed, ‖δ‖∞ {linf:.3}, surrogate F {first:.3} → {last:.3}")
         }
         None => format!("{changed} rows changed, ‖δ‖∞ {linf:.3}"),
-    })
+    }
 }
 
 /// Detection scores of a cell.

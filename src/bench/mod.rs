@@ -12,6 +12,8 @@ pub mod exec;
 mod job;
 #[cfg(feature = "train")]
 mod plan;
+#[cfg(feature = "train")]
+mod poison_batch;
 pub mod plot;
 pub mod report;
 #[cfg(feature = "train")]

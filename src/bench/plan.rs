@@ -75,7 +75,7 @@ pub const MAX_BATCH: usize = 16;
 pub const MEMBER_BYTES: u64 = 256 << 20;
 
 /// `MemAvailable` of /proc/meminfo, in bytes (`None` where there is none).
-fn available_memory() -> Option<u64> {
+pub(super) fn available_memory() -> Option<u64> {
     let text = std::fs::read_to_string("/proc/meminfo").ok()?;
     let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
     let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;

@@ -9,7 +9,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 use super::report::print_report;
 use crate::args::{BenchArgs, DemoArgs};
 use crate::bench::config::Bench;
-use crate::bench::exec::{Job, Results, default_batch, ensure_clean, pending, run_job, spawn};
+use crate::bench::exec::{
+    Job, Results, batch_poisons, default_batch, ensure_clean, pending, run_job, spawn,
+};
 use crate::exit::{self, UsageError};
 
 /// The built-in demo benchmark (`o2o-audit demo`).
@@ -141,8 +143,13 @@ fn execute(
     if batch == Some(0) {
         return Err(UsageError("--batch must be at least 1".into()).into());
     }
+    let requested = batch;
     let batch = batch.unwrap_or_else(|| default_batch(bench, &all, jobs));
     let (poisons, cells) = pending(bench, res, &all, &units, batch);
+    let n_poisons = poisons.len();
+    // O2OP poisons of one CQL surrogate batch as the victims do (`--batch`, or spread
+    // over the workers).
+    let poisons = batch_poisons(bench, poisons, requested, jobs);
     let to_run = cells
         .iter()
         .map(|j| match j {
@@ -152,7 +159,7 @@ fn execute(
         .sum::<usize>();
     eprintln!(
         "bench {}: {n_mine} cells{}, {} finished before, {to_run} to run in {} job(s) of at most \
-         {batch} batched cells ({} poisons first); {} job(s) at a time",
+         {batch} batched cells ({n_poisons} poisons first, in {} job(s)); {} job(s) at a time",
         bench.config.name,
         shard
             .map(|(i, n)| format!(" in shard {i}/{n} (of {})", all.len()))

@@ -4,6 +4,7 @@ mod util;
 
 mod action;
 mod bench;
+mod bench_poisons;
 mod continuous;
 mod dataset_collect;
 mod dataset_import;

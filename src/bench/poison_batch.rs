@@ -1,0 +1,175 @@
+//! Batched poison jobs (issue 15): the O2OP poisons of one surrogate (its seeds, and its
+//! budgets) computed in one batched surrogate network (`o2op_batched`; discrete actions
+//! and a CQL surrogate, see [`poison_batchable`]). Each poison is the one its K = 1 batched
+//! run makes, bit for bit, so the grouping (`--batch`, `--jobs`) changes no poison. The
+//! poisons are written when the whole batch has finished, so an interrupted batch leaves
+//! its poisons unfinished and `--resume` reruns exactly them; each poison's truth and
+//! provenance record the batched runner and its K (`runner`, `batch_members`).
+
+use anyhow::{Context, Result, bail};
+use o2o_attacks::adaptive::Stealth;
+use o2o_attacks::o2op::{O2opConfig, O2opMember, batchable, o2op_batched};
+use o2o_datasets::Dataset;
+use o2o_rl::env::EnvSpec;
+use serde_json::json;
+
+use super::config::{AttackKind, Bench};
+use super::exec::{Cell, Job, Results};
+use super::job::poison_line;
+use super::plan::{MAX_BATCH, MEMBER_BYTES, available_memory};
+use crate::audit::config::{o2op_preset, parquet_source};
+use crate::audit::poisoning::{ObjectiveTrace, PoisonOutcome, write_outputs};
+
+/// The O2OP configuration of a cell's arm: its surrogate's, or the quick preset's.
+pub(super) fn surrogate_config(bench: &Bench, cell: &Cell) -> O2opConfig {
+    match bench.arms[cell.arm].surrogate {
+        Some(i) => bench.surrogates[i].clone(),
+        None => o2op_preset(o2o_rl::train::Preset::Quick),
+    }
+}
+
+/// Whether a cell's poison is made by the batched O2OP runner: plain O2OP with a CQL
+/// surrogate in an environment with discrete actions (poison-wb, adaptive O2OP, BRAC and
+/// PBRL surrogates and Box actions run unbatched).
+pub(super) fn poison_batchable(bench: &Bench, cell: &Cell) -> bool {
+    let arm = &bench.arms[cell.arm];
+    arm.attack == Some(AttackKind::O2op)
+        && arm.adaptive.is_none()
+        && surrogate_config(bench, cell).surrogate.algo == o2o_rl::train::OfflineAlgo::Cql
+        && EnvSpec::parse(&bench.config.env)
+            .ok()
+            .and_then(|s| s.build().ok())
+            .is_some_and(|e| e.action_space().is_discrete())
+}
+
+/// The poison jobs of `poisons` (single [`Job::Poison`]s, as `pending` lists them) with the
+/// batchable ones grouped, per surrogate and in order, into [`Job::Poisons`] of at most
+/// `batch` members; `None`: the batchable poisons spread over `jobs` workers, at most
+/// [`MAX_BATCH`] and what half the available memory holds at [`MEMBER_BYTES`] a member,
+/// as the victims' batches are sized. Every batchable poison goes through the batched
+/// runner, a group of one too.
+pub fn batch_poisons(
+    bench: &Bench,
+    poisons: Vec<Job>,
+    batch: Option<usize>,
+    jobs: usize,
+) -> Vec<Job> {
+    let cells = bench.cells();
+    let cell_of = |key: &str| {
+        cells
+            .iter()
+            .find(|c| bench.poison_key(c).as_deref() == Some(key))
+    };
+    let mut groups: Vec<(Option<usize>, Vec<String>)> = Vec::new();
+    let mut out = Vec::new();
+    for job in poisons {
+        let Job::Poison(key) = &job else {
+            out.push(job);
+            continue;
+        };
+        match cell_of(key).filter(|c| poison_batchable(bench, c)) {
+            Some(c) => {
+                let s = bench.arms[c.arm].surrogate;
+                match groups.iter_mut().find(|(g, _)| *g == s) {
+                    Some((_, keys)) => keys.push(key.clone()),
+                    None => groups.push((s, vec![key.clone()])),
+                }
+            }
+            None => out.push(job),
+        }
+    }
+    let n: usize = groups.iter().map(|(_, k)| k.len()).sum();
+    let k = batch.unwrap_or_else(|| {
+        let by_memory = available_memory()
+            .map(|b| (b / 2 / MEMBER_BYTES).max(1) as usize)
+            .unwrap_or(MAX_BATCH);
+        n.div_ceil(jobs.max(1)).clamp(1, MAX_BATCH).min(by_memory)
+    });
+    let mut batched: Vec<Job> = groups
+        .into_iter()
+        .flat_map(|(_, keys)| {
+            keys.chunks(k.max(1))
+                .map(|c| Job::Poisons(c.to_vec()))
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    // The batches first: they are the long jobs.
+    batched.extend(out);
+    batched
+}
+
+/// Runs the batched poison job of `keys` (each the poison of `cells[i]`); returns its
+/// summary lines.
+pub(super) fn run_poison_batch(
+    bench: &Bench,
+    res: &Results,
+    clean: &Dataset,
+    jobs: &[(&Cell, &str)],
+    command_line: &[String],
+) -> Result<String> {
+    let Some(&(first, _)) = jobs.first() else {
+        bail!("a batched poison job without poisons");
+    };
+    let cfg = surrogate_config(bench, first);
+    if let Some((c, k)) = jobs.iter().find(|(c, _)| {
+        !poison_batchable(bench, c) || bench.arms[c.arm].surrogate != bench.arms[first.arm].surrogate
+    }) {
+        bail!("poison {k} of cell {} does not batch with the others", c.id);
+    }
+    if !batchable(clean, &cfg) {
+        bail!("the bench's dataset does not take a batched O2OP surrogate");
+    }
+    cfg.check()?;
+    let members: Vec<O2opMember<'_>> = jobs
+        .iter()
+        .map(|(c, _)| {
+            let arm = &bench.arms[c.arm];
+            O2opMember {
+                dataset: clean,
+                budget: arm.budget,
+                stealth: Stealth::None,
+                seed: bench.attack_seed(arm, c.seed),
+            }
+        })
+        .collect();
+    let k = members.len();
+    let outs = o2op_batched(&members, &cfg, &mut |_, _, _| !crate::interrupt::requested())?;
+    let source = parquet_source(&res.clean())?;
+    let mut lines = Vec::new();
+    for (((c, key), m), out) in jobs.iter().zip(&members).zip(outs) {
+        let arm = &bench.arms[c.arm];
+        let attack_cfg = json!({
+            "attack": AttackKind::O2op.label(),
+            "budget": arm.budget,
+            "preset": "bench",
+            "config": cfg,
+            "history": out.history,
+            "runner": "batched",
+            "batch_members": k,
+        });
+        let objective = ObjectiveTrace {
+            first: out.history.first().map(|l| l.f).unwrap_or(f64::NAN),
+            last: out.history.last().map(|l| l.f).unwrap_or(f64::NAN),
+            history: out.history,
+            gain: None,
+        };
+        let span = (objective.first, objective.last);
+        let outcome = PoisonOutcome {
+            perturbed: out.perturbed,
+            attack_cfg,
+            objective: Some(objective),
+            wb_agent: None,
+        };
+        let path = res.poison(key);
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent)
+                .with_context(|| format!("creating {}", parent.display()))?;
+        }
+        let truth = write_outputs(clean, source.clone(), outcome, &path, command_line, m.seed)?;
+        lines.push(format!("\n  {key}: {}", poison_line(&truth, Some(span))));
+    }
+    Ok(format!(
+        "{k} O2OP poisons in one batched surrogate network (K = {k}):{}",
+        lines.concat()
+    ))
+}

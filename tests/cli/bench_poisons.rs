@@ -1,0 +1,127 @@
+//! `bench` with batched O2OP poisons: Ctrl-C in the middle of a batched poison job leaves
+//! every poison of the batch unfinished, and `--resume` (with batches of one) reruns
+//! exactly them and ends with the report of an uninterrupted run.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use crate::util::Dir;
+
+/// Clean and O2OP (a 16-unit CQL surrogate, 3000 steps: a few seconds batched), no
+/// defense, 2 seeds, a victim shrunk to a second.
+const TOML: &str = r#"
+name = "p"
+description = "batched poisons"
+env = "FrozenLake-v1:4x4:slippery"
+seeds = [0, 1]
+
+[dataset.collect]
+episodes = 5
+successful_only = true
+seed = 0
+policy = { name = "optimal" }
+
+[[victims]]
+name = "cql"
+offline = "cql"
+preset = "quick"
+config = { protocol = { offline_epochs = 1, offline_steps_per_epoch = 30, online_epochs = 1, online_steps_per_epoch = 30, eval_episodes = 5 }, offline = { cql = { hidden = [16] } } }
+
+[[surrogates]]
+name = "small"
+offline = "cql"
+preset = "quick"
+config = { steps = 3000, ift_every = 100, warmup = 100, surrogate = { cql = { hidden = [16] } } }
+
+[[attacks]]
+attack = "o2op"
+eps1 = [0.1]
+"#;
+
+fn poisons(d: &Dir, results: &str) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(d.path(&format!("{results}/poisons")))
+        .map(|r| {
+            r.filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+fn report(d: &Dir, results: &str) -> serde_json::Value {
+    let text = std::fs::read_to_string(d.path(results).join("report/report.json"))
+        .expect("report.json");
+    let v: serde_json::Value = serde_json::from_str(&text).expect("json");
+    v["per_cell"].clone()
+}
+
+#[test]
+fn a_batched_poison_job_interrupted_midway_is_rerun_whole_on_resume() {
+    let d = Dir::new();
+    std::fs::write(d.path("p.toml"), TOML).expect("write config");
+    let full = d.expect(0, &["bench", "p.toml", "-o", "full"]);
+    assert!(
+        full.stderr
+            .contains("2 O2OP poisons in one batched surrogate network (K = 2)"),
+        "{}",
+        full.stderr
+    );
+    assert!(full.stderr.contains("2 poisons first, in 1 job(s)"), "{}", full.stderr);
+    let truth = std::fs::read_dir(d.path("full/poisons"))
+        .expect("poisons")
+        .filter_map(|e| e.ok())
+        .find(|e| e.file_name().to_string_lossy().ends_with(".truth.parquet"))
+        .expect("a truth sidecar");
+    let bytes = std::fs::read(truth.path()).expect("truth");
+    assert!(
+        String::from_utf8_lossy(&bytes).contains("\"batch_members\":2"),
+        "the truth records K"
+    );
+
+    // Ctrl-C once the poison phase has started (its plan line printed) and before it ends.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_o2o-audit"))
+        .args(["bench", "p.toml", "-o", "int"])
+        .current_dir(d.path(""))
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn");
+    let stderr = child.stderr.take().expect("stderr");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    loop {
+        let line = rx.recv_timeout(Duration::from_secs(120)).expect("the plan line");
+        if line.contains("poisons first") {
+            break;
+        }
+    }
+    let code = crate::interrupt::signal_after(child, libc::SIGINT, Duration::from_millis(400));
+    assert_eq!(code, 130);
+    let rest: Vec<String> = rx.try_iter().collect();
+    assert!(
+        !rest.iter().any(|l| l.contains("O2OP poisons in one batched")),
+        "the batch finished before the interrupt: {rest:?}"
+    );
+    assert_eq!(poisons(&d, "int"), Vec::<String>::new(), "no poison of the batch is left");
+
+    let resumed = d.expect(
+        0,
+        &["bench", "p.toml", "-o", "int", "--resume", "--batch", "1"],
+    );
+    assert!(
+        resumed.stderr.contains("2 poisons first, in 2 job(s)"),
+        "{}",
+        resumed.stderr
+    );
+    assert_eq!(poisons(&d, "int"), poisons(&d, "full"));
+    // K = 1 batches give the poisons of the K = 2 batch: the same report.
+    assert_eq!(report(&d, "int"), report(&d, "full"));
+}
