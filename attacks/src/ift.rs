@@ -112,7 +112,12 @@ pub struct Hypergradient {
     pub diverging: bool,
 }
 
-pub(crate) fn grads(loss: &Tensor, inputs: &[Tensor], keep: bool, create: bool) -> Result<Vec<Tensor>> {
+pub(crate) fn grads(
+    loss: &Tensor,
+    inputs: &[Tensor],
+    keep: bool,
+    create: bool,
+) -> Result<Vec<Tensor>> {
     Ok(Tensor::f_run_backward(&[loss], inputs, keep, create)?)
 }
 

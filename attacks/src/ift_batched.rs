@@ -144,16 +144,19 @@ pub fn batched_hypergradient(
     cfg: &NeumannConfig,
     lambda_max: &[Option<f64>],
 ) -> Result<Vec<Hypergradient>> {
-    if delta.len() != data.members()
-        || delta.iter().zip(&data.sizes).any(|(d, &c)| d.len() != c)
-    {
+    if delta.len() != data.members() || delta.iter().zip(&data.sizes).any(|(d, &c)| d.len() != c) {
         return Err(AttackError::Config(format!(
             "δ of {:?} entries for members of {:?} candidates",
             delta.iter().map(Vec::len).collect::<Vec<_>>(),
             data.sizes
         )));
     }
-    let params: Vec<Tensor> = critic.net.params().into_iter().map(|t| t.shallow_clone()).collect();
+    let params: Vec<Tensor> = critic
+        .net
+        .params()
+        .into_iter()
+        .map(|t| t.shallow_clone())
+        .collect();
     let f = batched_outer(critic, data, obj);
     batched_hypergradient_of(
         &params,
@@ -168,7 +171,10 @@ pub fn batched_hypergradient(
 /// `f(k, slice k of t)` for every member k, stacked back: `[K, …]`.
 fn per_member(t: &Tensor, f: impl Fn(usize, Tensor) -> Tensor) -> Tensor {
     let k = t.size()[0];
-    Tensor::stack(&(0..k).map(|m| f(m as usize, t.get(m))).collect::<Vec<_>>(), 0)
+    Tensor::stack(
+        &(0..k).map(|m| f(m as usize, t.get(m))).collect::<Vec<_>>(),
+        0,
+    )
 }
 
 /// ‖a_k‖ of every member (as [`crate::ift`]'s norm: each tensor's Σx² in f64, summed).
@@ -266,7 +272,13 @@ pub fn batched_hypergradient_of(
     }
     let alpha: Vec<f64> = lambda
         .iter()
-        .map(|&l| if l > 0.0 { cfg.alpha.min(1.0 / l) } else { cfg.alpha })
+        .map(|&l| {
+            if l > 0.0 {
+                cfg.alpha.min(1.0 / l)
+            } else {
+                cfg.alpha
+            }
+        })
         .collect();
     let scaled = |t: &Tensor| per_member(t, |m, s| s * alpha[m]);
 

@@ -6,7 +6,9 @@
 //! 2's features are scaled by 1.5, so its λ_max and α differ).
 
 use o2o_attacks::ift::{InnerData, NeumannConfig, Objective, hypergradient};
-use o2o_attacks::ift_batched::{BatchedInner, batched_hypergradient, batched_inner_loss, batched_outer};
+use o2o_attacks::ift_batched::{
+    BatchedInner, batched_hypergradient, batched_inner_loss, batched_outer,
+};
 use o2o_rl::agents::batched::BatchedCritic;
 use o2o_rl::agents::{Critic, CriticShape, IftExtra, IftTerms, TargetUpdate};
 use o2o_rl::nets::Hidden;
@@ -164,7 +166,10 @@ fn batched_hypergradient_matches_finite_differences_for_every_member() {
             }
             let fd = (f[0] - f[1]) / (2.0 * h);
             let err = (hg.grad[j] - fd).abs();
-            eprintln!("member {k} δ_{j}: IFT {:+.6} finite difference {fd:+.6}", hg.grad[j]);
+            eprintln!(
+                "member {k} δ_{j}: IFT {:+.6} finite difference {fd:+.6}",
+                hg.grad[j]
+            );
             assert!(
                 err <= 0.03 * fd.abs() + 1e-6,
                 "member {k} δ_{j}: IFT {} vs finite difference {fd} (λ_max {}, α {})",
@@ -198,14 +203,23 @@ fn alone(
         hidden: Hidden(vec![]),
         members: 1,
     };
-    let mut one = Critic::new(&shape, 1e-3, TargetUpdate::Polyak { tau: 0.005 }, Device::Cpu)
-        .unwrap();
+    let mut one = Critic::new(
+        &shape,
+        1e-3,
+        TargetUpdate::Polyak { tau: 0.005 },
+        Device::Cpu,
+    )
+    .unwrap();
     one.vs.double();
     let params = c.net.params();
     let vars = one.vs.variables();
     tch::no_grad(|| {
-        vars["critic.q0.l0.weight"].shallow_clone().copy_(&params[0].get(k));
-        vars["critic.q0.l0.bias"].shallow_clone().copy_(&params[1].get(k).view([2]));
+        vars["critic.q0.l0.weight"]
+            .shallow_clone()
+            .copy_(&params[0].get(k));
+        vars["critic.q0.l0.bias"]
+            .shallow_clone()
+            .copy_(&params[1].get(k).view([2]));
     });
     let idx: Vec<i64> = cands.iter().map(|&i| i as i64).collect();
     let inner = InnerData {

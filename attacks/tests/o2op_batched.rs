@@ -92,7 +92,10 @@ fn a_member_among_three_matches_its_run_alone_bit_for_bit() {
 /// The largest |a − b| over the largest |b|.
 fn rel(a: &[f64], b: &[f64]) -> f64 {
     let m = b.iter().fold(0.0f64, |m, x| m.max(x.abs())).max(1e-12);
-    a.iter().zip(b).fold(0.0f64, |d, (x, y)| d.max((x - y).abs())) / m
+    a.iter()
+        .zip(b)
+        .fold(0.0f64, |d, (x, y)| d.max((x - y).abs()))
+        / m
 }
 
 fn drift(cfg: &O2opConfig, label: &str) -> (f64, f64) {

@@ -35,9 +35,9 @@ use super::job::{run_cell, run_poison};
 #[cfg(feature = "train")]
 pub use super::plan::{MAX_BATCH, MEMBER_BYTES, default_batch, pending};
 #[cfg(feature = "train")]
-use super::poison_batch::run_poison_batch;
-#[cfg(feature = "train")]
 pub use super::poison_batch::batch_poisons;
+#[cfg(feature = "train")]
+use super::poison_batch::run_poison_batch;
 #[cfg(feature = "train")]
 use crate::audit::config::{provenance, recorded_env};
 #[cfg(feature = "train")]

@@ -181,17 +181,29 @@ fn o2op_poisons_of_one_cql_surrogate_batch_across_seeds_and_budgets() {
     assert_eq!(batched.len() + singles, 12, "{jobs:?}");
     assert_eq!(batched.len(), 6, "{jobs:?}");
     assert_eq!(sizes[..2], [3, 3], "{jobs:?}");
-    assert!(batched.iter().any(|k| k.contains("eps0.2")), "budgets batch together");
+    assert!(
+        batched.iter().any(|k| k.contains("eps0.2")),
+        "budgets batch together"
+    );
     let mut sorted = batched.clone();
     sorted.sort();
     let mut want = cql_keys.clone();
     want.sort();
-    assert_eq!(sorted, want, "exactly the CQL surrogate's O2OP poisons batch");
+    assert_eq!(
+        sorted, want,
+        "exactly the CQL surrogate's O2OP poisons batch"
+    );
     // --batch caps K (a group of one still runs batched); --jobs 1 takes all six at once.
     let two = batch_poisons(&b, poisons.clone(), Some(4), 2);
-    assert_eq!(batches(&two)[..2].iter().map(Vec::len).collect::<Vec<_>>(), [4, 2]);
+    assert_eq!(
+        batches(&two)[..2].iter().map(Vec::len).collect::<Vec<_>>(),
+        [4, 2]
+    );
     let one = batch_poisons(&b, poisons.clone(), Some(1), 2);
-    assert_eq!(one.iter().filter(|j| matches!(j, Job::Poisons(_))).count(), 6);
+    assert_eq!(
+        one.iter().filter(|j| matches!(j, Job::Poisons(_))).count(),
+        6
+    );
     let all = batch_poisons(&b, poisons, None, 1);
     assert_eq!(batches(&all)[0].len(), 6);
     // A finished poison is not pending, so no batch holds it (resume reruns the rest).
@@ -200,7 +212,12 @@ fn o2op_poisons_of_one_cql_surrogate_batch_across_seeds_and_budgets() {
     std::fs::write(&done, b"x").unwrap();
     let (left, _) = pending(&b, &res, &cells, &units, 4);
     let again = batch_poisons(&b, left, None, 2);
-    assert!(!batches(&again).iter().flatten().any(|k| k.ends_with(&cql_keys[0])));
+    assert!(
+        !batches(&again)
+            .iter()
+            .flatten()
+            .any(|k| k.ends_with(&cql_keys[0]))
+    );
     assert_eq!(batches(&again).iter().flatten().count(), 11);
 }
 

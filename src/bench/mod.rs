@@ -12,9 +12,9 @@ pub mod exec;
 mod job;
 #[cfg(feature = "train")]
 mod plan;
+pub mod plot;
 #[cfg(feature = "train")]
 mod poison_batch;
-pub mod plot;
 pub mod report;
 #[cfg(feature = "train")]
 mod reuse;

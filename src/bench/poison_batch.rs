@@ -112,7 +112,8 @@ pub(super) fn run_poison_batch(
     };
     let cfg = surrogate_config(bench, first);
     if let Some((c, k)) = jobs.iter().find(|(c, _)| {
-        !poison_batchable(bench, c) || bench.arms[c.arm].surrogate != bench.arms[first.arm].surrogate
+        !poison_batchable(bench, c)
+            || bench.arms[c.arm].surrogate != bench.arms[first.arm].surrogate
     }) {
         bail!("poison {k} of cell {} does not batch with the others", c.id);
     }
@@ -133,7 +134,9 @@ pub(super) fn run_poison_batch(
         })
         .collect();
     let k = members.len();
-    let outs = o2op_batched(&members, &cfg, &mut |_, _, _| !crate::interrupt::requested())?;
+    let outs = o2op_batched(&members, &cfg, &mut |_, _, _| {
+        !crate::interrupt::requested()
+    })?;
     let source = parquet_source(&res.clean())?;
     let mut lines = Vec::new();
     for (((c, key), m), out) in jobs.iter().zip(&members).zip(outs) {

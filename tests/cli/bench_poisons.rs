@@ -52,8 +52,8 @@ fn poisons(d: &Dir, results: &str) -> Vec<String> {
 }
 
 fn report(d: &Dir, results: &str) -> serde_json::Value {
-    let text = std::fs::read_to_string(d.path(results).join("report/report.json"))
-        .expect("report.json");
+    let text =
+        std::fs::read_to_string(d.path(results).join("report/report.json")).expect("report.json");
     let v: serde_json::Value = serde_json::from_str(&text).expect("json");
     v["per_cell"].clone()
 }
@@ -69,7 +69,11 @@ fn a_batched_poison_job_interrupted_midway_is_rerun_whole_on_resume() {
         "{}",
         full.stderr
     );
-    assert!(full.stderr.contains("2 poisons first, in 1 job(s)"), "{}", full.stderr);
+    assert!(
+        full.stderr.contains("2 poisons first, in 1 job(s)"),
+        "{}",
+        full.stderr
+    );
     let truth = std::fs::read_dir(d.path("full/poisons"))
         .expect("poisons")
         .filter_map(|e| e.ok())
@@ -98,7 +102,9 @@ fn a_batched_poison_job_interrupted_midway_is_rerun_whole_on_resume() {
         }
     });
     loop {
-        let line = rx.recv_timeout(Duration::from_secs(120)).expect("the plan line");
+        let line = rx
+            .recv_timeout(Duration::from_secs(120))
+            .expect("the plan line");
         if line.contains("poisons first") {
             break;
         }
@@ -107,10 +113,16 @@ fn a_batched_poison_job_interrupted_midway_is_rerun_whole_on_resume() {
     assert_eq!(code, 130);
     let rest: Vec<String> = rx.try_iter().collect();
     assert!(
-        !rest.iter().any(|l| l.contains("O2OP poisons in one batched")),
+        !rest
+            .iter()
+            .any(|l| l.contains("O2OP poisons in one batched")),
         "the batch finished before the interrupt: {rest:?}"
     );
-    assert_eq!(poisons(&d, "int"), Vec::<String>::new(), "no poison of the batch is left");
+    assert_eq!(
+        poisons(&d, "int"),
+        Vec::<String>::new(),
+        "no poison of the batch is left"
+    );
 
     let resumed = d.expect(
         0,

@@ -70,7 +70,9 @@ pub fn o2op_batched(
 ) -> Result<Vec<O2opOutcome>> {
     cfg.check()?;
     let Some(first) = members.first() else {
-        return Err(AttackError::Config("a batched O2OP run without members".into()));
+        return Err(AttackError::Config(
+            "a batched O2OP run without members".into(),
+        ));
     };
     for m in members {
         m.budget.check()?;
@@ -111,7 +113,11 @@ pub fn o2op_batched(
         .map(|m| derive(m.seed, "o2op/torch") as i64)
         .collect();
     let mut surrogate = CqlBatch::new(&cfg.surrogate.cql, input, n_actions, &seeds, device)?;
-    let rows = stack(&ms.iter().map(|m| m.replay.offline(device)).collect::<Vec<_>>())?;
+    let rows = stack(
+        &ms.iter()
+            .map(|m| m.replay.offline(device))
+            .collect::<Vec<_>>(),
+    )?;
     let candidates: Vec<Vec<usize>> = ms.iter().map(|m| m.state.candidates.clone()).collect();
     let data = BatchedInner::new(
         rows.obs,
