@@ -13,6 +13,8 @@ mod job;
 #[cfg(feature = "train")]
 mod plan;
 pub mod plot;
+#[cfg(feature = "train")]
+mod poison_batch;
 pub mod report;
 #[cfg(feature = "train")]
 mod reuse;
