@@ -670,6 +670,7 @@ impl From<RegionName> for o2o_attacks::adaptive::Region {
 }
 
 /// The feature set of `--in-class-features` (empty: every group).
+#[cfg(feature = "train")]
 pub fn feature_set(groups: &[FeatureGroupName]) -> o2o_attacks::adaptive::FeatureSet {
     if groups.is_empty() {
         return Default::default();
@@ -683,6 +684,7 @@ pub fn feature_set(groups: &[FeatureGroupName]) -> o2o_attacks::adaptive::Featur
     }
 }
 
+#[cfg(feature = "train")]
 impl From<BudgetModeName> for o2o_attacks::adaptive::BudgetMode {
     fn from(m: BudgetModeName) -> Self {
         match m {
