@@ -23,6 +23,21 @@
 //! added after a separate division); `batched_tests.rs` measures the drift against the
 //! unbatched agents, which step libtorch's Adam.
 //!
+//! **Subnormals.** On x86-64 the CPU pass runs with the SSE control register's
+//! flush-to-zero and denormals-are-zero bits set (what `torch.set_flush_denormal(True)`
+//! sets), and restores the register after: an f32 operand or result below 2^−126
+//! (≈ 1.2e−38) counts as zero. A moment that decays towards zero (m ← 0.9·m on a weight
+//! with no gradient for a while, a last-layer gradient at an action whose softmax
+//! probability is ~e^−100) otherwise lives in the subnormal range for ~150 steps, and
+//! every subnormal operand costs a microcode assist: a 283,000-element pass (K = 4 at
+//! 256-256) took 15–21 ms with subnormal moments against 0.36–0.58 ms with normal ones
+//! (a microbenchmark of this loop, session 12), and in a K = 16 FrozenLake bench job this
+//! pass had grown to 45 % of the time (perf, same session). The parameters do not move:
+//! a subnormal m changes ψ by at most lr·2^−126/(ε·(1 − β1)) ≈ 1e−32 per step at
+//! lr ≤ 1e−3, below the rounding of any weight above ~1e−25. The flush is element-wise, so a member's values
+//! are still the same at K = 1 and among K. Other architectures run the pass with their
+//! default floating-point mode.
+//!
 //! On a device other than the CPU the same update runs as tensor ops.
 
 use tch::{Device, Kind, Tensor};
@@ -69,6 +84,12 @@ impl FusedAdam {
             m: zeros(),
             v: zeros(),
         }
+    }
+
+    /// The first and second moments, one tensor per parameter (for the tests).
+    #[cfg(test)]
+    pub(crate) fn moments(&self) -> (&[Tensor], &[Tensor]) {
+        (&self.m, &self.v)
     }
 
     /// One Adam step of `params` on `grads` (as `Tensor::run_backward` returns them), then
@@ -153,16 +174,46 @@ fn cpu_pass(p: &Tensor, g: &Tensor, t: &Tensor, m: &Tensor, v: &Tensor, c: &Coef
         let f = |i: usize| std::slice::from_raw_parts_mut(ptrs[i] as *mut f32, n);
         (f(0), &*f(1), f(2), f(3), f(4))
     };
-    match c.follow {
+    flushing_subnormals(|| match c.follow {
         Follow::Polyak(tau) => adam_lanes(p, g, m, v, t, c, |ti, pi| *ti += tau * (pi - *ti)),
         Follow::Copy => adam_lanes(p, g, m, v, t, c, |ti, pi| *ti = pi),
         Follow::Keep => adam_lanes(p, g, m, v, t, c, |_, _| {}),
-    }
+    });
     Ok(())
+}
+
+/// MXCSR's flush-to-zero (bit 15) and denormals-are-zero (bit 6).
+#[cfg(target_arch = "x86_64")]
+const FTZ_DAZ: u32 = (1 << 15) | (1 << 6);
+
+/// Runs `f` with subnormal f32 operands and results treated as zero (module docs), then
+/// restores the caller's floating-point mode.
+#[cfg(target_arch = "x86_64")]
+fn flushing_subnormals(f: impl FnOnce()) {
+    use std::arch::asm;
+    let mut saved: u32 = 0;
+    // SAFETY: `stmxcsr` stores the 32-bit MXCSR at the address of `saved`, a live u32.
+    unsafe { asm!("stmxcsr [{}]", in(reg) &mut saved, options(nostack, preserves_flags)) };
+    let flushing = saved | FTZ_DAZ;
+    // SAFETY: `ldmxcsr` loads MXCSR from a live u32; the value is the current one with two
+    // mode bits set (no reserved bit touched, so no #GP). The asm may read and write memory
+    // and has side effects, so the compiler keeps `adam_lanes` (a call, never inlined) and
+    // its loads and stores between this and the restore below.
+    unsafe { asm!("ldmxcsr [{}]", in(reg) &flushing, options(nostack, preserves_flags)) };
+    f();
+    // SAFETY: as above, with the value `stmxcsr` read.
+    unsafe { asm!("ldmxcsr [{}]", in(reg) &saved, options(nostack, preserves_flags)) };
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn flushing_subnormals(f: impl FnOnce()) {
+    f();
 }
 
 /// Adam on every element, then `follow(ψ̄_i, ψ_i)`; one loop without branches, so that
 /// LLVM vectorises it (each lane's arithmetic is the scalar one: no reassociation).
+/// Never inlined, so that it runs inside [`flushing_subnormals`]'s mode switch.
+#[inline(never)]
 fn adam_lanes(
     p: &mut [f32],
     g: &[f32],

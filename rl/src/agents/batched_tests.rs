@@ -210,3 +210,44 @@ fn fused_adam_follows_libtorchs_adam_and_polyak_to_rounding() {
     // It moved towards the centre (the update has the right sign and size).
     assert!(loss(&p).double_value(&[]) < 0.5 * loss(&Tensor::zeros_like(&p)).double_value(&[]));
 }
+
+#[cfg(target_arch = "x86_64")]
+#[test]
+fn fused_adam_flushes_subnormal_moments_without_moving_the_weights() {
+    // Two optimisers on the same weights: one whose moments were driven into f32's
+    // subnormal range (a gradient of 1e-36 once, then zeros: 0.1·g = 1e-37, and m ← 0.9·m
+    // passes below 2^-126 ≈ 1.18e-38 after ~22 steps), one that never saw a gradient.
+    use super::super::batched_adam::{Follow, FusedAdam};
+    let _tch = crate::tch_lock();
+    let opts = (tch::Kind::Float, Device::Cpu);
+    let (p, q) = (
+        Tensor::full([64], 0.25, opts),
+        Tensor::full([64], 0.25, opts),
+    );
+    let (tp, tq) = (p.copy(), q.copy());
+    let mut a = FusedAdam::new(&[&p], 1e-3);
+    let mut b = FusedAdam::new(&[&q], 1e-3);
+    let zero = vec![Tensor::zeros([64], opts)];
+    a.step(
+        &[&p],
+        &[Tensor::full([64], 1e-36, opts)],
+        &[&tp],
+        Follow::Polyak(0.005),
+    )
+    .unwrap();
+    b.step(&[&q], &zero, &[&tq], Follow::Polyak(0.005)).unwrap();
+    for _ in 0..60 {
+        a.step(&[&p], &zero, &[&tp], Follow::Polyak(0.005)).unwrap();
+        b.step(&[&q], &zero, &[&tq], Follow::Polyak(0.005)).unwrap();
+    }
+    // The first moment reached exactly zero instead of lingering as a subnormal (0.9^60
+    // times 1e-37 is ~1.8e-40 unflushed) ...
+    let m = a.moments().0[0].abs().max().double_value(&[]);
+    assert_eq!(m, 0.0, "first moment {m:e} was not flushed");
+    // ... and the weights and targets are bit for bit those of the optimiser that never
+    // saw the tiny gradient (its effect on ψ is far below ψ's rounding).
+    assert!(p.equal(&q) && tp.equal(&tq));
+    // The caller's floating-point mode is restored: subnormals exist again here.
+    let tiny = std::hint::black_box(1e-38f32) * 0.5;
+    assert!(tiny > 0.0, "FTZ leaked out of the fused pass");
+}
