@@ -121,17 +121,32 @@ impl BatchedMlp {
     /// uniform(±1/√in) biases, bias drawn first) after `tch::manual_seed(seed)`: the
     /// weights an [`Mlp`] gets under the same seed. Reseeds tch's global generator.
     pub fn init_member(&self, k: i64, seed: i64) {
+        self.init_members(k, 1, seed);
+    }
+
+    /// Sets members `first … first + count − 1` to the weights of a [`QEnsemble`] of
+    /// `count` networks built after `tch::manual_seed(seed)` (its `q0`, `q1`, … drawn in
+    /// turn from that one stream): PBRL's ensemble of one victim. `count = 1` is
+    /// [`BatchedMlp::init_member`]. Reseeds tch's global generator.
+    pub fn init_members(&self, first: i64, count: i64, seed: i64) {
         tch::manual_seed(seed);
         let vs = nn::VarStore::new(self.layers[0].0.device());
-        let mlp = Mlp::new(&vs.root(), self.input, &self.hidden, self.output);
-        tch::no_grad(|| {
-            for ((w, b), l) in self.layers.iter().zip(&mlp.layers) {
-                w.get(k).copy_(&l.ws);
-                if let Some(bs) = &l.bs {
-                    b.get(k).copy_(&bs.unsqueeze(0));
+        for i in 0..count {
+            let mlp = Mlp::new(
+                &(vs.root() / format!("q{i}")),
+                self.input,
+                &self.hidden,
+                self.output,
+            );
+            tch::no_grad(|| {
+                for ((w, b), l) in self.layers.iter().zip(&mlp.layers) {
+                    w.get(first + i).copy_(&l.ws);
+                    if let Some(bs) = &l.bs {
+                        b.get(first + i).copy_(&bs.unsqueeze(0));
+                    }
                 }
-            }
-        });
+            });
+        }
     }
 
     /// The parameter tensors, `l0.weight`, `l0.bias`, `l1.weight`, … (shallow: they share

@@ -135,14 +135,16 @@ fn calls_per_second(f: &mut dyn FnMut() -> Result<()>, warmup: u32, steps: u32) 
 }
 
 /// Batched victims at FrozenLake size with the paper preset's networks: K discrete CQL,
-/// then K DoubleDQN members in one network ([`o2o_rl::agents::batched`]), each on its own
-/// dataset (the paper's FrozenLake collection with seed k) and its own mini-batches, for
-/// K = 1 and K = `members`. Prints gradient steps/s per victim (one batched step advances
-/// every member by one) and the effective steps/s summed over the members; the timed step
-/// includes the K mini-batches' sampling and stacking.
+/// then K DoubleDQN members in one network ([`o2o_rl::agents::batched`]), K BRAC and K
+/// PBRL victims (each PBRL victim its ensemble of M, K·M members in one network), each on
+/// its own dataset (the paper's FrozenLake collection with seed k) and its own
+/// mini-batches, for K = 1 and K = `members`. Prints gradient steps/s per victim (one
+/// batched step advances every member by one) and the effective steps/s summed over the
+/// members; the timed step includes the K mini-batches' sampling and stacking.
 fn batched_table(steps: u32, members: usize) -> Result<()> {
     use o2o_rl::agents::batched::{CqlBatch, DoubleDqnBatch, stack};
     use o2o_rl::agents::batched_brac::BracBatch;
+    use o2o_rl::agents::batched_pbrl::PbrlBatch;
     let device = o2o_rl::device::default_device();
     let cfg = TrainConfig::preset(Preset::Paper, OfflineAlgo::Cql);
     let replays = (0..members as u64)
@@ -160,15 +162,23 @@ fn batched_table(steps: u32, members: usize) -> Result<()> {
         "{:<10} {:>6} {:>8} {:>12} {:>16} {:>18}",
         "update", "K", "batch", "network", "steps/s/victim", "effective steps/s"
     );
-    let net = cfg
-        .offline
-        .cql
-        .hidden
-        .0
-        .iter()
-        .map(|x| x.to_string())
-        .collect::<Vec<_>>()
-        .join("-");
+    let net = |h: &o2o_rl::nets::Hidden| {
+        h.0.iter()
+            .map(|x| x.to_string())
+            .collect::<Vec<_>>()
+            .join("-")
+    };
+    let row = |name: &str, k: usize, batch: usize, hidden: &o2o_rl::nets::Hidden, r: f64| {
+        println!(
+            "{:<10} {:>6} {:>8} {:>12} {:>16.0} {:>18.0}",
+            name,
+            k,
+            batch,
+            net(hidden),
+            r,
+            r * k as f64
+        )
+    };
     let mut ks = vec![1, members];
     ks.dedup();
     for k in ks {
@@ -182,8 +192,9 @@ fn batched_table(steps: u32, members: usize) -> Result<()> {
                 .collect();
             stack(&bs)
         };
-        let mut cql = CqlBatch::new(&cfg.offline.cql, input, actions, &seeds, device)?;
-        let b = cfg.offline.cql.batch_size;
+        let c = &cfg.offline.cql;
+        let mut cql = CqlBatch::new(c, input, actions, &seeds, device)?;
+        let b = c.batch_size;
         let r = calls_per_second(
             &mut || {
                 cql.update(&sample(b)?)?;
@@ -192,15 +203,7 @@ fn batched_table(steps: u32, members: usize) -> Result<()> {
             50,
             steps,
         )?;
-        println!(
-            "{:<10} {:>6} {:>8} {:>12} {:>16.0} {:>18.0}",
-            "cql",
-            k,
-            b,
-            net,
-            r,
-            r * k as f64
-        );
+        row("cql", k, b, &c.hidden, r);
         let mut ddqn = DoubleDqnBatch::from_offline(&cfg.online, &cql)?;
         let b = cfg.online.batch_size;
         let r = calls_per_second(
@@ -211,15 +214,7 @@ fn batched_table(steps: u32, members: usize) -> Result<()> {
             50,
             steps,
         )?;
-        println!(
-            "{:<10} {:>6} {:>8} {:>12} {:>16.0} {:>18.0}",
-            "ddqn",
-            k,
-            b,
-            net,
-            r,
-            r * k as f64
-        );
+        row("ddqn", k, b, &c.hidden, r);
         // BRAC: its critic, actor and (pre-trained, here fresh) behaviour policy.
         let brac_cfg = TrainConfig::preset(Preset::Paper, OfflineAlgo::Brac)
             .offline
@@ -234,21 +229,28 @@ fn batched_table(steps: u32, members: usize) -> Result<()> {
             50,
             steps,
         )?;
-        println!(
-            "{:<10} {:>6} {:>8} {:>12} {:>16.0} {:>18.0}",
-            "brac",
-            k,
-            b,
-            net,
-            r,
-            r * k as f64
-        );
+        row("brac", k, b, &brac_cfg.hidden, r);
+        // PBRL: every victim's ensemble, K·M members in one network.
+        let pc = TrainConfig::preset(Preset::Paper, OfflineAlgo::Pbrl)
+            .offline
+            .pbrl;
+        let mut pbrl = PbrlBatch::new(&pc, input, actions, &seeds, device)?;
+        let b = pc.batch_size;
+        let r = calls_per_second(
+            &mut || {
+                pbrl.update(&sample(b)?)?;
+                Ok(())
+            },
+            50,
+            steps,
+        )?;
+        row(&format!("pbrl×{}", pc.members), k, b, &pc.hidden, r);
     }
     Ok(())
 }
 
 /// Prints steps/s for CQL, BRAC, PBRL and DoubleDQN with the paper preset's networks,
-/// then for the batched CQL, DoubleDQN and BRAC at K = 1 and K = `members` (unless `members` is 0),
+/// then for the batched CQL, DoubleDQN, BRAC and PBRL at K = 1 and K = `members` (unless `members` is 0),
 /// then for continuous CQL(H) and SAC at Hopper size (unless `continuous_steps` is 0),
 /// then env steps/s for Hopper-v5, HalfCheetah-v5 and Walker2d-v5 (unless `env_steps` is 0).
 pub fn run(

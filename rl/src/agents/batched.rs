@@ -2,6 +2,12 @@
 //! DoubleDQN whose critic is a [`BatchedMlp`] of K members, each with its own seed, its
 //! own mini-batches (from its own dataset) and its own Adam state.
 //!
+//! - **Ensembles.** A learner may own M ensemble members (PBRL's M = 10, and the DoubleDQN
+//!   that takes its critic over): the network then holds K·M members, learner k's at rows
+//!   k·M … (k + 1)·M − 1, every one of them fed learner k's rows ([`BatchedCritic::rows`]);
+//!   learner k acts and bootstraps by the mean over its own M, as the unbatched
+//!   [`crate::nets::QEnsemble`] does. M = 1 (CQL, BRAC) runs the ops it ran before.
+//!
 //! - **Loss.** Member k's loss is the one its K = 1 run has, through the same
 //!   [`IftTerms::parts_of`] text with [`Reduce::PerMember`]; the optimiser steps on
 //!   Σ_k L_k, whose gradient for member k's weights is ∂L_k/∂ψ_k exactly (the sum's
@@ -20,7 +26,8 @@ use tch::{Device, Kind, Tensor, nn};
 
 use super::batched_adam::{Follow, FusedAdam};
 use super::{
-    CqlConfig, CriticLoss, DoubleDqnConfig, IftExtra, IftTerms, Reduce, TargetUpdate, UpdateMetrics,
+    CqlConfig, CriticLoss, CriticShape, DoubleDqnConfig, IftExtra, IftTerms, Reduce, TargetUpdate,
+    UpdateMetrics,
 };
 use crate::nets::{BatchedMlp, Hidden};
 use crate::replay::Batch;
@@ -42,6 +49,8 @@ pub struct BatchedCritic {
     input: i64,
     n_actions: i64,
     hidden: Hidden,
+    /// Ensemble members M per learner.
+    ensemble: i64,
 }
 
 impl BatchedCritic {
@@ -56,20 +65,48 @@ impl BatchedCritic {
         update: TargetUpdate,
         device: Device,
     ) -> Result<Self> {
+        let shape = CriticShape {
+            input,
+            n_actions,
+            hidden: hidden.clone(),
+            members: 1,
+        };
+        Self::of_shape(&shape, seeds, lr, update, device)
+    }
+
+    /// One learner per seed of `seeds`, each an ensemble of `shape.members` (M) members
+    /// initialised as the K = 1 [`super::Critic`] of that shape after
+    /// `tch::manual_seed(seed)` (its `q0 … q{M−1}` drawn in turn from that one stream),
+    /// Adam(`lr`), targets equal to the online weights.
+    pub fn of_shape(
+        shape: &CriticShape,
+        seeds: &[i64],
+        lr: f64,
+        update: TargetUpdate,
+        device: Device,
+    ) -> Result<Self> {
         if seeds.is_empty() || seeds.len() > 4096 {
             return Err(RlError::Config(format!(
                 "batched members {} must be in 1..=4096",
                 seeds.len()
             )));
         }
-        let k = seeds.len() as i64;
+        if !(1..=64).contains(&shape.members) {
+            return Err(RlError::Config(format!(
+                "ensemble members {} must be in 1..=64",
+                shape.members
+            )));
+        }
+        let (input, n_actions, hidden) = (shape.input, shape.n_actions, &shape.hidden);
+        let m = shape.members as i64;
+        let km = seeds.len() as i64 * m;
         let vs = nn::VarStore::new(device);
-        let net = BatchedMlp::new(&(vs.root() / "critic"), k, input, hidden, n_actions);
+        let net = BatchedMlp::new(&(vs.root() / "critic"), km, input, hidden, n_actions);
         for (i, &s) in seeds.iter().enumerate() {
-            net.init_member(i as i64, s);
+            net.init_members(i as i64 * m, m, s);
         }
         let mut target_vs = nn::VarStore::new(device);
-        let target = BatchedMlp::new(&(target_vs.root() / "critic"), k, input, hidden, n_actions);
+        let target = BatchedMlp::new(&(target_vs.root() / "critic"), km, input, hidden, n_actions);
         target_vs.copy(&vs)?;
         target_vs.freeze();
         let opt = FusedAdam::new(&net.params(), lr);
@@ -84,13 +121,14 @@ impl BatchedCritic {
             input,
             n_actions,
             hidden: hidden.clone(),
+            ensemble: m,
         })
     }
 
     /// The same weights (online and target), a fresh optimiser and its own target rule:
     /// the O2O hand-over (Algorithm 1, line 10) of every member at once.
     pub fn handed_over(from: &BatchedCritic, lr: f64, update: TargetUpdate) -> Result<Self> {
-        let k = from.members();
+        let k = from.net.members();
         let device = from.vs.device();
         let vs = nn::VarStore::new(device);
         let net = BatchedMlp::new(
@@ -119,6 +157,7 @@ impl BatchedCritic {
             input: from.input,
             n_actions: from.n_actions,
             hidden: from.hidden.clone(),
+            ensemble: from.ensemble,
         };
         c.vs.copy(&from.vs)?;
         target_vs.copy(&from.target_vs)?;
@@ -127,39 +166,109 @@ impl BatchedCritic {
         Ok(c)
     }
 
-    /// Members K.
+    /// Learners K.
     pub fn members(&self) -> i64 {
-        self.net.members()
+        self.net.members() / self.ensemble
     }
 
-    /// Q-values of every member on its own observations: `[K, B, in]` → `[K, B, A]`.
+    /// Ensemble members M per learner (1 but for PBRL's).
+    pub fn ensemble(&self) -> i64 {
+        self.ensemble
+    }
+
+    /// Every learner's tensor `[K, …]` once per ensemble member, `[K·M, …]` (learner k's
+    /// rows for its members k·M … (k + 1)·M − 1); the tensor itself when M = 1.
+    pub fn rows(&self, t: &Tensor) -> Tensor {
+        let m = self.ensemble;
+        if m == 1 {
+            return t.shallow_clone();
+        }
+        let mut size = t.size();
+        size.insert(1, m);
+        let mut flat = t.size();
+        flat[0] *= m;
+        t.unsqueeze(1)
+            .expand(size.as_slice(), false)
+            .reshape(flat.as_slice())
+    }
+
+    /// Every learner's ensemble mean of member values `q` `[K·M, B, A]`: `[K, B, A]`.
+    pub fn mean_of(&self, q: &Tensor) -> Tensor {
+        let m = self.ensemble;
+        if m == 1 {
+            return q.shallow_clone();
+        }
+        let s = q.size();
+        q.reshape([-1, m, s[1], s[2]]).mean_dim(1, false, q.kind())
+    }
+
+    /// How a loss of every member `[K·M, N]` averages into one per learner:
+    /// [`Reduce::PerMember`] for M = 1, [`Reduce::PerLearner`] otherwise.
+    pub fn reduce(&self) -> Reduce {
+        match self.ensemble {
+            1 => Reduce::PerMember,
+            m => Reduce::PerLearner { members: m },
+        }
+    }
+
+    /// Q-values of every member on its learner's observations: `[K, B, in]` →
+    /// `[K·M, B, A]`.
     pub fn q(&self, obs: &Tensor) -> Tensor {
-        self.net.forward(obs)
+        self.net.forward(&self.rows(obs))
     }
 
-    /// The double-Q bootstrap γ(1 − d)·Q̄_k(s′, argmax_a′ Q_k(s′, a′)) of every member on its
-    /// own rows, `[K, B]`, without gradient (paper eq. 5).
+    /// Every learner's ensemble-mean Q-values (what it acts by): `[K, B, in]` → `[K, B, A]`.
+    pub fn q_mean(&self, obs: &Tensor) -> Tensor {
+        self.mean_of(&self.q(obs))
+    }
+
+    /// Target Q-values of every member on its learner's observations: `[K·M, B, A]`.
+    pub fn target_q(&self, obs: &Tensor) -> Tensor {
+        self.target.forward(&self.rows(obs))
+    }
+
+    /// Learner `k` alone on its inputs `[B, in]` → `[B, A]`: its ensemble-mean Q (as
+    /// [`crate::nets::QEnsemble::mean`] stacks and averages it), reading only its own members'
+    /// weights, so the same for any K.
+    pub fn q_learner(&self, k: i64, xs: &Tensor) -> Tensor {
+        let m = self.ensemble;
+        if m == 1 {
+            return self.net.forward_member(k, xs);
+        }
+        let qs: Vec<Tensor> = (0..m)
+            .map(|i| self.net.forward_member(k * m + i, xs))
+            .collect();
+        Tensor::stack(&qs, 0).mean_dim(0, false, Kind::Float)
+    }
+
+    /// The double-Q bootstrap γ(1 − d)·Q̄_i(s′, argmax_a′ mean_j Q_j(s′, a′)) of every member
+    /// on its learner's rows (the argmax over its learner's ensemble mean), `[K·M, B]`,
+    /// without gradient (paper eq. 5).
     pub fn double_q_boot(&self, next_obs: &Tensor, terminal: &Tensor, gamma: f64) -> Tensor {
         tch::no_grad(|| {
-            let best = self.net.forward(next_obs).argmax(-1, false);
+            let best = self.rows(&self.q_mean(next_obs).argmax(-1, false));
             let v = self
-                .target
-                .forward(next_obs)
+                .target_q(next_obs)
                 .gather(2, &best.unsqueeze(-1), false)
                 .squeeze_dim(-1);
-            (1.0 - terminal) * gamma * v
+            (1.0 - self.rows(terminal)) * gamma * v
         })
     }
 
-    /// Every member's loss on its own rows of `b` (stacked, see [`stack`]): the double-Q
+    /// Every learner's loss on its own rows of `b` (stacked, see [`stack`]): the double-Q
     /// bootstrap to this critic's target and `extra` (CQL's regulariser or none), through
-    /// the one [`IftTerms::parts_of`] text per member ([`Reduce::PerMember`]).
+    /// the one [`IftTerms::parts_of`] text per learner ([`BatchedCritic::reduce`]).
     pub fn member_losses(&self, b: &Batch, gamma: f64, extra: IftExtra) -> CriticLoss {
         let terms = IftTerms {
             boot: self.double_q_boot(&b.next_obs, &b.terminal, gamma),
             extra,
         };
-        terms.parts_of(&self.q(&b.obs), &b.action, &b.reward, Reduce::PerMember)
+        terms.parts_of(
+            &self.q(&b.obs),
+            &self.rows(&b.action),
+            &self.rows(&b.reward),
+            self.reduce(),
+        )
     }
 
     /// One gradient step of every member on [`BatchedCritic::member_losses`]; metrics

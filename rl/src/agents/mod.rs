@@ -5,6 +5,7 @@
 pub mod batched;
 mod batched_adam;
 pub mod batched_brac;
+pub mod batched_pbrl;
 mod brac;
 pub mod continuous;
 mod cql;
@@ -137,7 +138,7 @@ pub enum IftExtra {
     },
     /// PBRL's OOD term: `mean_{i,n} (Q_ψ,i(s_n, actions_n) − targets_{i,n})²` (eq. 13).
     Ood {
-        /// The greedy actions `[N]`.
+        /// The greedy actions `[N]`, or `[K, N]` (one row set per member).
         actions: Tensor,
         /// The fixed pseudo-targets `[K, N]`.
         targets: Tensor,
@@ -162,6 +163,13 @@ pub enum Reduce {
     All,
     /// K independent learners batched in one network: the mean over N per member, `[K]`.
     PerMember,
+    /// K independent learners of `members` ensemble members each (K PBRL victims in one
+    /// network, learner k's members at rows k·members … (k + 1)·members − 1): the mean over
+    /// each learner's `[members, N]`, as [`Reduce::All`] takes it for one learner; `[K]`.
+    PerLearner {
+        /// Ensemble members per learner (M ≥ 1).
+        members: i64,
+    },
 }
 
 impl IftTerms {
@@ -185,6 +193,10 @@ impl IftTerms {
         let mean = |t: Tensor| match reduce {
             Reduce::All => t.mean(kind),
             Reduce::PerMember => t.mean_dim(-1, false, kind),
+            Reduce::PerLearner { members } => {
+                let n = t.size().last().copied().unwrap_or(1);
+                t.reshape([-1, members * n]).mean_dim(-1, false, kind)
+            }
         };
         let q_sa = at_actions(q_all, action);
         let reward = if reward.dim() == 1 {

@@ -102,27 +102,72 @@ impl Pbrl {
     }
 }
 
-/// Population standard deviation over the ensemble axis 0.
+/// Population standard deviation over the ensemble axis −3 of `[.., M, N, A]`: `[.., N, A]`.
 fn ensemble_std(q: &Tensor) -> Tensor {
-    let mean = q.mean_dim(0, true, Kind::Float);
-    (q - mean).square().mean_dim(0, false, Kind::Float).sqrt()
+    let mean = q.mean_dim(-3, true, Kind::Float);
+    (q - mean).square().mean_dim(-3, false, Kind::Float).sqrt()
 }
 
-/// Values at `action` `[B]` for every member of `q` `[K, B, A]`: `[K, B]`.
+/// Values at `action` `[.., N]` of every member of `q` `[.., M, N, A]`: `[.., M, N]`.
 fn at(q: &Tensor, action: &Tensor) -> Tensor {
-    let k = q.size()[0];
+    let mut shape = q.size();
+    if let Some(last) = shape.last_mut() {
+        *last = 1;
+    }
     q.gather(
-        2,
-        &action.unsqueeze(0).unsqueeze(-1).expand([k, -1, 1], false),
+        -1,
+        &action
+            .unsqueeze(-2)
+            .unsqueeze(-1)
+            .expand(shape.as_slice(), false),
         false,
     )
     .squeeze_dim(-1)
 }
 
+/// Values of `u` `[.., N, A]` at `action` `[.., N]`, with a unit ensemble axis: `[.., 1, N]`.
+fn at_one(u: &Tensor, action: &Tensor) -> Tensor {
+    u.gather(-1, &action.unsqueeze(-1), false)
+        .squeeze_dim(-1)
+        .unsqueeze(-2)
+}
+
+/// PBRL's constant critic terms (eq. 13) of one learner or of K learners at once (any
+/// leading axes `..`), the one text [`Pbrl`] and the batched
+/// [`super::batched_pbrl::PbrlBatch`] share:
+///
+/// - `next_mean` `[.., N, A]`: the ensemble-mean online Q at s′ (a* is its argmax);
+/// - `target_next`, `target_obs` `[.., M, N, A]`: every target member at s′ and at s;
+/// - `q_mean` `[.., N, A]`: the ensemble-mean online Q at s (the greedy a_π);
+/// - `terminal` `[.., N]`.
+///
+/// Returns the uncertainty-penalised bootstrap γ(1 − d)·[Q̄_i(s′,a*) − β_in·E(s′,a*)]
+/// `[.., M, N]`, the greedy actions `[.., N]` and the OOD pseudo-targets
+/// Q̄_i(s,a_π) − β_ood·E(s,a_π) `[.., M, N]`; no gradient.
+pub(super) fn pbrl_terms(
+    cfg: &PbrlConfig,
+    next_mean: &Tensor,
+    target_next: &Tensor,
+    q_mean: &Tensor,
+    target_obs: &Tensor,
+    terminal: &Tensor,
+) -> (Tensor, Tensor, Tensor) {
+    tch::no_grad(|| {
+        let a_next = next_mean.argmax(-1, false);
+        let u_next = at_one(&ensemble_std(target_next), &a_next);
+        let boot = (1.0 - terminal.unsqueeze(-2))
+            * cfg.gamma
+            * (at(target_next, &a_next) - u_next * cfg.beta_in);
+        let actions = q_mean.argmax(-1, false);
+        let u = at_one(&ensemble_std(target_obs), &actions);
+        let targets = at(target_obs, &actions) - u * cfg.beta_ood;
+        (boot, actions, targets)
+    })
+}
+
 impl Pbrl {
-    /// PBRL's critic terms (eq. 13) on rows `obs` whose ensemble-mean online Q is `q_mean`
-    /// `[N, A]`: the uncertainty-penalised bootstrap at a* = argmax_a′ mean_i Q_i(s′,a′) and
-    /// the OOD pseudo-targets at the greedy actions, no gradient.
+    /// PBRL's critic terms (eq. 13, [`pbrl_terms`]) on rows `obs` whose ensemble-mean
+    /// online Q is `q_mean` `[N, A]`.
     fn terms(
         &self,
         q_mean: &Tensor,
@@ -131,22 +176,20 @@ impl Pbrl {
         terminal: &Tensor,
     ) -> IftTerms {
         let c = &self.critic;
-        tch::no_grad(|| {
-            let a_next = c.net.mean(next_obs).argmax(-1, false);
-            let tq_next = c.target.all(next_obs);
-            let u_next = at(&ensemble_std(&tq_next).unsqueeze(0), &a_next);
-            let boot = (1.0 - terminal.unsqueeze(0))
-                * self.cfg.gamma
-                * (at(&tq_next, &a_next) - u_next * self.cfg.beta_in);
-            let actions = q_mean.argmax(-1, false);
-            let tq = c.target.all(obs);
-            let u = at(&ensemble_std(&tq).unsqueeze(0), &actions);
-            let targets = at(&tq, &actions) - u * self.cfg.beta_ood;
-            IftTerms {
-                boot,
-                extra: IftExtra::Ood { actions, targets },
-            }
-        })
+        let (boot, actions, targets) = tch::no_grad(|| {
+            pbrl_terms(
+                &self.cfg,
+                &c.net.mean(next_obs),
+                &c.target.all(next_obs),
+                q_mean,
+                &c.target.all(obs),
+                terminal,
+            )
+        });
+        IftTerms {
+            boot,
+            extra: IftExtra::Ood { actions, targets },
+        }
     }
 }
 

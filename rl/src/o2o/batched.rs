@@ -1,7 +1,9 @@
-//! Algorithm 1 for K discrete CQL or BRAC → DoubleDQN victims at once (DESIGN.md, "Batched
-//! victims"): one [`CqlBatch`] or [`BracBatch`] then one [`DoubleDqnBatch`] of K members, each member with
-//! its own dataset and buffer, its own seed streams (named as [`super::run`] names them),
-//! its own online environment and its own evaluation, curves and checkpoints.
+//! Algorithm 1 for K discrete CQL, BRAC or PBRL → DoubleDQN victims at once (DESIGN.md,
+//! "Batched victims"): one [`CqlBatch`], [`BracBatch`] or [`PbrlBatch`] then one
+//! [`DoubleDqnBatch`] of K members (a PBRL victim's online learner keeps its M-member
+//! ensemble, as the unbatched DoubleDQN does), each member with its own dataset and buffer,
+//! its own seed streams (named as [`super::run`] names them), its own online environment
+//! and its own evaluation, curves and checkpoints.
 //!
 //! A member's curve does not depend on K or on the other members: every random draw comes
 //! from the member's own streams in the order its K = 1 run draws it, its network and Adam
@@ -14,15 +16,16 @@
 use o2o_datasets::{Dataset, Value};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Tensor};
 
-use super::eval::{action_start_of, evaluate_with};
-use super::files::{RunDir, write_curves, write_json};
+use super::eval::action_start_of;
+use super::files::RunDir;
 use super::schedule::{MetricSum, summarize};
 use super::{CurveRow, Phase, RunSummary};
 use crate::agents::batched::{BatchedCritic, CqlBatch, DoubleDqnBatch, stack};
 use crate::agents::batched_brac::BracBatch;
-use crate::agents::{UpdateMetrics, scalar_of};
+use crate::agents::batched_pbrl::PbrlBatch;
+use crate::agents::UpdateMetrics;
 use crate::env::{Env, EnvSpec};
 use crate::replay::Replay;
 use crate::seed::derive;
@@ -44,11 +47,13 @@ pub struct BatchMember<'a> {
 /// Progress after every epoch of member `k`: its row and the epochs done; `false` stops.
 pub type BatchObserver<'a> = dyn FnMut(usize, &CurveRow, u32) -> bool + 'a;
 
-/// Whether `cfg` in `spec` runs batched: discrete CQL or BRAC → DoubleDQN outside the toy
-/// bandit (whose probes observe one agent). PBRL trains alone.
+/// Whether `cfg` in `spec` runs batched: discrete CQL, BRAC or PBRL → DoubleDQN outside
+/// the toy bandit (whose probes observe one agent).
 pub fn batchable(spec: &EnvSpec, cfg: &TrainConfig) -> bool {
-    if !matches!(cfg.offline.algo, OfflineAlgo::Cql | OfflineAlgo::Brac)
-        || matches!(spec, EnvSpec::ToyBandit { .. })
+    if !matches!(
+        cfg.offline.algo,
+        OfflineAlgo::Cql | OfflineAlgo::Brac | OfflineAlgo::Pbrl
+    ) || matches!(spec, EnvSpec::ToyBandit { .. })
     {
         return false;
     }
@@ -69,7 +74,7 @@ struct State<'a> {
 /// Runs Algorithm 1 for every member of `members` in one batched network; returns their
 /// summaries in order. Writes each member's `curves.parquet` after every epoch and its
 /// `checkpoints/offline` and `checkpoints/online` in the K = 1 layout
-/// ([`super::load_checkpoint`] reads them into a CQL / DoubleDQN agent).
+/// ([`super::load_checkpoint`] reads them into a CQL, BRAC or PBRL agent).
 pub fn run_batched(
     members: &[BatchMember<'_>],
     spec: &EnvSpec,
@@ -79,7 +84,7 @@ pub fn run_batched(
     cfg.check()?;
     if !batchable(spec, cfg) {
         return Err(RlError::Config(format!(
-            "offline.algo {} in {} does not run batched (discrete cql and brac only)",
+            "offline.algo {} in {} does not run batched (discrete cql, brac and pbrl only)",
             cfg.offline.algo,
             spec.canonical_id()
         )));
@@ -140,7 +145,14 @@ pub fn run_batched(
             })?;
             Offline::Brac(brac)
         }
-        _ => Offline::Cql(CqlBatch::new(
+        OfflineAlgo::Pbrl => Offline::Pbrl(PbrlBatch::new(
+            &cfg.offline.pbrl,
+            input,
+            n_actions,
+            &seeds,
+            device,
+        )?),
+        OfflineAlgo::Cql => Offline::Cql(CqlBatch::new(
             &cfg.offline.cql,
             input,
             n_actions,
@@ -225,7 +237,7 @@ pub fn run_batched(
     for epoch in 1..=p.online_epochs {
         let mut sums: Vec<MetricSum> = st.iter().map(|_| MetricSum::default()).collect();
         for _ in 0..p.online_steps_per_epoch {
-            // Every member's greedy action in one forward pass ([K, 1, in]).
+            // Every member's greedy action (in its ensemble mean) in one forward pass.
             let x = st
                 .iter()
                 .zip(&obs)
@@ -233,7 +245,7 @@ pub fn run_batched(
                 .collect::<Result<Vec<_>>>()?;
             let greedy = tch::no_grad(|| {
                 ddqn.critic()
-                    .q(&Tensor::stack(&x, 0).to_device(device))
+                    .q_mean(&Tensor::stack(&x, 0).to_device(device))
                     .argmax(-1, false)
             });
             let greedy = Vec::<i64>::try_from(greedy.to_device(Device::Cpu).reshape([-1]))?;
@@ -298,6 +310,7 @@ pub fn run_batched(
 enum Offline {
     Cql(CqlBatch),
     Brac(BracBatch),
+    Pbrl(PbrlBatch),
 }
 
 impl Offline {
@@ -305,6 +318,7 @@ impl Offline {
         match self {
             Offline::Cql(c) => c.update(b),
             Offline::Brac(c) => c.update(b),
+            Offline::Pbrl(c) => c.update(b),
         }
     }
 
@@ -312,6 +326,7 @@ impl Offline {
         match self {
             Offline::Cql(c) => c.critic(),
             Offline::Brac(c) => c.critic(),
+            Offline::Pbrl(c) => c.critic(),
         }
     }
 
@@ -319,152 +334,18 @@ impl Offline {
         match self {
             Offline::Cql(c) => Acting::Critic(c.critic()),
             Offline::Brac(c) => Acting::Actor(c),
+            Offline::Pbrl(c) => Acting::Critic(c.critic()),
         }
     }
-}
-
-/// What a member acts by and what its checkpoint holds: the greedy critic (CQL,
-/// DoubleDQN), or BRAC's actor, with the critic for the Q statistics.
-enum Acting<'a> {
-    Critic(&'a BatchedCritic),
-    Actor(&'a BracBatch),
-}
-
-impl Acting<'_> {
-    fn critic(&self) -> &BatchedCritic {
-        match self {
-            Acting::Critic(c) => c,
-            Acting::Actor(b) => b.critic(),
-        }
-    }
-
-    /// Member `k`'s action scores (argmax = its greedy action) on `[B, in]`.
-    fn scores(&self, k: i64, x: &Tensor) -> Tensor {
-        match self {
-            Acting::Critic(c) => tch::no_grad(|| c.net.forward_member(k, x)),
-            Acting::Actor(b) => b.policy_member(k, x),
-        }
-    }
-}
-
-/// Where a curve row stands in the schedule.
-#[derive(Clone, Copy)]
-struct At {
-    phase: Phase,
-    epoch: u32,
-    gradient_step: u64,
-    env_steps: u64,
-    /// Epochs done (the observer's count).
-    done: u32,
 }
 
 fn add(sums: &mut [MetricSum], ms: &[UpdateMetrics]) {
     sums.iter_mut().zip(ms).for_each(|(s, m)| s.add(m));
 }
 
-/// Every member's curve row after an epoch (its evaluation and Q statistics on its own
-/// weights), written to its `curves.parquet`, then the observer.
-#[allow(clippy::too_many_arguments)]
-fn record(
-    st: &mut [State<'_>],
-    acting: &Acting<'_>,
-    spec: &EnvSpec,
-    cfg: &TrainConfig,
-    at: At,
-    metrics: &[UpdateMetrics],
-    epsilon: f64,
-    observer: &mut BatchObserver<'_>,
-) -> Result<()> {
-    let critic = acting.critic();
-    let device = critic.vs.device();
-    let start = action_start_of(spec.build()?.as_ref());
-    for (k, s) in st.iter_mut().enumerate() {
-        let q = |x: &Tensor| tch::no_grad(|| critic.net.forward_member(k as i64, x));
-        let (mean, std) = evaluate_with(
-            &s.replay,
-            spec,
-            cfg.protocol.eval_episodes,
-            derive(s.m.seed, "eval"),
-            device,
-            &|x| {
-                let scores = acting.scores(k as i64, x);
-                let acts = Vec::<i64>::try_from(scores.argmax(-1, false).to_device(Device::Cpu))?;
-                Ok(acts
-                    .into_iter()
-                    .map(|a| Value::Discrete(a + start))
-                    .collect())
-            },
-        )?;
-        let b = s.replay.offline(device);
-        let qs = q(&b.obs);
-        let data = qs.gather(1, &b.action.unsqueeze(1), false);
-        let row = CurveRow {
-            phase: at.phase,
-            epoch: at.epoch,
-            gradient_step: at.gradient_step,
-            env_steps: at.env_steps,
-            eval_return_mean: mean,
-            eval_return_std: std,
-            metrics: metrics[k],
-            q_data_mean: scalar_of(&data.mean(Kind::Float)),
-            q_all_mean: scalar_of(&qs.mean(Kind::Float)),
-            q_max_mean: scalar_of(&qs.max_dim(1, false).0.mean(Kind::Float)),
-            epsilon,
-        };
-        s.rows.push(row);
-        write_curves(&s.rows, &s.kv, &s.m.dir.path().join("curves.parquet"))?;
-        if !observer(k, s.rows.last().expect("just pushed"), at.done) {
-            return Err(RlError::Interrupted);
-        }
-    }
-    Ok(())
-}
-
-/// Saves member `k`'s online and target weights into `m.dir/sub` as a K = 1 critic
-/// (`critic.safetensors`, `target.safetensors`: `critic.q0.lI.weight` `[out, in]` and
-/// `.bias` `[out]`), BRAC's actor and behaviour policy as a K = 1 BRAC has them
-/// (`actor.safetensors`: `actor.lI.weight`, …), with its `config.json`.
-fn save_member(acting: &Acting<'_>, k: i64, m: &BatchMember<'_>, sub: &str) -> Result<()> {
-    let critic = acting.critic();
-    let dir = m.dir.path().join(sub);
-    std::fs::create_dir_all(&dir).map_err(|e| RlError::Output {
-        path: dir.clone(),
-        message: e.to_string(),
-    })?;
-    let mut stores = vec![("critic", &critic.vs), ("target", &critic.target_vs)];
-    if let Acting::Actor(b) = acting {
-        stores.extend(b.policy_stores());
-    }
-    for (name, vs) in stores {
-        let mut vars: Vec<(String, Tensor)> = vs
-            .variables()
-            .into_iter()
-            .map(|(n, t)| {
-                let one = t.get(k);
-                let one = if n.ends_with(".bias") {
-                    one.squeeze_dim(0)
-                } else {
-                    one
-                };
-                let n = if name == "critic" || name == "target" {
-                    n.replacen("critic.", "critic.q0.", 1)
-                } else {
-                    n
-                };
-                (n, one.contiguous())
-            })
-            .collect();
-        vars.sort_by(|a, b| a.0.cmp(&b.0));
-        let tmp = dir.join(format!(".{name}.tmp.safetensors"));
-        let dst = dir.join(format!("{name}.safetensors"));
-        Tensor::write_safetensors(&vars, &tmp)?;
-        std::fs::rename(&tmp, &dst).map_err(|e| RlError::Output {
-            path: dst.clone(),
-            message: e.to_string(),
-        })?;
-    }
-    write_json(&dir.join("config.json"), m.run_config)
-}
+#[path = "batched_out.rs"]
+mod out;
+use out::{Acting, At, record, save_member};
 
 #[cfg(test)]
 #[path = "batched_tests.rs"]

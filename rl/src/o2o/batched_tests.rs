@@ -1,7 +1,9 @@
 //! A member of a batched O2O run against its K = 1 run, bit for bit.
 
 use super::*;
+use crate::agents::scalar_of;
 use crate::train::Preset;
+use tch::Kind;
 
 fn cfg() -> TrainConfig {
     cfg_of(OfflineAlgo::Cql)
@@ -12,6 +14,7 @@ fn cfg_of(algo: OfflineAlgo) -> TrainConfig {
     c.offline.cql.hidden = crate::nets::Hidden(vec![32, 32]);
     c.offline.brac.hidden = crate::nets::Hidden(vec![32, 32]);
     c.offline.brac.bc_steps = 30;
+    c.offline.pbrl.hidden = crate::nets::Hidden(vec![32, 32]);
     let p = &mut c.protocol;
     (p.offline_epochs, p.offline_steps_per_epoch) = (2, 40);
     (p.online_epochs, p.online_steps_per_epoch) = (2, 60);
@@ -125,13 +128,51 @@ fn a_brac_member_of_a_batched_run_matches_its_run_alone_bit_for_bit() {
 }
 
 #[test]
-fn batchable_takes_discrete_cql_and_brac() {
+fn a_pbrl_member_of_a_batched_run_matches_its_run_alone_bit_for_bit() {
+    let _tch = crate::tch_lock();
+    let c = cfg_of(OfflineAlgo::Pbrl);
+    let (three, dirs) = run_with(&[0, 1, 2], &c);
+    let (one, _) = run_with(&[1], &c);
+    assert_eq!(one[0], three[1], "member 1's curve moved with K");
+    assert_ne!(
+        three[0], three[1],
+        "members with other data and seeds differ"
+    );
+    // PBRL's OOD term is recorded offline.
+    assert_ne!(three[0][1][4], f64::NAN.to_bits(), "OOD term recorded");
+    // Each checkpoint loads into a K = 1 PBRL of the same config (its M-member ensemble
+    // as `critic.q0 … q{M−1}`, the online one too: DoubleDQN keeps the ensemble), and the
+    // loaded agent's ensemble-mean Q on the member's data is the curve's (recorded by the
+    // batched network): a member or layer out of place would not give it.
+    let data = crate::collect::paper_frozenlake(2).unwrap();
+    let obs = crate::replay::Replay::from_dataset(&data)
+        .unwrap()
+        .offline(tch::Device::Cpu)
+        .obs;
+    for (sub, row) in [("checkpoints/offline", 2), ("checkpoints/online", 4)] {
+        let mut agent = c.offline.build(16, 4, tch::Device::Cpu).unwrap();
+        super::super::load_checkpoint(agent.as_mut(), &dirs[2].path().join(sub)).unwrap();
+        assert_eq!(agent.name(), "pbrl");
+        assert_eq!(agent.critic().net.len(), c.offline.pbrl.members);
+        let q = tch::no_grad(|| agent.critic().net.mean(&obs));
+        let got = scalar_of(&q.mean(Kind::Float));
+        let want = f64::from_bits(three[2][row][7]);
+        assert!(
+            (got - want).abs() <= 1e-5 * want.abs().max(1e-3),
+            "{sub}: loaded Q mean {got} against the curve's {want}"
+        );
+    }
+}
+
+#[test]
+fn batchable_takes_discrete_cql_brac_and_pbrl() {
     let fl = EnvSpec::parse("FrozenLake-v1:4x4:slippery").unwrap();
     assert!(batchable(&fl, &cfg()));
     let brac = TrainConfig::preset(Preset::Quick, OfflineAlgo::Brac);
     assert!(batchable(&fl, &brac));
     let pbrl = TrainConfig::preset(Preset::Quick, OfflineAlgo::Pbrl);
-    assert!(!batchable(&fl, &pbrl));
+    assert!(batchable(&fl, &pbrl));
     let bandit = EnvSpec::parse("ToyBandit-v0").unwrap();
     assert!(!batchable(&bandit, &cfg()));
+    assert!(!batchable(&bandit, &pbrl));
 }

@@ -1,0 +1,169 @@
+//! A batched run's per-member outputs (see [`super::run_batched`]): what a member acts
+//! by, its curve rows (evaluation and Q statistics on its own weights) and its checkpoints
+//! in the K = 1 layout.
+
+use o2o_datasets::Value;
+use tch::{Device, Kind, Tensor, nn};
+
+use super::super::eval::{action_start_of, evaluate_with};
+use super::super::files::{write_curves, write_json};
+use super::super::{CurveRow, Phase};
+use super::{BatchMember, BatchObserver, State};
+use crate::agents::batched::BatchedCritic;
+use crate::agents::batched_brac::BracBatch;
+use crate::agents::{UpdateMetrics, scalar_of};
+use crate::env::EnvSpec;
+use crate::seed::derive;
+use crate::train::TrainConfig;
+use crate::{Result, RlError};
+
+/// What a member acts by and what its checkpoint holds: the greedy critic (CQL, PBRL's
+/// ensemble mean, DoubleDQN), or BRAC's actor, with the critic for the Q statistics.
+pub(super) enum Acting<'a> {
+    Critic(&'a BatchedCritic),
+    Actor(&'a BracBatch),
+}
+
+impl Acting<'_> {
+    pub(super) fn critic(&self) -> &BatchedCritic {
+        match self {
+            Acting::Critic(c) => c,
+            Acting::Actor(b) => b.critic(),
+        }
+    }
+
+    /// Member `k`'s action scores (argmax = its greedy action) on `[B, in]`.
+    fn scores(&self, k: i64, x: &Tensor) -> Tensor {
+        match self {
+            Acting::Critic(c) => tch::no_grad(|| c.q_learner(k, x)),
+            Acting::Actor(b) => b.policy_member(k, x),
+        }
+    }
+}
+
+/// Where a curve row stands in the schedule.
+#[derive(Clone, Copy)]
+pub(super) struct At {
+    pub(super) phase: Phase,
+    pub(super) epoch: u32,
+    pub(super) gradient_step: u64,
+    pub(super) env_steps: u64,
+    /// Epochs done (the observer's count).
+    pub(super) done: u32,
+}
+
+/// Every member's curve row after an epoch (its evaluation and Q statistics on its own
+/// weights), written to its `curves.parquet`, then the observer.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn record(
+    st: &mut [State<'_>],
+    acting: &Acting<'_>,
+    spec: &EnvSpec,
+    cfg: &TrainConfig,
+    at: At,
+    metrics: &[UpdateMetrics],
+    epsilon: f64,
+    observer: &mut BatchObserver<'_>,
+) -> Result<()> {
+    let critic = acting.critic();
+    let device = critic.vs.device();
+    let start = action_start_of(spec.build()?.as_ref());
+    for (k, s) in st.iter_mut().enumerate() {
+        let q = |x: &Tensor| tch::no_grad(|| critic.q_learner(k as i64, x));
+        let (mean, std) = evaluate_with(
+            &s.replay,
+            spec,
+            cfg.protocol.eval_episodes,
+            derive(s.m.seed, "eval"),
+            device,
+            &|x| {
+                let scores = acting.scores(k as i64, x);
+                let acts = Vec::<i64>::try_from(scores.argmax(-1, false).to_device(Device::Cpu))?;
+                Ok(acts
+                    .into_iter()
+                    .map(|a| Value::Discrete(a + start))
+                    .collect())
+            },
+        )?;
+        let b = s.replay.offline(device);
+        let qs = q(&b.obs);
+        let data = qs.gather(1, &b.action.unsqueeze(1), false);
+        let row = CurveRow {
+            phase: at.phase,
+            epoch: at.epoch,
+            gradient_step: at.gradient_step,
+            env_steps: at.env_steps,
+            eval_return_mean: mean,
+            eval_return_std: std,
+            metrics: metrics[k],
+            q_data_mean: scalar_of(&data.mean(Kind::Float)),
+            q_all_mean: scalar_of(&qs.mean(Kind::Float)),
+            q_max_mean: scalar_of(&qs.max_dim(1, false).0.mean(Kind::Float)),
+            epsilon,
+        };
+        s.rows.push(row);
+        write_curves(&s.rows, &s.kv, &s.m.dir.path().join("curves.parquet"))?;
+        if !observer(k, s.rows.last().expect("just pushed"), at.done) {
+            return Err(RlError::Interrupted);
+        }
+    }
+    Ok(())
+}
+
+/// Saves member `k`'s online and target weights into `m.dir/sub` as a K = 1 critic
+/// (`critic.safetensors`, `target.safetensors`: `critic.qI.lJ.weight` `[out, in]` and
+/// `.bias` `[out]` for each of its ensemble members I = 0 … M − 1, batched rows k·M + I),
+/// BRAC's actor and behaviour policy as a K = 1 BRAC has them (`actor.safetensors`:
+/// `actor.lI.weight`, …), with its `config.json`.
+pub(super) fn save_member(
+    acting: &Acting<'_>,
+    k: i64,
+    m: &BatchMember<'_>,
+    sub: &str,
+) -> Result<()> {
+    let critic = acting.critic();
+    let dir = m.dir.path().join(sub);
+    std::fs::create_dir_all(&dir).map_err(|e| RlError::Output {
+        path: dir.clone(),
+        message: e.to_string(),
+    })?;
+    // Rows first … first + count − 1 of every batched tensor of `vs` as K = 1 layers
+    // (`[out, in]`, bias `[out]`), row first + i of variable n named `name(n, i)`.
+    let take = |vs: &nn::VarStore, first: i64, count: i64, name: &dyn Fn(&str, i64) -> String| {
+        let mut vars = Vec::new();
+        for (n, t) in vs.variables() {
+            for i in 0..count {
+                let one = t.get(first + i);
+                let one = if n.ends_with(".bias") {
+                    one.squeeze_dim(0)
+                } else {
+                    one
+                };
+                vars.push((name(&n, i), one.contiguous()));
+            }
+        }
+        vars
+    };
+    let ens = critic.ensemble();
+    let member = |n: &str, i: i64| n.replacen("critic.", &format!("critic.q{i}."), 1);
+    let mut stores = vec![
+        ("critic", take(&critic.vs, k * ens, ens, &member)),
+        ("target", take(&critic.target_vs, k * ens, ens, &member)),
+    ];
+    if let Acting::Actor(b) = acting {
+        for (name, vs) in b.policy_stores() {
+            stores.push((name, take(vs, k, 1, &|n, _| n.to_string())));
+        }
+    }
+    for (name, mut vars) in stores {
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let tmp = dir.join(format!(".{name}.tmp.safetensors"));
+        let dst = dir.join(format!("{name}.safetensors"));
+        Tensor::write_safetensors(&vars, &tmp)?;
+        std::fs::rename(&tmp, &dst).map_err(|e| RlError::Output {
+            path: dst.clone(),
+            message: e.to_string(),
+        })?;
+    }
+    write_json(&dir.join("config.json"), m.run_config)
+}
