@@ -355,7 +355,7 @@ impl Critic {
         match self.update {
             TargetUpdate::Polyak { tau } => polyak(&self.target_vs, &self.vs, tau),
             TargetUpdate::Hard { every } => {
-                if self.steps % every == 0 {
+                if self.steps.is_multiple_of(every) {
                     polyak(&self.target_vs, &self.vs, 1.0);
                 }
             }

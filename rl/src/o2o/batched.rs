@@ -22,10 +22,10 @@ use super::eval::action_start_of;
 use super::files::RunDir;
 use super::schedule::{MetricSum, summarize};
 use super::{CurveRow, Phase, RunSummary};
+use crate::agents::UpdateMetrics;
 use crate::agents::batched::{BatchedCritic, CqlBatch, DoubleDqnBatch, stack};
 use crate::agents::batched_brac::BracBatch;
 use crate::agents::batched_pbrl::PbrlBatch;
-use crate::agents::UpdateMetrics;
 use crate::env::{Env, EnvSpec};
 use crate::replay::Replay;
 use crate::seed::derive;
@@ -143,7 +143,7 @@ pub fn run_batched(
                     .collect();
                 stack(&b)
             })?;
-            Offline::Brac(brac)
+            Offline::Brac(Box::new(brac))
         }
         OfflineAlgo::Pbrl => Offline::Pbrl(PbrlBatch::new(
             &cfg.offline.pbrl,
@@ -309,7 +309,7 @@ pub fn run_batched(
 /// The offline learners of a batched run.
 enum Offline {
     Cql(CqlBatch),
-    Brac(BracBatch),
+    Brac(Box<BracBatch>),
     Pbrl(PbrlBatch),
 }
 
