@@ -406,9 +406,9 @@ pub struct BenchSpeedArgs {
     /// libtorch threads.
     #[arg(long, default_value_t = 1)]
     pub threads: i32,
-    /// Victims K of the batched table (discrete CQL, DoubleDQN and BRAC, K members in one
-    /// network), printed beside K = 1; 0 skips the table. 16: the largest batch `bench`
-    /// chooses by default (`--batch`).
+    /// Victims K of the batched table (discrete CQL, DoubleDQN, BRAC and PBRL, K victims in
+    /// one network, a PBRL victim's ensemble of 10 with it), printed beside K = 1; 0 skips
+    /// the table. 16: the largest batch `bench` chooses by default (`--batch`).
     #[arg(long, default_value_t = 16)]
     pub members: usize,
 }

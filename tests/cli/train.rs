@@ -165,9 +165,10 @@ fn bench_speed_prints_steps_per_second() {
             r.stdout
         );
     }
-    // The batched table: K = 1 and K = 3 rows for cql and ddqn, effective = K × per victim.
+    // The batched table: K = 1 and K = 3 rows for every discrete learner (PBRL with its
+    // ensemble of 10), effective = K × per victim.
     for k in ["1", "3"] {
-        for algo in ["cql", "ddqn"] {
+        for algo in ["cql", "ddqn", "brac", "pbrl×10"] {
             let row: Vec<&str> = r
                 .stdout
                 .lines()
