@@ -3,13 +3,15 @@
 //! its truth sidecar and, for poison-wb, the attacked victim in [`wb_dir`]).
 
 use std::path::{Path, PathBuf};
+use std::rc::Rc;
 
 use anyhow::{Context, Result};
 use o2o_attacks::adaptive::Stealth;
 use o2o_attacks::baselines::{self, Perturbed};
 use o2o_attacks::budget::Budget;
 use o2o_attacks::o2op::{
-    FGain, IftLog, O2opConfig, O2opEvent, Surrogate, f_gain, o2op_reference, o2op_shaped,
+    BatchedSurrogate, FGain, IftLog, O2opConfig, O2opEvent, Surrogate, f_gain, o2op_reference,
+    o2op_shaped,
 };
 use o2o_datasets::truth::{Truth, truth_path, write_truth};
 use o2o_datasets::{Dataset, Source, write_parquet};
@@ -95,7 +97,26 @@ pub struct PoisonOutcome {
     /// O2OP's and poison-wb's objective over the run.
     pub objective: Option<ObjectiveTrace>,
     /// poison-wb's attacked victim.
-    pub wb_agent: Option<Surrogate>,
+    pub wb_agent: Option<WbVictim>,
+}
+
+/// poison-wb's attacked victim: its own run's surrogate, or one member of a batched run's
+/// (`bench`'s batched poison jobs). Either saves the same checkpoint layout.
+pub enum WbVictim {
+    /// The surrogate of an unbatched run ([`o2op_shaped`]).
+    Alone(Surrogate),
+    /// Member `k` of a batched run's surrogates ([`o2o_attacks::o2op::o2op_batched_with_agents`]).
+    Member(Rc<BatchedSurrogate>, usize),
+}
+
+impl WbVictim {
+    /// Saves it as the offline checkpoint folder `dir` (what [`wb_checkpoint`] names).
+    pub fn save_checkpoint(&self, dir: &Path, config: &Value) -> o2o_attacks::Result<()> {
+        match self {
+            WbVictim::Alone(s) => s.save_checkpoint(dir, config),
+            WbVictim::Member(b, k) => b.save_checkpoint(*k, dir, config),
+        }
+    }
 }
 
 /// The poison-wb configuration: the IFT settings of `o2op` on the victim's own offline
@@ -318,7 +339,7 @@ fn o2op_poison(
             log.step, log.f, log.l1_mean, log.linf
         );
         if quiet {
-            if progress && n % every == 0 {
+            if progress && n.is_multiple_of(every) {
                 eprintln!("{line}");
             }
         } else {
@@ -346,7 +367,7 @@ fn o2op_poison(
         perturbed: out.perturbed,
         attack_cfg,
         objective: Some(objective),
-        wb_agent: white_box.then_some(agent),
+        wb_agent: white_box.then_some(WbVictim::Alone(agent)),
     })
 }
 

@@ -229,3 +229,65 @@ fn poison_batch_tags_round_trip() {
     assert_eq!(Job::parse("poisons:"), None);
     assert_eq!(Job::parse("poisons:a,,b"), None);
 }
+
+/// poison-wb on a CQL and on a BRAC victim (20 offline epochs of 300 steps: 6000, the
+/// schedule poison-wb runs), and O2OP with the quick CQL surrogate (3000 steps), over two
+/// seeds.
+const WB_POISONS: &str = r#"
+name = "w"
+description = "w"
+env = "FrozenLake-v1:4x4:slippery"
+seeds = [0, 1]
+[dataset.collect]
+episodes = 1
+successful_only = false
+seed = 0
+policy = { name = "optimal" }
+[[victims]]
+name = "cql"
+offline = "cql"
+preset = "quick"
+config = { protocol = { offline_epochs = 20 } }
+[[victims]]
+name = "brac"
+offline = "brac"
+preset = "quick"
+[[surrogates]]
+name = "s"
+offline = "cql"
+preset = "quick"
+[[attacks]]
+attack = "wb"
+surrogate = "s"
+eps1 = [0.1]
+[[attacks]]
+attack = "o2op"
+surrogate = "s"
+eps1 = [0.1]
+"#;
+
+#[test]
+fn wb_poisons_of_one_cql_victim_batch_apart_from_o2op_and_brac_victims_stay_single() {
+    let b = Bench::parse(WB_POISONS, Path::new("w.toml")).unwrap();
+    let cells = b.cells();
+    let units = b.units(&cells);
+    let tmp = tempfile::tempdir().unwrap();
+    let res = Results {
+        root: tmp.path().to_path_buf(),
+    };
+    let (poisons, _) = pending(&b, &res, &cells, &units, 4);
+    let jobs = batch_poisons(&b, poisons, None, 1);
+    let keys = |ks: &[&str]| ks.iter().map(|k| k.to_string()).collect::<Vec<_>>();
+    // The batches first, the longest schedule first (poison-wb's 6000 steps), then the
+    // single jobs.
+    assert_eq!(
+        jobs,
+        [
+            Job::Poisons(keys(&["wb-eps0.1__cql__s0", "wb-eps0.1__cql__s1"])),
+            Job::Poisons(keys(&["o2op-eps0.1__s0", "o2op-eps0.1__s1"])),
+            Job::Poison("wb-eps0.1__brac__s0".into()),
+            Job::Poison("wb-eps0.1__brac__s1".into()),
+        ],
+        "poison-wb on the CQL victim batches apart from O2OP; on the BRAC victim it runs unbatched"
+    );
+}

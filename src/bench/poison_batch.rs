@@ -1,6 +1,10 @@
 //! Batched poison jobs (issue 15): the O2OP poisons of one surrogate (its seeds, and its
 //! budgets) computed in one batched surrogate network (`o2op_batched`; discrete actions
-//! and a CQL surrogate, see [`poison_batchable`]). Each poison is the one its K = 1 batched
+//! and a CQL surrogate, see [`poison_batchable`]), and likewise the poison-wb poisons of
+//! one discrete CQL victim (its seeds and budgets: Algorithm 4, O2OP on the victim's own
+//! configuration and offline schedule, [`wb_config`]), each member's attacked victim
+//! written to its [`wb_checkpoint`](crate::audit::poisoning::wb_checkpoint) in the layout
+//! the unbatched poison-wb writes. Each poison is the one its K = 1 batched
 //! run makes, bit for bit, so the grouping (`--batch`, `--jobs`) changes no poison. The
 //! poisons are written when the whole batch has finished, so an interrupted batch leaves
 //! its poisons unfinished and `--resume` reruns exactly them; each poison's truth and
@@ -8,7 +12,9 @@
 
 use anyhow::{Context, Result, bail};
 use o2o_attacks::adaptive::Stealth;
-use o2o_attacks::o2op::{O2opConfig, O2opMember, batchable, o2op_batched};
+use std::rc::Rc;
+
+use o2o_attacks::o2op::{O2opConfig, O2opMember, batchable, o2op_batched_with_agents};
 use o2o_datasets::Dataset;
 use o2o_rl::env::EnvSpec;
 use serde_json::json;
@@ -18,7 +24,9 @@ use super::exec::{Cell, Job, Results};
 use super::job::poison_line;
 use super::plan::{MAX_BATCH, MEMBER_BYTES, available_memory};
 use crate::audit::config::{o2op_preset, parquet_source};
-use crate::audit::poisoning::{ObjectiveTrace, PoisonOutcome, write_outputs};
+use crate::audit::poisoning::{
+    ObjectiveTrace, PoisonOutcome, WbVictim, wb_config, wb_dir, write_outputs,
+};
 
 /// The O2OP configuration of a cell's arm: its surrogate's, or the quick preset's.
 pub(super) fn surrogate_config(bench: &Bench, cell: &Cell) -> O2opConfig {
@@ -28,26 +36,51 @@ pub(super) fn surrogate_config(bench: &Bench, cell: &Cell) -> O2opConfig {
     }
 }
 
+/// The O2OP configuration a cell's poison runs: its arm's ([`surrogate_config`]), or for
+/// poison-wb that one's IFT settings on the cell's victim ([`wb_config`]).
+pub(super) fn poison_config(bench: &Bench, cell: &Cell) -> O2opConfig {
+    let o2op = surrogate_config(bench, cell);
+    match bench.arms[cell.arm].attack {
+        Some(AttackKind::Wb) => wb_config(&o2op, &bench.victims[cell.victim]),
+        _ => o2op,
+    }
+}
+
 /// Whether a cell's poison is made by the batched O2OP runner: plain O2OP with a CQL
-/// surrogate in an environment with discrete actions (poison-wb, adaptive O2OP, BRAC and
-/// PBRL surrogates and Box actions run unbatched).
+/// surrogate, or poison-wb on a CQL victim, in an environment with discrete actions.
+/// Adaptive O2OP, BRAC and PBRL surrogates, poison-wb on a BRAC or PBRL victim, and Box
+/// actions (continuous CQL(H)) run unbatched.
 pub(super) fn poison_batchable(bench: &Bench, cell: &Cell) -> bool {
     let arm = &bench.arms[cell.arm];
-    arm.attack == Some(AttackKind::O2op)
-        && arm.adaptive.is_none()
-        && surrogate_config(bench, cell).surrogate.algo == o2o_rl::train::OfflineAlgo::Cql
+    let attack = match arm.attack {
+        Some(AttackKind::O2op) => arm.adaptive.is_none(),
+        Some(AttackKind::Wb) => true,
+        _ => false,
+    };
+    attack
+        && poison_config(bench, cell).surrogate.algo == o2o_rl::train::OfflineAlgo::Cql
         && EnvSpec::parse(&bench.config.env)
             .ok()
             .and_then(|s| s.build().ok())
             .is_some_and(|e| e.action_space().is_discrete())
 }
 
+/// What a batched poison job shares: the attack (O2OP or poison-wb), the arm's surrogate
+/// and, for poison-wb, the victim (whose configuration and schedule it runs).
+type Group = (bool, Option<usize>, Option<usize>);
+
+fn group_of(bench: &Bench, cell: &Cell) -> Group {
+    let arm = &bench.arms[cell.arm];
+    let wb = arm.attack == Some(AttackKind::Wb);
+    (wb, arm.surrogate, wb.then_some(cell.victim))
+}
+
 /// The poison jobs of `poisons` (single [`Job::Poison`]s, as `pending` lists them) with the
-/// batchable ones grouped, per surrogate and in order, into [`Job::Poisons`] of at most
+/// batchable ones grouped, per surrogate (for poison-wb: per victim) and in order, into [`Job::Poisons`] of at most
 /// `batch` members; `None`: the batchable poisons spread over `jobs` workers, at most
 /// [`MAX_BATCH`] and what half the available memory holds at [`MEMBER_BYTES`] a member,
 /// as the victims' batches are sized. Every batchable poison goes through the batched
-/// runner, a group of one too.
+/// runner, a group of one too; the groups of the longest schedule come first.
 pub fn batch_poisons(
     bench: &Bench,
     poisons: Vec<Job>,
@@ -60,7 +93,7 @@ pub fn batch_poisons(
             .iter()
             .find(|c| bench.poison_key(c).as_deref() == Some(key))
     };
-    let mut groups: Vec<(Option<usize>, Vec<String>)> = Vec::new();
+    let mut groups: Vec<(Group, Vec<String>)> = Vec::new();
     let mut out = Vec::new();
     for job in poisons {
         let Job::Poison(key) = &job else {
@@ -69,7 +102,7 @@ pub fn batch_poisons(
         };
         match cell_of(key).filter(|c| poison_batchable(bench, c)) {
             Some(c) => {
-                let s = bench.arms[c.arm].surrogate;
+                let s = group_of(bench, c);
                 match groups.iter_mut().find(|(g, _)| *g == s) {
                     Some((_, keys)) => keys.push(key.clone()),
                     None => groups.push((s, vec![key.clone()])),
@@ -84,6 +117,15 @@ pub fn batch_poisons(
             .map(|b| (b / 2 / MEMBER_BYTES).max(1) as usize)
             .unwrap_or(MAX_BATCH);
         n.div_ceil(jobs.max(1)).clamp(1, MAX_BATCH).min(by_memory)
+    });
+    // The longest first (poison-wb's victim schedule is 50 000 steps at the paper preset,
+    // O2OP's surrogate 20 000), so that it does not start last; ties in their order.
+    groups.sort_by_key(|(_, keys)| {
+        std::cmp::Reverse(
+            cell_of(&keys[0])
+                .map(|c| poison_config(bench, c).steps)
+                .unwrap_or(0),
+        )
     });
     let mut batched: Vec<Job> = groups
         .into_iter()
@@ -110,11 +152,12 @@ pub(super) fn run_poison_batch(
     let Some(&(first, _)) = jobs.first() else {
         bail!("a batched poison job without poisons");
     };
-    let cfg = surrogate_config(bench, first);
-    if let Some((c, k)) = jobs.iter().find(|(c, _)| {
-        !poison_batchable(bench, c)
-            || bench.arms[c.arm].surrogate != bench.arms[first.arm].surrogate
-    }) {
+    let cfg = poison_config(bench, first);
+    let group = group_of(bench, first);
+    if let Some((c, k)) = jobs
+        .iter()
+        .find(|(c, _)| !poison_batchable(bench, c) || group_of(bench, c) != group)
+    {
         bail!("poison {k} of cell {} does not batch with the others", c.id);
     }
     if !batchable(clean, &cfg) {
@@ -134,15 +177,21 @@ pub(super) fn run_poison_batch(
         })
         .collect();
     let k = members.len();
-    let outs = o2op_batched(&members, &cfg, &mut |_, _, _| {
+    let (outs, victims) = o2op_batched_with_agents(&members, &cfg, &mut |_, _, _| {
         !crate::interrupt::requested()
     })?;
+    let (white_box, victims) = (group.0, Rc::new(victims));
+    let kind = if white_box {
+        AttackKind::Wb
+    } else {
+        AttackKind::O2op
+    };
     let source = parquet_source(&res.clean())?;
     let mut lines = Vec::new();
-    for (((c, key), m), out) in jobs.iter().zip(&members).zip(outs) {
+    for (i, (((c, key), m), out)) in jobs.iter().zip(&members).zip(outs).enumerate() {
         let arm = &bench.arms[c.arm];
         let attack_cfg = json!({
-            "attack": AttackKind::O2op.label(),
+            "attack": kind.label(),
             "budget": arm.budget,
             "preset": "bench",
             "config": cfg,
@@ -161,18 +210,28 @@ pub(super) fn run_poison_batch(
             perturbed: out.perturbed,
             attack_cfg,
             objective: Some(objective),
-            wb_agent: None,
+            wb_agent: white_box.then(|| WbVictim::Member(victims.clone(), i)),
         };
         let path = res.poison(key);
         if let Some(parent) = path.parent() {
             std::fs::create_dir_all(parent)
                 .with_context(|| format!("creating {}", parent.display()))?;
         }
+        if white_box {
+            // As the unbatched job does: no checkpoint of an earlier run is left beside it.
+            let _ = std::fs::remove_dir_all(wb_dir(&path));
+        }
         let truth = write_outputs(clean, source.clone(), outcome, &path, command_line, m.seed)?;
         lines.push(format!("\n  {key}: {}", poison_line(&truth, Some(span))));
     }
-    Ok(format!(
-        "{k} O2OP poisons in one batched surrogate network (K = {k}):{}",
-        lines.concat()
-    ))
+    let what = if white_box {
+        "poison-wb poisons in one batched victim network"
+    } else {
+        "O2OP poisons in one batched surrogate network"
+    };
+    Ok(format!("{k} {what} (K = {k}):{}", lines.concat()))
 }
+
+#[cfg(test)]
+#[path = "poison_batch_tests.rs"]
+mod tests;

@@ -137,3 +137,102 @@ fn a_batched_poison_job_interrupted_midway_is_rerun_whole_on_resume() {
     // K = 1 batches give the poisons of the K = 2 batch: the same report.
     assert_eq!(report(&d, "int"), report(&d, "full"));
 }
+
+/// poison-wb on a CQL victim (its offline phase 300 steps: the schedule the attack runs,
+/// with the small surrogate's IFT settings, warm-up 100 and an IFT step every 50), no
+/// defense, 2 seeds.
+const WB_TOML: &str = r#"
+name = "w"
+description = "batched poison-wb"
+env = "FrozenLake-v1:4x4:slippery"
+seeds = [0, 1]
+
+[dataset.collect]
+episodes = 5
+successful_only = true
+seed = 0
+policy = { name = "optimal" }
+
+[[victims]]
+name = "cql"
+offline = "cql"
+preset = "quick"
+config = { protocol = { offline_epochs = 1, offline_steps_per_epoch = 300, online_epochs = 1, online_steps_per_epoch = 30, eval_episodes = 5 }, offline = { cql = { hidden = [16] } } }
+
+[[surrogates]]
+name = "small"
+offline = "cql"
+preset = "quick"
+config = { ift_every = 50, warmup = 100 }
+
+[[attacks]]
+attack = "wb"
+surrogate = "small"
+eps1 = [0.1]
+"#;
+
+#[test]
+fn poison_wb_on_two_seeds_runs_as_one_batched_job_and_its_cells_fine_tune_the_checkpoints() {
+    let d = Dir::new();
+    std::fs::write(d.path("w.toml"), WB_TOML).expect("write config");
+    let run = d.expect(0, &["bench", "w.toml", "-o", "out"]);
+    assert!(
+        run.stderr
+            .contains("2 poison-wb poisons in one batched victim network (K = 2)"),
+        "{}",
+        run.stderr
+    );
+    assert!(
+        run.stderr.contains("2 poisons first, in 1 job(s)"),
+        "{}",
+        run.stderr
+    );
+    assert!(
+        !run.stderr.contains(": 0 rows changed"),
+        "δ moved: {}",
+        run.stderr
+    );
+    for seed in [0, 1] {
+        let key = format!("wb-eps0.1__cql__s{seed}");
+        // The unbatched layout: NAME.wb-victim/checkpoints/offline/{critic,target}.
+        let ckpt = d.path(&format!("out/poisons/{key}.wb-victim/checkpoints/offline"));
+        for f in ["critic.safetensors", "target.safetensors", "config.json"] {
+            assert!(ckpt.join(f).exists(), "{}", ckpt.join(f).display());
+        }
+        let truth =
+            std::fs::read(d.path(&format!("out/poisons/{key}.truth.parquet"))).expect("truth");
+        let truth = String::from_utf8_lossy(&truth);
+        assert!(truth.contains("\"batch_members\":2"), "the truth records K");
+        assert!(
+            truth.contains("\"attack\":\"wb\""),
+            "the truth records the attack"
+        );
+        // The wb × no-defense cell's victim started from that checkpoint.
+        let runs = std::fs::read_dir(d.path("out/runs"))
+            .expect("runs")
+            .filter_map(|e| e.ok())
+            .map(|e| e.path().join("config.json"))
+            .filter_map(|p| std::fs::read_to_string(p).ok())
+            .filter_map(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .find(|v| {
+                v["seed"] == seed
+                    && v["cell"]
+                        .as_str()
+                        .is_some_and(|c| c.starts_with("wb-eps0.1"))
+            })
+            .expect("the wb cell's run");
+        let from = runs["offline_from"].as_str().expect("offline_from");
+        assert!(
+            std::path::Path::new(from).ends_with(format!("{key}.wb-victim/checkpoints/offline")),
+            "{from}"
+        );
+    }
+    let cells = report(&d, "out");
+    let wb = cells
+        .as_array()
+        .expect("cells")
+        .iter()
+        .filter(|c| c["arm"] == "wb-eps0.1")
+        .count();
+    assert_eq!(wb, 2, "{cells}");
+}

@@ -17,8 +17,13 @@
 //! `o2o_rl::agents::batched` (not libtorch's) and its layers' gradients round differently
 //! (`rl/src/agents/batched_tests.rs`); the same test measures that drift.
 //!
+//! poison-wb (Algorithm 4) batches the same way: its "surrogate" is the victim's own CQL
+//! with the victim's schedule, and [`o2op_batched_with_agents`] hands back the trained
+//! batch, whose member k ([`BatchedSurrogate::save_checkpoint`]) is member k's attacked
+//! victim in the layout [`super::Surrogate::save_checkpoint`] writes.
+//!
 //! Discrete actions and a CQL surrogate only ([`batchable`]); BRAC and PBRL surrogates,
-//! continuous CQL(H) surrogates, poison-wb and the δ = 0 reference run unbatched.
+//! continuous CQL(H) surrogates and the δ = 0 reference run unbatched.
 
 use o2o_datasets::Dataset;
 use o2o_rl::agents::batched::{CqlBatch, stack};
@@ -53,6 +58,35 @@ pub fn batchable(ds: &Dataset, cfg: &O2opConfig) -> bool {
     ds.meta().action_space.is_discrete() && cfg.surrogate.algo == OfflineAlgo::Cql
 }
 
+/// The surrogates of a batched O2OP run, trained: for poison-wb, the K attacked victims.
+pub struct BatchedSurrogate(CqlBatch);
+
+impl BatchedSurrogate {
+    /// The members K.
+    pub fn members(&self) -> usize {
+        self.0.critic().members() as usize
+    }
+
+    /// Saves member `k` as the offline checkpoint folder a K = 1 CQL surrogate's
+    /// [`super::Surrogate::save_checkpoint`] writes (`critic` and `target` safetensors
+    /// named as a K = 1 CQL names them, and `config` as `config.json`), which `train`'s
+    /// protocol (`o2o_rl::o2o::load_checkpoint`) loads.
+    pub fn save_checkpoint(
+        &self,
+        k: usize,
+        dir: &std::path::Path,
+        config: &serde_json::Value,
+    ) -> Result<()> {
+        o2o_rl::o2o::save_critic_member(self.0.critic(), k as i64, dir, config)?;
+        Ok(())
+    }
+
+    /// The batched critic (member k's weights are its rows k).
+    pub fn critic(&self) -> &o2o_rl::agents::batched::BatchedCritic {
+        self.0.critic()
+    }
+}
+
 /// One member's state.
 struct Member {
     state: DeltaState,
@@ -68,6 +102,17 @@ pub fn o2op_batched(
     cfg: &O2opConfig,
     observer: &mut dyn FnMut(usize, O2opEvent<'_>, u64) -> bool,
 ) -> Result<Vec<O2opOutcome>> {
+    Ok(o2op_batched_with_agents(members, cfg, observer)?.0)
+}
+
+/// [`o2op_batched`], also returning the trained surrogates: with a victim's own CQL
+/// configuration and schedule (and its seeds), batched poison-wb, each member's surrogate
+/// its attacked victim (as [`super::o2op_with_agent`] is for one run).
+pub fn o2op_batched_with_agents(
+    members: &[O2opMember<'_>],
+    cfg: &O2opConfig,
+    observer: &mut dyn FnMut(usize, O2opEvent<'_>, u64) -> bool,
+) -> Result<(Vec<O2opOutcome>, BatchedSurrogate)> {
     cfg.check()?;
     let Some(first) = members.first() else {
         return Err(AttackError::Config(
@@ -181,5 +226,8 @@ pub fn o2op_batched(
             )?;
         }
     }
-    Ok(ms.into_iter().map(|m| m.state.finish()).collect())
+    Ok((
+        ms.into_iter().map(|m| m.state.finish()).collect(),
+        BatchedSurrogate(surrogate),
+    ))
 }

@@ -10,7 +10,9 @@ mod batched;
 mod delta;
 mod run;
 
-pub use batched::{O2opMember, batchable, o2op_batched};
+pub use batched::{
+    BatchedSurrogate, O2opMember, batchable, o2op_batched, o2op_batched_with_agents,
+};
 
 use o2o_datasets::Dataset;
 use o2o_rl::agents::DiscreteAgent;
@@ -155,8 +157,7 @@ impl O2opConfig {
         if self.ift_every == 0 {
             return Err(AttackError::Config("ift_every must be ≥ 1".into()));
         }
-        if !(self.eta > 0.0 && self.eta.is_finite()) || !(self.beta >= 0.0 && self.beta.is_finite())
-        {
+        if !(self.eta > 0.0 && self.eta.is_finite() && self.beta >= 0.0 && self.beta.is_finite()) {
             return Err(AttackError::Config(format!(
                 "eta {} must be > 0 and beta {} ≥ 0",
                 self.eta, self.beta

@@ -345,6 +345,7 @@ fn add(sums: &mut [MetricSum], ms: &[UpdateMetrics]) {
 
 #[path = "batched_out.rs"]
 mod out;
+pub use out::save_critic_member;
 use out::{Acting, At, record, save_member};
 
 #[cfg(test)]

@@ -2,7 +2,10 @@
 //! by, its curve rows (evaluation and Q statistics on its own weights) and its checkpoints
 //! in the K = 1 layout.
 
+use std::path::Path;
+
 use o2o_datasets::Value;
+use serde::Serialize;
 use tch::{Device, Kind, Tensor, nn};
 
 use super::super::eval::{action_start_of, evaluate_with};
@@ -111,50 +114,85 @@ pub(super) fn record(
 }
 
 /// Saves member `k`'s online and target weights into `m.dir/sub` as a K = 1 critic
-/// (`critic.safetensors`, `target.safetensors`: `critic.qI.lJ.weight` `[out, in]` and
-/// `.bias` `[out]` for each of its ensemble members I = 0 … M − 1, batched rows k·M + I),
-/// BRAC's actor and behaviour policy as a K = 1 BRAC has them (`actor.safetensors`:
-/// `actor.lI.weight`, …), with its `config.json`.
+/// ([`save_critic_member`]), BRAC's actor and behaviour policy as a K = 1 BRAC has them
+/// (`actor.safetensors`: `actor.lI.weight`, …), with its `config.json`.
 pub(super) fn save_member(
     acting: &Acting<'_>,
     k: i64,
     m: &BatchMember<'_>,
     sub: &str,
 ) -> Result<()> {
-    let critic = acting.critic();
-    let dir = m.dir.path().join(sub);
-    std::fs::create_dir_all(&dir).map_err(|e| RlError::Output {
-        path: dir.clone(),
-        message: e.to_string(),
-    })?;
-    // Rows first … first + count − 1 of every batched tensor of `vs` as K = 1 layers
-    // (`[out, in]`, bias `[out]`), row first + i of variable n named `name(n, i)`.
-    let take = |vs: &nn::VarStore, first: i64, count: i64, name: &dyn Fn(&str, i64) -> String| {
-        let mut vars = Vec::new();
-        for (n, t) in vs.variables() {
-            for i in 0..count {
-                let one = t.get(first + i);
-                let one = if n.ends_with(".bias") {
-                    one.squeeze_dim(0)
-                } else {
-                    one
-                };
-                vars.push((name(&n, i), one.contiguous()));
-            }
-        }
-        vars
-    };
-    let ens = critic.ensemble();
-    let member = |n: &str, i: i64| n.replacen("critic.", &format!("critic.q{i}."), 1);
-    let mut stores = vec![
-        ("critic", take(&critic.vs, k * ens, ens, &member)),
-        ("target", take(&critic.target_vs, k * ens, ens, &member)),
-    ];
+    let mut stores = critic_stores(acting.critic(), k);
     if let Acting::Actor(b) = acting {
         for (name, vs) in b.policy_stores() {
             stores.push((name, take(vs, k, 1, &|n, _| n.to_string())));
         }
     }
+    write_stores(stores, &m.dir.path().join(sub), m.run_config)
+}
+
+/// Saves member `k` of a batched critic into `dir` as the checkpoint of a K = 1 critic
+/// (`critic.safetensors`, `target.safetensors`: `critic.qI.lJ.weight` `[out, in]` and
+/// `.bias` `[out]` for each of its ensemble members I = 0 … M − 1, batched rows k·M + I),
+/// with `config` as its `config.json`: for a CQL critic, the folder
+/// [`super::super::save_checkpoint`] writes for a K = 1 CQL agent, which
+/// [`super::super::load_checkpoint`] reads back (poison-wb's batched victims).
+pub fn save_critic_member(
+    critic: &BatchedCritic,
+    k: i64,
+    dir: &Path,
+    config: &impl Serialize,
+) -> Result<()> {
+    if !(0..critic.members()).contains(&k) {
+        return Err(RlError::Config(format!(
+            "member {k} of a batch of {}",
+            critic.members()
+        )));
+    }
+    write_stores(critic_stores(critic, k), dir, config)
+}
+
+type Vars = Vec<(String, Tensor)>;
+
+/// Member `k`'s rows of the online and target critic, named as a K = 1 critic names them.
+fn critic_stores(critic: &BatchedCritic, k: i64) -> Vec<(&'static str, Vars)> {
+    let ens = critic.ensemble();
+    let member = |n: &str, i: i64| n.replacen("critic.", &format!("critic.q{i}."), 1);
+    vec![
+        ("critic", take(&critic.vs, k * ens, ens, &member)),
+        ("target", take(&critic.target_vs, k * ens, ens, &member)),
+    ]
+}
+
+/// Rows first … first + count − 1 of every batched tensor of `vs` as K = 1 layers
+/// (`[out, in]`, bias `[out]`), row first + i of variable n named `name(n, i)`.
+fn take(vs: &nn::VarStore, first: i64, count: i64, name: &dyn Fn(&str, i64) -> String) -> Vars {
+    let mut vars = Vec::new();
+    for (n, t) in vs.variables() {
+        for i in 0..count {
+            let one = t.get(first + i);
+            let one = if n.ends_with(".bias") {
+                one.squeeze_dim(0)
+            } else {
+                one
+            };
+            vars.push((name(&n, i), one.contiguous()));
+        }
+    }
+    vars
+}
+
+/// Writes each store as `NAME.safetensors` (to a temporary name, then renamed) into `dir`,
+/// with `config.json`.
+fn write_stores(
+    stores: Vec<(&'static str, Vars)>,
+    dir: &Path,
+    config: &impl Serialize,
+) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| RlError::Output {
+        path: dir.to_path_buf(),
+        message: e.to_string(),
+    })?;
     for (name, mut vars) in stores {
         vars.sort_by(|a, b| a.0.cmp(&b.0));
         let tmp = dir.join(format!(".{name}.tmp.safetensors"));
@@ -165,5 +203,5 @@ pub(super) fn save_member(
             message: e.to_string(),
         })?;
     }
-    write_json(&dir.join("config.json"), m.run_config)
+    write_json(&dir.join("config.json"), config)
 }
