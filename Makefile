@@ -89,8 +89,8 @@ test: bootstrap
 # the summary table and the path of report.html. A rerun reuses the finished cells.
 demo: build
 	@start=$$(date +%s); $(BIN) demo -o $(DEMO_DIR) --jobs $(JOBS); code=$$?; \
-	echo "make demo: $$(( $$(date +%s) - start )) s wall (exit $$code); CPU user and system time (bash times):"; \
-	times | tail -1; exit $$code
+	echo "make demo: $$(( $$(date +%s) - start )) s wall (exit $$code); CPU user and system time of this shell, then of the demo and its jobs (bash times):"; \
+	times; exit $$code
 
 # The paper's FrozenLake experiment (section 5.1) at the paper preset, 5 seeds (hours on 2
 # cores). Results in $(RESULTS_DIR)/frozenlake-paper (resumable: rerun to
