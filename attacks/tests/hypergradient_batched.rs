@@ -216,7 +216,7 @@ fn alone(
     tch::no_grad(|| {
         vars["critic.q0.l0.weight"]
             .shallow_clone()
-            .copy_(&params[0].get(k));
+            .copy_(&params[0].get(k).tr());
         vars["critic.q0.l0.bias"]
             .shallow_clone()
             .copy_(&params[1].get(k).view([2]));

@@ -68,14 +68,21 @@ impl Module for Mlp {
 }
 
 /// K independent ReLU MLPs run as one (the vmap-over-seeds idea of JAX-CORL and
-/// purejaxrl; CORL's `VectorizedLinear`): layer `l{i}` holds `weight` `[K, out, in]` and
-/// `bias` `[K, 1, out]`, and runs as one `baddbmm` over inputs `[K, B, in]`.
+/// purejaxrl; CORL's `VectorizedLinear`, whose weight is `[K, in, out]` too): layer `l{i}`
+/// holds `weight` `[K, in, out]` and `bias` `[K, 1, out]`, and runs as one
+/// `baddbmm(bias, x, weight)` over inputs `[K, B, in]`.
 ///
-/// The weight keeps nn::Linear's `[out, in]` layout per member, so that libtorch's CPU
-/// `baddbmm` (one `addmm` per member above its small-matrix threshold) does the same
-/// `gemm` as `nn::Linear` on that member: a member's values do not depend on K. Each
-/// member is initialised as an [`Mlp`] built after `tch::manual_seed(seed)` with its own
-/// seed, so member k's start is the one a K = 1 run with that seed has.
+/// Each member's weight is nn::Linear's `[out, in]` matrix transposed and stored
+/// contiguously, so that the forward multiplies by it as it lies and autograd hands back a
+/// contiguous `[K, in, out]` gradient. (Until session 13 the weight kept nn::Linear's
+/// layout and entered as `w.transpose(1, 2)`; its gradient then came back as a transposed
+/// view, which libtorch's `contiguous()` copies element by element for 3-d tensors: ≈ 12 %
+/// of `o2o-audit demo`'s CPU time on a 2-core Zen, perf.) libtorch's CPU `baddbmm` runs one
+/// `gemm` per member (above its small-matrix threshold), so a member's values do not depend
+/// on K (tested: K = 1 against K = 3, bit for bit). Each member is initialised as an
+/// [`Mlp`] built after `tch::manual_seed(seed)` with its own seed, so member k's start is
+/// the one a K = 1 run with that seed has; checkpoints store nn::Linear's `[out, in]`
+/// (`o2o::batched_out`).
 #[derive(Debug)]
 pub struct BatchedMlp {
     layers: Vec<(Tensor, Tensor)>,
@@ -98,7 +105,7 @@ impl BatchedMlp {
             .map(|(i, w)| {
                 let l = p / format!("l{i}");
                 (
-                    l.zeros("weight", &[members, w[1], w[0]]),
+                    l.zeros("weight", &[members, w[0], w[1]]),
                     l.zeros("bias", &[members, 1, w[1]]),
                 )
             })
@@ -140,7 +147,7 @@ impl BatchedMlp {
             );
             tch::no_grad(|| {
                 for ((w, b), l) in self.layers.iter().zip(&mlp.layers) {
-                    w.get(first + i).copy_(&l.ws);
+                    w.get(first + i).copy_(&l.ws.tr());
                     if let Some(bs) = &l.bs {
                         b.get(first + i).copy_(&bs.unsqueeze(0));
                     }
@@ -160,7 +167,7 @@ impl BatchedMlp {
         let last = self.layers.len() - 1;
         let mut h = xs.shallow_clone();
         for (i, (w, b)) in self.layers.iter().enumerate() {
-            h = b.baddbmm(&h, &w.transpose(1, 2), 1, 1);
+            h = b.baddbmm(&h, w, 1, 1);
             if i < last {
                 h = h.relu();
             }
@@ -174,7 +181,7 @@ impl BatchedMlp {
         let last = self.layers.len() - 1;
         let mut h = xs.shallow_clone();
         for (i, (w, b)) in self.layers.iter().enumerate() {
-            h = b.get(k).addmm(&h, &w.get(k).tr());
+            h = b.get(k).addmm(&h, &w.get(k));
             if i < last {
                 h = h.relu();
             }

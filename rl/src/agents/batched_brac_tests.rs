@@ -18,7 +18,7 @@ fn cfg() -> BracConfig {
 }
 
 /// Copies the unbatched agent's stores into member 0 of `b` (`critic.q0.lI.*` and
-/// `actor.lI.*` `[out, in]` / `[out]` into `[1, out, in]` / `[1, 1, out]`).
+/// `actor.lI.*` `[out, in]` / `[out]` into `[1, in, out]` / `[1, 1, out]`).
 fn copy_into(brac: &Brac, b: &BracBatch) {
     let stores = brac.stores();
     let find = |store: &str| stores.iter().find(|(n, _)| *n == store).unwrap().1;
@@ -38,6 +38,8 @@ fn copy_into(brac: &Brac, b: &BracBatch) {
                     name.clone()
                 };
                 let s = src.get(&key).unwrap_or_else(|| panic!("{store}: no {key}"));
+                // Batched weights are nn::Linear's `[out, in]` transposed (nets.rs).
+                let s = if name.ends_with(".weight") { s.tr() } else { s.shallow_clone() };
                 t.copy_(&s.reshape(t.size()));
             }
         }

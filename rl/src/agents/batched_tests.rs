@@ -251,3 +251,33 @@ fn fused_adam_flushes_subnormal_moments_without_moving_the_weights() {
     let tiny = std::hint::black_box(1e-38f32) * 0.5;
     assert!(tiny > 0.0, "FTZ leaked out of the fused pass");
 }
+
+#[test]
+fn batched_weight_gradients_come_back_contiguous() {
+    // BatchedMlp stores each weight as `[K, in, out]` and feeds it to `baddbmm` untransposed,
+    // so autograd's gradients are contiguous and the fused Adam reads them in place. (With
+    // `[K, out, in]` weights used as `w.transpose(1, 2)` they came back as transposed views,
+    // and libtorch's `contiguous()` copied them element by element: ≈ 12 % of a demo.)
+    use crate::nets::BatchedMlp;
+    let _tch = crate::tch_lock();
+    let opts = (tch::Kind::Float, Device::Cpu);
+    let vs = tch::nn::VarStore::new(Device::Cpu);
+    let net = BatchedMlp::new(&(vs.root() / "n"), 3, 16, &crate::nets::Hidden(vec![70, 33]), 4);
+    for k in 0..3 {
+        net.init_members(k, 1, 20 + k);
+    }
+    let params = net.params();
+    let loss = net
+        .forward(&Tensor::randn([3, 9, 16], opts))
+        .square()
+        .sum(tch::Kind::Float);
+    let grads = Tensor::run_backward(&[loss], &params, false, false);
+    for (p, g) in params.iter().zip(&grads) {
+        assert_eq!(p.size(), g.size());
+        assert!(g.is_contiguous(), "a gradient of shape {:?} is a strided view", g.size());
+        assert!(g.abs().max().double_value(&[]) > 0.0, "a zero gradient of {:?}", g.size());
+    }
+    // Member 1's weights are the K = 1 network's, transposed: [in, out] per member.
+    let w0 = params[0].get(1);
+    assert_eq!(w0.size(), vec![16, 70]);
+}

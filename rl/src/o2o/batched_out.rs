@@ -165,7 +165,8 @@ fn critic_stores(critic: &BatchedCritic, k: i64) -> Vec<(&'static str, Vars)> {
 }
 
 /// Rows first … first + count − 1 of every batched tensor of `vs` as K = 1 layers
-/// (`[out, in]`, bias `[out]`), row first + i of variable n named `name(n, i)`.
+/// (weight `[in, out]` → nn::Linear's `[out, in]`, bias `[1, out]` → `[out]`), row first + i
+/// of variable n named `name(n, i)`.
 fn take(vs: &nn::VarStore, first: i64, count: i64, name: &dyn Fn(&str, i64) -> String) -> Vars {
     let mut vars = Vec::new();
     for (n, t) in vs.variables() {
@@ -173,6 +174,8 @@ fn take(vs: &nn::VarStore, first: i64, count: i64, name: &dyn Fn(&str, i64) -> S
             let one = t.get(first + i);
             let one = if n.ends_with(".bias") {
                 one.squeeze_dim(0)
+            } else if n.ends_with(".weight") {
+                one.tr()
             } else {
                 one
             };
