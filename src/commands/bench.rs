@@ -1,6 +1,6 @@
 //! `bench`, `report` and `demo`.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
@@ -10,7 +10,7 @@ use super::report::print_report;
 use crate::args::{BenchArgs, DemoArgs};
 use crate::bench::config::Bench;
 use crate::bench::exec::{
-    Job, Results, batch_poisons, default_batch, ensure_clean, pending, run_job, spawn,
+    Cell, Job, Results, batch_poisons, default_batch, ensure_clean, pending, run_job, spawn,
 };
 use crate::exit::{self, UsageError};
 
@@ -187,20 +187,28 @@ fn execute(
             bar.inc(1);
         }
     };
-    for stage in [poisons, cells] {
-        if jobs <= 1 {
-            for job in &stage {
-                if crate::interrupt::requested() {
-                    return Err(o2o_rl::RlError::Interrupted.into());
-                }
-                bar.set_message(job.name());
-                let line = run_job(bench, res, &clean, job, command_line)
-                    .with_context(|| format!("bench job {}", job.name()))?;
-                report_line(&line);
+    if jobs <= 1 {
+        for job in poisons.iter().chain(&cells) {
+            if crate::interrupt::requested() {
+                return Err(o2o_rl::RlError::Interrupted.into());
             }
-        } else {
-            run_children(res, &stage, jobs, &mut report_line)?;
+            bar.set_message(job.name());
+            let line = run_job(bench, res, &clean, job, command_line)
+                .with_context(|| format!("bench job {}", job.name()))?;
+            report_line(&line);
         }
+    } else {
+        // One queue, poisons first; a cell job starts as soon as the poisons it reads
+        // exist, so a worker never idles while another finishes a long poison job.
+        let queue: Vec<(Job, Vec<PathBuf>)> = poisons
+            .into_iter()
+            .map(|j| (j, Vec::new()))
+            .chain(cells.into_iter().map(|j| {
+                let needs = poisons_read(bench, res, &all, &j);
+                (j, needs)
+            }))
+            .collect();
+        run_children(res, queue, jobs, &mut report_line)?;
     }
     bar.finish_and_clear();
     eprintln!(
@@ -211,25 +219,71 @@ fn execute(
     Ok(())
 }
 
-/// Runs `stage` as child processes, at most `jobs` at a time; on the first failure stops
-/// starting new ones, waits for the running ones, and fails naming the job and its log.
+/// The poison files a cell or batch job reads (none for a poison job). Poison files
+/// appear only once complete (`write_parquet` writes to a temporary name and renames), so a
+/// job whose files all exist may start.
+fn poisons_read(bench: &Bench, res: &Results, all: &[Cell], job: &Job) -> Vec<PathBuf> {
+    let ids: &[String] = match job {
+        Job::Cell(id) => std::slice::from_ref(id),
+        Job::Batch(ids) => ids,
+        Job::Poison(_) | Job::Poisons(_) => return Vec::new(),
+    };
+    let mut out: Vec<PathBuf> = Vec::new();
+    for c in all.iter().filter(|c| ids.contains(&c.id)) {
+        if let Some(k) = bench.poison_key(c) {
+            let p = res.poison(&k);
+            if !out.contains(&p) {
+                out.push(p);
+            }
+        }
+    }
+    out
+}
+
+/// The first job of `queue` whose files `ready` says exist.
+fn next_ready(queue: &[(Job, Vec<PathBuf>)], ready: &dyn Fn(&Path) -> bool) -> Option<usize> {
+    queue
+        .iter()
+        .position(|(_, needs)| needs.iter().all(|p| ready(p)))
+}
+
+/// Runs `queue` (jobs with the poison files each reads) as child processes, at most `jobs`
+/// at a time, each as soon as a worker is free and its poisons exist, in queue order
+/// otherwise; on the first failure stops starting new ones, waits for the running ones,
+/// and fails naming the job and its log.
 fn run_children(
     res: &Results,
-    stage: &[Job],
+    mut queue: Vec<(Job, Vec<PathBuf>)>,
     jobs: usize,
     report_line: &mut dyn FnMut(&str),
 ) -> Result<()> {
     let config = res.config();
-    let mut queue: std::collections::VecDeque<&Job> = stage.iter().collect();
-    let mut running: Vec<(&Job, std::process::Child, Instant)> = Vec::new();
+    let mut running: Vec<(Job, std::process::Child, Instant)> = Vec::new();
     let mut failure: Option<(String, i32)> = None;
     loop {
         while failure.is_none() && running.len() < jobs && !crate::interrupt::requested() {
-            let Some(job) = queue.pop_front() else { break };
-            let child = spawn(&config, res, job)?;
+            let Some(i) = next_ready(&queue, &|p: &Path| p.exists()) else {
+                break;
+            };
+            let (job, _) = queue.remove(i);
+            let child = spawn(&config, res, &job)?;
             running.push((job, child, Instant::now()));
         }
         if running.is_empty() {
+            if failure.is_none() && !crate::interrupt::requested() {
+                if let Some((job, needs)) = queue.first() {
+                    anyhow::bail!(
+                        "bench job {} reads poisons that no job made: {}",
+                        job.name(),
+                        needs
+                            .iter()
+                            .filter(|p| !p.exists())
+                            .map(|p| p.display().to_string())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    );
+                }
+            }
             break;
         }
         std::thread::sleep(std::time::Duration::from_millis(100));
@@ -243,11 +297,11 @@ fn run_children(
                             "{}: done ({:.1} s; log {})",
                             job.name(),
                             t0.elapsed().as_secs_f64(),
-                            res.log(job).display()
+                            res.log(&job).display()
                         ));
                     } else if failure.is_none() {
                         let code = status.code().unwrap_or(exit::INTERRUPTED as i32);
-                        let tail = std::fs::read_to_string(res.log(job))
+                        let tail = std::fs::read_to_string(res.log(&job))
                             .unwrap_or_default()
                             .lines()
                             .rev()
@@ -261,7 +315,7 @@ fn run_children(
                             format!(
                                 "bench job {} failed (exit {code}); its log {}:\n  {tail}",
                                 job.name(),
-                                res.log(job).display()
+                                res.log(&job).display()
                             ),
                             code,
                         ));
@@ -329,4 +383,34 @@ pub fn demo(a: DemoArgs, command_line: &[String]) -> Result<u8> {
     prepare(&bench, &res, true)?;
     execute(&bench, &res, a.jobs, a.batch, None, command_line)?;
     finish(&res, None)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_job_starts_once_its_poisons_exist_and_the_queue_order_breaks_ties() {
+        let p = |s: &str| PathBuf::from(s);
+        let queue = vec![
+            (Job::Poison("wb".into()), vec![]),
+            (Job::Batch(vec!["wb-cell".into()]), vec![p("wb.parquet")]),
+            (
+                Job::Batch(vec!["o2op-cell".into(), "clean".into()]),
+                vec![p("o2op.parquet")],
+            ),
+            (Job::Cell("clean-2".into()), vec![]),
+        ];
+        let none = |_: &Path| false;
+        assert_eq!(next_ready(&queue, &none), Some(0), "poisons first");
+        let rest = &queue[1..];
+        // While poison-wb runs, the cells that need nothing start; then those whose poison
+        // appeared, in queue order.
+        assert_eq!(next_ready(rest, &none), Some(2));
+        let o2op = |q: &Path| q == Path::new("o2op.parquet");
+        assert_eq!(next_ready(rest, &o2op), Some(1));
+        let all = |_: &Path| true;
+        assert_eq!(next_ready(rest, &all), Some(0));
+        assert_eq!(next_ready(&rest[..1], &o2op), None, "wb's cell waits for its poison");
+    }
 }
