@@ -270,19 +270,20 @@ fn run_children(
             running.push((job, child, Instant::now()));
         }
         if running.is_empty() {
-            if failure.is_none() && !crate::interrupt::requested() {
-                if let Some((job, needs)) = queue.first() {
-                    anyhow::bail!(
-                        "bench job {} reads poisons that no job made: {}",
-                        job.name(),
-                        needs
-                            .iter()
-                            .filter(|p| !p.exists())
-                            .map(|p| p.display().to_string())
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    );
-                }
+            if failure.is_none()
+                && !crate::interrupt::requested()
+                && let Some((job, needs)) = queue.first()
+            {
+                anyhow::bail!(
+                    "bench job {} reads poisons that no job made: {}",
+                    job.name(),
+                    needs
+                        .iter()
+                        .filter(|p| !p.exists())
+                        .map(|p| p.display().to_string())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
             }
             break;
         }
@@ -411,6 +412,10 @@ mod tests {
         assert_eq!(next_ready(rest, &o2op), Some(1));
         let all = |_: &Path| true;
         assert_eq!(next_ready(rest, &all), Some(0));
-        assert_eq!(next_ready(&rest[..1], &o2op), None, "wb's cell waits for its poison");
+        assert_eq!(
+            next_ready(&rest[..1], &o2op),
+            None,
+            "wb's cell waits for its poison"
+        );
     }
 }

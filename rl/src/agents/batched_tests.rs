@@ -262,7 +262,13 @@ fn batched_weight_gradients_come_back_contiguous() {
     let _tch = crate::tch_lock();
     let opts = (tch::Kind::Float, Device::Cpu);
     let vs = tch::nn::VarStore::new(Device::Cpu);
-    let net = BatchedMlp::new(&(vs.root() / "n"), 3, 16, &crate::nets::Hidden(vec![70, 33]), 4);
+    let net = BatchedMlp::new(
+        &(vs.root() / "n"),
+        3,
+        16,
+        &crate::nets::Hidden(vec![70, 33]),
+        4,
+    );
     for k in 0..3 {
         net.init_members(k, 1, 20 + k);
     }
@@ -274,8 +280,16 @@ fn batched_weight_gradients_come_back_contiguous() {
     let grads = Tensor::run_backward(&[loss], &params, false, false);
     for (p, g) in params.iter().zip(&grads) {
         assert_eq!(p.size(), g.size());
-        assert!(g.is_contiguous(), "a gradient of shape {:?} is a strided view", g.size());
-        assert!(g.abs().max().double_value(&[]) > 0.0, "a zero gradient of {:?}", g.size());
+        assert!(
+            g.is_contiguous(),
+            "a gradient of shape {:?} is a strided view",
+            g.size()
+        );
+        assert!(
+            g.abs().max().double_value(&[]) > 0.0,
+            "a zero gradient of {:?}",
+            g.size()
+        );
     }
     // Member 1's weights are the K = 1 network's, transposed: [in, out] per member.
     let w0 = params[0].get(1);
