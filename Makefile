@@ -29,7 +29,7 @@ LEAN_FEATURES := --no-default-features --features mujoco
 
 help:
 	@echo "make demo       the built-in FrozenLake benchmark (minutes; report in $(DEMO_DIR)/report/)"
-	@echo "make reproduce  the paper's FrozenLake experiment (hours on 2 cores; reports/frozenlake-paper/)"
+	@echo "make reproduce  the paper's FrozenLake experiment (about 30 min on 2 cores; reports/frozenlake-paper/)"
 	@echo "make test   build and run every test (release profile)"
 	@echo "make build  build the o2o-audit binary into $(BIN)"
 	@echo "make build-lean  the scan-only build (no libtorch, no Python) into $(LEAN_BIN)"
