@@ -182,7 +182,15 @@ fn a_batched_wb_checkpoint_loads_as_the_members_weights_in_the_unbatched_layout(
     for (store, vs) in [("critic", &critic.vs), ("target", &critic.target_vs)] {
         for (name, t) in vs.variables() {
             let key = format!("{store}/{}", name.replacen("critic.", "critic.q0.", 1));
-            let want = t.get(1).flatten(0, -1).to_kind(tch::Kind::Float);
+            // Batched weights are `[in, out]` per member (rl/src/nets.rs); the checkpoint
+            // holds nn::Linear's `[out, in]`.
+            let row = t.get(1);
+            let row = if name.ends_with(".weight") {
+                row.tr()
+            } else {
+                row
+            };
+            let want = row.contiguous().flatten(0, -1).to_kind(tch::Kind::Float);
             let want = Vec::<f32>::try_from(&want).unwrap();
             let got = loaded.get(&key).unwrap_or_else(|| panic!("no {key}"));
             assert_eq!(
