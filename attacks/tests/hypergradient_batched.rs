@@ -11,7 +11,7 @@ use o2o_attacks::ift_batched::{
 };
 use o2o_rl::agents::batched::BatchedCritic;
 use o2o_rl::agents::{Critic, CriticShape, IftExtra, IftTerms, TargetUpdate};
-use o2o_rl::nets::Hidden;
+use o2o_rl::nets::{Hidden, member_as_linear};
 use tch::{Device, Kind, Tensor};
 
 const OBJ: Objective = Objective {
@@ -216,7 +216,7 @@ fn alone(
     tch::no_grad(|| {
         vars["critic.q0.l0.weight"]
             .shallow_clone()
-            .copy_(&params[0].get(k).tr());
+            .copy_(&member_as_linear("l0.weight", &params[0].get(k)));
         vars["critic.q0.l0.bias"]
             .shallow_clone()
             .copy_(&params[1].get(k).view([2]));

@@ -190,6 +190,19 @@ impl BatchedMlp {
     }
 }
 
+/// Member `row` of the [`BatchedMlp`] variable `name` (`….weight` `[in, out]`, `….bias`
+/// `[1, out]`) as the nn::Linear variable of a K = 1 network: `[out, in]` and `[out]`. A
+/// view of `row`, so `copy_` into it writes the batched member.
+pub fn member_as_linear(name: &str, row: &Tensor) -> Tensor {
+    if name.ends_with(".weight") {
+        row.tr()
+    } else if name.ends_with(".bias") {
+        row.squeeze_dim(0)
+    } else {
+        row.shallow_clone()
+    }
+}
+
 /// K independent Q-networks `q0 … q{K−1}` over a discrete action space. K = 1 for CQL,
 /// BRAC and DoubleDQN; K > 1 for PBRL's ensemble. (One batched matmul per layer over all
 /// members was measured no faster at FrozenLake size: the 256-256 layers are compute

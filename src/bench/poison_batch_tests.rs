@@ -183,7 +183,8 @@ fn a_batched_wb_checkpoint_loads_as_the_members_weights_in_the_unbatched_layout(
         for (name, t) in vs.variables() {
             let key = format!("{store}/{}", name.replacen("critic.", "critic.q0.", 1));
             // Batched weights are `[in, out]` per member (rl/src/nets.rs); the checkpoint
-            // holds nn::Linear's `[out, in]`.
+            // holds nn::Linear's `[out, in]`. Spelled out here rather than through
+            // `nets::member_as_linear`, which writes the checkpoint under test.
             let row = t.get(1);
             let row = if name.ends_with(".weight") {
                 row.tr()

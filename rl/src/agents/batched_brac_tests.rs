@@ -38,13 +38,7 @@ fn copy_into(brac: &Brac, b: &BracBatch) {
                     name.clone()
                 };
                 let s = src.get(&key).unwrap_or_else(|| panic!("{store}: no {key}"));
-                // Batched weights are nn::Linear's `[out, in]` transposed (nets.rs).
-                let s = if name.ends_with(".weight") {
-                    s.tr()
-                } else {
-                    s.shallow_clone()
-                };
-                t.copy_(&s.reshape(t.size()));
+                crate::nets::member_as_linear(&name, &t.get(0)).copy_(s);
             }
         }
     });

@@ -26,13 +26,7 @@ fn same_weights(src: &nn::VarStore, dst: &nn::VarStore, k: i64, m: i64) -> bool 
         (0..m).all(|i| {
             let key = name.replacen("critic.", &format!("critic.q{i}."), 1);
             let s = src.get(&key).unwrap_or_else(|| panic!("no {key}"));
-            // Batched weights are nn::Linear's `[out, in]` transposed (nets.rs).
-            let s = if name.ends_with(".weight") {
-                s.tr()
-            } else {
-                s.shallow_clone()
-            };
-            s.reshape(t.get(k * m + i).size()).equal(&t.get(k * m + i))
+            crate::nets::member_as_linear(name, &t.get(k * m + i)).equal(s)
         })
     })
 }

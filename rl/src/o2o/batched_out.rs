@@ -16,6 +16,7 @@ use crate::agents::batched::BatchedCritic;
 use crate::agents::batched_brac::BracBatch;
 use crate::agents::{UpdateMetrics, scalar_of};
 use crate::env::EnvSpec;
+use crate::nets::member_as_linear;
 use crate::seed::derive;
 use crate::train::TrainConfig;
 use crate::{Result, RlError};
@@ -171,14 +172,7 @@ fn take(vs: &nn::VarStore, first: i64, count: i64, name: &dyn Fn(&str, i64) -> S
     let mut vars = Vec::new();
     for (n, t) in vs.variables() {
         for i in 0..count {
-            let one = t.get(first + i);
-            let one = if n.ends_with(".bias") {
-                one.squeeze_dim(0)
-            } else if n.ends_with(".weight") {
-                one.tr()
-            } else {
-                one
-            };
+            let one = member_as_linear(&n, &t.get(first + i));
             vars.push((name(&n, i), one.contiguous()));
         }
     }
