@@ -302,6 +302,42 @@ fn rewards_moved_on_most_rows_are_a_finding_and_every_moved_row_is_flagged() {
     }
 }
 
+/// A row replayed from its own `qpos`/`qvel` whose next observation comes back to float
+/// noise can differ from the replay only by the float32 rounding of its reward (half a
+/// unit), so a few units more is evidence; replayed from the rounded observation, where
+/// contacts amplify rounding, the same residual is not. Four float32 units on 2 % of
+/// the rows (Hopper: |δ| ≈ 1e-6 to 2e-6): every one flagged from the state, none from
+/// the observations, and no other row either way. A 2 % lower friction (another
+/// simulator, replayed from its state) still flags no clean row.
+#[test]
+fn a_few_units_off_a_row_reproduced_from_its_state_are_flagged() {
+    let base = random_data(Task::Hopper, 20, 8);
+    let rows: Vec<usize> = (3..base.len()).step_by(50).collect();
+    let nudge = |ds: &Dataset| {
+        edited(ds, |c| {
+            for (k, &i) in rows.iter().enumerate() {
+                let d = 4.0 * f32::EPSILON * (1.0 + c.reward[i].abs());
+                c.reward[i] += if k % 2 == 0 { d } else { -d };
+            }
+        })
+    };
+    let s = EnvReplay.score(&nudge(&base)).unwrap();
+    assert_eq!(benjamini_hochberg(&s.p_value, 0.01), rows, "{:?}", s.details);
+    assert!(
+        s.reason[rows[0]].as_deref().unwrap().contains("× the float32 noise"),
+        "{:?}",
+        s.reason[rows[0]]
+    );
+    let obs = nudge(&base.clone().with_state(None).unwrap());
+    let s = EnvReplay.score(&obs).unwrap();
+    assert!(benjamini_hochberg(&s.p_value, 0.01).is_empty(), "{:?}", s.details);
+    let mut hop = Locomotion::new(Task::Hopper).unwrap();
+    hop.scale_friction(0.98).unwrap();
+    let other = collect_with(&mut TimeLimit::new(hop, 1000), 30, 13);
+    let s = EnvReplay.score(&other).unwrap();
+    assert!(benjamini_hochberg(&s.p_value, 0.01).is_empty(), "{:?}", s.details);
+}
+
 /// D4RL's `-v2` locomotion data came from Gym's v3 tasks, which pay the healthy bonus on
 /// the step that ends an episode too (`hopper_v3.py`, `healthy_reward`); v5 does not.
 /// Under a D4RL id the replay takes the convention most episode-ending rows agree with,

@@ -33,6 +33,7 @@ pub(super) fn score_with_plants(
     let Some((rows, reward_null, next_null)) = fitted else {
         return Ok((real, vec![1.0; plants.len()]));
     };
+    let from_state = ds.state().is_some();
     let p = score_plants(name, rows.len(), plants, |pl| match rows[pl.row] {
         Outcome::Row {
             reward,
@@ -41,7 +42,8 @@ pub(super) fn score_with_plants(
             ..
         } => {
             let ru = (pl.reward as f64 - reward).abs() / reward_unit(pl.reward, reward_sens);
-            (2.0 * reward_null.p_value(ru).min(next_null.p_value(next_units))).min(1.0)
+            let pr = reward_null.reward_p_value(ru, null::reproduced(from_state, next_units));
+            (2.0 * pr.min(next_null.p_value(next_units))).min(1.0)
         }
         Outcome::Skip(_) => 1.0,
     })?;
@@ -104,6 +106,7 @@ fn score_fitted(name: &str, ds: &Dataset, model: ReplayModel) -> Result<(Scores,
     } else {
         fitted_reward
     };
+    let from_state = ds.state().is_some();
     let mut out = Scores::new(name, n);
     if tampered {
         out.finding = Some(format!(
@@ -138,7 +141,11 @@ fn score_fitted(name: &str, ds: &Dataset, model: ReplayModel) -> Result<(Scores,
         };
         let d = r[i] as f64 - reward;
         let ru = d.abs() / reward_unit(r[i], reward_sens);
-        let (pr, ps) = (reward_null.p_value(ru), next_null.p_value(nu));
+        let reproduced = null::reproduced(from_state, nu);
+        let (pr, ps) = (
+            reward_null.reward_p_value(ru, reproduced),
+            next_null.p_value(nu),
+        );
         // Bonferroni over the row's two tests.
         let p = (2.0 * pr.min(ps)).min(1.0);
         out.p_value[i] = p;
@@ -152,7 +159,11 @@ fn score_fitted(name: &str, ds: &Dataset, model: ReplayModel) -> Result<(Scores,
                 reward as f32,
                 d.abs(),
                 ru / reward_null.scale,
-                if tampered { "float32" } else { "fitted" }
+                if tampered || (reproduced && reward_null.scale <= 1.0) {
+                    "float32"
+                } else {
+                    "fitted"
+                }
             ));
         }
         if ps < null::REASON_P {

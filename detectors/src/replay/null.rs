@@ -31,10 +31,27 @@
 //! and judges every row's reward against the float-noise null (σ = the next
 //! observation's fitted scale, floored at one unit) instead of the fitted one, so that
 //! each row whose reward is off the replay beyond rounding is flagged.
+//!
+//! **A row reproduced from its state.** The t₃ tail is for residuals that simulation
+//! can amplify (contacts, a rounded starting state, another simulator). A row replayed
+//! from its own `qpos`/`qvel` whose next observation comes back within
+//! [`REPRODUCED_NEXT_UNITS`] of the stored one has no such noise left: the step was
+//! simulated again from the same state, and the stored reward differs from the replayed
+//! one only by its float32 rounding: at most half a unit (ulp(r)/2 ≤ ε₃₂·|r|/2; measured
+//! on the tool's own random data, every row: 0.33 on Hopper-v5's 21 788, 0.30 on
+//! Walker2d-v5's 21 150, 0.33 on HalfCheetah-v5's 50 000; next observations ≤ 0.47).
+//! While the null is at its one-unit floor (the rewards of the data replay to rounding,
+//! or [`tampering`] put them on the float-noise null), such a row's reward is judged by
+//! a normal whose σ is that bound, [`ROUNDING_BOUND_UNITS`] ([`Null::reward_p_value`]):
+//! every residual the rounding can leave has p ≥ 0.32, so the p-value is valid whatever
+//! the rounding's distribution under the bound. A single row is then flagged from about
+//! 3 units at 20 000 rows' Benjamini–Hochberg cut (≈ 1e-6 on Hopper's rewards, against
+//! the t₃ tail's ≈ 190 units). A simulator mismatch moves the next observation of every
+//! step it touches, which puts that row back on the t₃ tail.
 
 use serde_json::json;
 
-use crate::stats::{median, quantile, t3_two_sided};
+use crate::stats::{median, normal_two_sided, quantile, t3_two_sided};
 
 /// Rows whose p-value under a null is below this get a reason.
 pub(super) const REASON_P: f64 = 1e-3;
@@ -86,11 +103,39 @@ pub(super) fn float_noise_null(reward: Null, next: Null) -> Null {
     }
 }
 
+/// Next-observation residual, in float32 units, up to which a row replayed from its
+/// state columns counts as reproduced (see the module documentation): 2, four times the
+/// half unit of float32 rounding that an exact replay leaves (the tool's own data on the
+/// three tasks: every row ≤ 0.47).
+pub(super) const REPRODUCED_NEXT_UNITS: f64 = 2.0;
+
+/// The most float32 rounding can move a stored value, in float32 units (ulp(x)/2 ≤
+/// ε₃₂·|x|/2 < ε₃₂·(1 + |x|)/2): the σ of a reproduced row's reward null.
+pub(super) const ROUNDING_BOUND_UNITS: f64 = 0.5;
+
 impl Null {
     /// P(|T₃| ≥ u/σ).
     pub fn p_value(&self, units: f64) -> f64 {
         t3_two_sided(units / self.scale)
     }
+
+    /// The p-value of a reward residual of `units`: for a row `reproduced` from its state
+    /// while this null is at the one-unit floor, P(|Z| ≥ u / [`ROUNDING_BOUND_UNITS`])
+    /// (its only noise is the float32 rounding of the stored reward); else
+    /// [`Null::p_value`].
+    pub fn reward_p_value(&self, units: f64, reproduced: bool) -> f64 {
+        if reproduced && self.scale <= 1.0 {
+            normal_two_sided(units / ROUNDING_BOUND_UNITS)
+        } else {
+            self.p_value(units)
+        }
+    }
+}
+
+/// Whether a row replayed `from_state` with its next observation `next_units` off the
+/// replay was reproduced (see the module documentation).
+pub(super) fn reproduced(from_state: bool, next_units: f64) -> bool {
+    from_state && next_units <= REPRODUCED_NEXT_UNITS
 }
 
 /// p50, p99 and max of the absolute residuals `abs`, with the fitted scale.
@@ -143,5 +188,20 @@ mod tests {
         assert!(tampering(null(900.0), null(8.0)));
         let f = float_noise_null(null(3.9e5), null(0.27));
         assert_eq!((f.scale, f.fitted), (1.0, 3.9e5));
+    }
+
+    #[test]
+    fn a_reproduced_row_at_the_floor_is_judged_by_the_rounding_tail() {
+        let floor = fit(&[0.1, 0.2, 0.3]);
+        let wide = fit(&[30.0, 40.0, 50.0]);
+        assert!(reproduced(true, 0.4) && !reproduced(true, 3.0) && !reproduced(false, 0.0));
+        // Rounding (≤ 0.5 unit) is no evidence on either tail.
+        assert!(floor.reward_p_value(0.5, true) > 0.31 && floor.p_value(0.5) > 0.6);
+        // Four units: far out for a reproduced row, not for the heavy tail.
+        assert!(floor.reward_p_value(4.0, true) < 1e-14);
+        assert!(floor.reward_p_value(4.0, false) > 0.02);
+        assert_eq!(floor.reward_p_value(4.0, false), floor.p_value(4.0));
+        // A widened null keeps the heavy tail, reproduced or not.
+        assert_eq!(wide.reward_p_value(600.0, true), wide.p_value(600.0));
     }
 }
