@@ -322,20 +322,36 @@ fn a_few_units_off_a_row_reproduced_from_its_state_are_flagged() {
         })
     };
     let s = EnvReplay.score(&nudge(&base)).unwrap();
-    assert_eq!(benjamini_hochberg(&s.p_value, 0.01), rows, "{:?}", s.details);
+    assert_eq!(
+        benjamini_hochberg(&s.p_value, 0.01),
+        rows,
+        "{:?}",
+        s.details
+    );
     assert!(
-        s.reason[rows[0]].as_deref().unwrap().contains("× the float32 noise"),
+        s.reason[rows[0]]
+            .as_deref()
+            .unwrap()
+            .contains("× the float32 noise"),
         "{:?}",
         s.reason[rows[0]]
     );
     let obs = nudge(&base.clone().with_state(None).unwrap());
     let s = EnvReplay.score(&obs).unwrap();
-    assert!(benjamini_hochberg(&s.p_value, 0.01).is_empty(), "{:?}", s.details);
+    assert!(
+        benjamini_hochberg(&s.p_value, 0.01).is_empty(),
+        "{:?}",
+        s.details
+    );
     let mut hop = Locomotion::new(Task::Hopper).unwrap();
     hop.scale_friction(0.98).unwrap();
     let other = collect_with(&mut TimeLimit::new(hop, 1000), 30, 13);
     let s = EnvReplay.score(&other).unwrap();
-    assert!(benjamini_hochberg(&s.p_value, 0.01).is_empty(), "{:?}", s.details);
+    assert!(
+        benjamini_hochberg(&s.p_value, 0.01).is_empty(),
+        "{:?}",
+        s.details
+    );
 }
 
 /// D4RL's `-v2` locomotion data came from Gym's v3 tasks, which pay the healthy bonus on
