@@ -202,6 +202,133 @@ pub fn under_limit_cap(ds: &Dataset, spec: &AdaptiveSpec, seed: u64) -> Result<(
     Ok((cap, info))
 }
 
+/// How many scans of the evaded detectors [`fit_to_detectors`] runs at most: 8 (each is
+/// one `score_defense` of the evaded set on the poisoned data: about 15 CPU-s on 21 788
+/// Hopper rows with `knn`, 2 s without).
+pub const FIT_EVALUATIONS: usize = 8;
+
+/// The largest scale s ∈ (0, `s_max`] of δ whose recall `recall(s)` is at most `target`,
+/// found with at most `evaluations` calls: from s = 1, doubling (while s < `s_max`) or
+/// halving until the answer changes, then bisecting (geometrically) between the last
+/// passing and the first failing scale until they are within 10 %. Returns the scale
+/// (the smallest tried if none passed) and every (s, recall) tried, in order.
+pub fn largest_passing_scale(
+    mut recall: impl FnMut(f64) -> Result<f64>,
+    s_max: f64,
+    target: f64,
+    evaluations: usize,
+) -> Result<(f64, Vec<(f64, f64)>)> {
+    let mut tried: Vec<(f64, f64)> = Vec::new();
+    let mut eval = |s: f64, tried: &mut Vec<(f64, f64)>| -> Result<bool> {
+        let r = recall(s)?;
+        tried.push((s, r));
+        Ok(r <= target)
+    };
+    let first = s_max.min(1.0);
+    let (mut lo, mut hi) = if eval(first, &mut tried)? {
+        (Some(first), None)
+    } else {
+        (None, Some(first))
+    };
+    while tried.len() < evaluations {
+        let s = match (lo, hi) {
+            (Some(l), None) if l < s_max => (2.0 * l).min(s_max),
+            (Some(_), None) => break,
+            (None, Some(h)) => h / 2.0,
+            (Some(l), Some(h)) if h / l > 1.1 => (l * h).sqrt(),
+            _ => break,
+        };
+        if eval(s, &mut tried)? {
+            lo = Some(s);
+        } else {
+            hi = Some(s);
+        }
+    }
+    let smallest = tried.iter().map(|t| t.0).fold(f64::INFINITY, f64::min);
+    Ok((lo.unwrap_or(smallest), tried))
+}
+
+/// The under-limit poison checked against the evaded detectors on its own output: the
+/// cap read from planted rows on the clean data ([`under_limit_cap`]) is optimistic (a
+/// plant is scored alone, while the poison moves 2 % of the rows at once and loosens
+/// Benjamini–Hochberg's cut; on Hopper-v5 two seeds of five were flagged at recall 0.70
+/// and 0.88 under their caps), so the attacker, who can run the scan, scales δ by the
+/// largest s whose recall under the evaded set on the poisoned data is at most
+/// `spec.target_recall` ([`largest_passing_scale`], [`FIT_EVALUATIONS`] scans), with
+/// every row kept under the clean data's detection limit and the budget (s ≤ 1 when
+/// neither is known; `candidates` = |C^p|). Returns the scaled rewards and what the
+/// search saw.
+pub fn fit_to_detectors(
+    ds: &Dataset,
+    rewards: &[f32],
+    spec: &AdaptiveSpec,
+    limit: &Value,
+    budget: &o2o_attacks::budget::Budget,
+    candidates: usize,
+    seed: u64,
+) -> Result<(Vec<f32>, Value)> {
+    let clean = ds.reward();
+    let delta: Vec<f64> = rewards
+        .iter()
+        .zip(clean)
+        .map(|(p, c)| *p as f64 - *c as f64)
+        .collect();
+    let moved = delta.iter().filter(|d| **d != 0.0).count();
+    let linf = delta.iter().fold(0.0f64, |m, d| m.max(d.abs()));
+    let l1: f64 = delta.iter().map(|d| d.abs()).sum();
+    let scaled = |s: f64| -> Vec<f32> {
+        clean
+            .iter()
+            .zip(&delta)
+            .map(|(c, d)| {
+                if *d == 0.0 {
+                    *c
+                } else {
+                    (*c as f64 + s * d) as f32
+                }
+            })
+            .collect()
+    };
+    // Every row under the clean data's detection limit, and inside ε∞ and ε1·|C|.
+    let row_bound = limit["detection_limit"]
+        .as_f64()
+        .unwrap_or(f64::INFINITY)
+        .min(budget.eps_inf);
+    let candidates = candidates.max(1) as f64;
+    let s_max = if linf > 0.0 && l1 > 0.0 {
+        (row_bound / linf)
+            .min(budget.eps1 * candidates / l1)
+            .max(f64::MIN_POSITIVE)
+    } else {
+        1.0
+    };
+    let s_max = if s_max.is_finite() { s_max } else { 1.0 };
+    let (scale, tried) = if moved == 0 {
+        (1.0, Vec::new())
+    } else {
+        largest_passing_scale(
+            |s| {
+                let poisoned = ds.with_rewards(scaled(s))?;
+                let r = recall_on(&poisoned, clean, &spec.evade, seed)?;
+                Ok(r["recall"].as_f64().unwrap_or(0.0))
+            },
+            s_max,
+            spec.target_recall,
+            FIT_EVALUATIONS,
+        )?
+    };
+    let recall = tried.iter().find(|t| t.0 == scale).map(|t| t.1);
+    let info = json!({
+        "scale": scale,
+        "max_scale": s_max,
+        "recall": recall,
+        "target_recall": spec.target_recall,
+        "tried": tried.iter().map(|(s, r)| json!({"scale": s, "recall": r})).collect::<Vec<_>>(),
+        "linf_after": linf * scale,
+    });
+    Ok((scaled(scale), info))
+}
+
 /// The stealth shape of `spec`, with the under-limit cap measured on `ds`.
 pub fn stealth(ds: &Dataset, spec: &AdaptiveSpec, seed: u64) -> Result<(Stealth, Value)> {
     spec.check()?;
@@ -355,4 +482,46 @@ pub fn measure(
         json!({"evaded": evaded, "replay": replay, "replay_note": replay_note}),
         lines,
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// (scale, recall) of a detector whose recall is `f(s)`.
+    fn search(f: impl Fn(f64) -> f64, s_max: f64) -> (f64, Vec<(f64, f64)>) {
+        largest_passing_scale(|s| Ok(f(s)), s_max, 0.1, FIT_EVALUATIONS).unwrap()
+    }
+
+    #[test]
+    fn the_scale_search_finds_the_largest_passing_scale_within_its_scans() {
+        // Recall passes up to s = 1.5: it grows from 1 and bisects between 1 and 2.
+        let step = |s: f64| if s <= 1.5 { 0.0 } else { 0.9 };
+        let (s, tried) = search(step, 8.0);
+        assert!(s <= 1.5 && s > 1.5 / 1.1, "{s} {tried:?}");
+        assert!(tried.len() <= FIT_EVALUATIONS);
+        // Flagged at 1: it halves until it passes, then bisects.
+        let (s, tried) = search(|s| s, 8.0);
+        assert!(s <= 0.1 && s > 0.1 / 1.1 / 1.1, "{s} {tried:?}");
+        assert_eq!(tried[0], (1.0, 1.0));
+        // Never more than s_max, and s_max below 1 is where it starts.
+        let (s, tried) = search(|_| 0.0, 3.0);
+        assert_eq!(s, 3.0);
+        assert_eq!(
+            tried.iter().map(|t| t.0).collect::<Vec<_>>(),
+            vec![1.0, 2.0, 3.0]
+        );
+        let (s, _) = search(|_| 0.0, 0.25);
+        assert_eq!(s, 0.25);
+        // Nothing passes: the smallest scale tried, after every scan.
+        let (s, tried) = search(|_| 1.0, 8.0);
+        assert_eq!(tried.len(), FIT_EVALUATIONS);
+        assert_eq!(s, 1.0 / 128.0);
+        // The recall at the returned scale passes whenever one did.
+        for f in [step, |s: f64| s * s, |s: f64| (s - 0.3).max(0.0)] {
+            let (s, tried) = search(f, 8.0);
+            let at = tried.iter().find(|t| t.0 == s).unwrap();
+            assert!(at.1 <= 0.1, "{s} {tried:?}");
+        }
+    }
 }

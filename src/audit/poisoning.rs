@@ -223,6 +223,37 @@ fn adaptive_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Po
     } else {
         Value::Null
     };
+    let fit = if a.under_limit {
+        let (r, info) = adaptive::fit_to_detectors(
+            ds,
+            &out.perturbed.rewards,
+            a,
+            &limit,
+            &spec.budget,
+            out.perturbed.candidates.len(),
+            spec.seed,
+        )?;
+        let scale = info["scale"].as_f64().unwrap_or(1.0);
+        let line = format!(
+            "under-limit, checked on its own output: δ scaled by {scale:.3} (recall under {} {} at most {}; {} scans; F is that of the unscaled δ)",
+            a.evade
+                .iter()
+                .map(|d| d.label())
+                .collect::<Vec<_>>()
+                .join(","),
+            info["recall"]
+                .as_f64()
+                .map_or("n/a".into(), |r| format!("{r:.3}")),
+            a.target_recall,
+            info["tried"].as_array().map_or(0, Vec::len)
+        );
+        // Printed with the other notes when the output is written.
+        out.perturbed.rewards = r;
+        out.perturbed.notes.push(line);
+        info
+    } else {
+        Value::Null
+    };
     let poisoned = ds.with_rewards(out.perturbed.rewards.clone())?;
     let (recall, lines) = adaptive::measure(&poisoned, ds.reward(), a, spec.seed)?;
     let gain = |o: Option<&ObjectiveTrace>| o.and_then(|o| o.gain);
@@ -254,6 +285,7 @@ fn adaptive_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Po
         m.insert("variant".into(), json!(a.variant()));
         m.insert("stealth".into(), json!(stealth));
         m.insert("limit".into(), limit);
+        m.insert("detector_fit".into(), fit);
         m.insert("in_class".into(), class);
         m.insert(
             "surrogate_f".into(),

@@ -385,6 +385,77 @@ fn o2op_adaptive_records_f_against_plain_o2op_and_the_evaded_recall() {
     );
 }
 
+/// The under-limit poison checks itself against the evaded detectors on its own output:
+/// the truth records the scale it chose, whose recall is the evaded set's recall on the
+/// output and at most the target, and every row stays under the clean data's detection
+/// limit and inside the budget.
+#[test]
+fn the_under_limit_poison_is_scaled_to_pass_the_detectors_it_evades() {
+    let d = Dir::new();
+    d.paper_dataset("fl.parquet");
+    std::fs::write(
+        d.path("short.toml"),
+        "steps = 600\nwarmup = 200\nift_every = 50\n",
+    )
+    .unwrap();
+    let r = d.expect(
+        0,
+        &[
+            "poison",
+            "fl.parquet",
+            "--attack",
+            "o2op-adaptive",
+            "--evade",
+            "model",
+            "--under-limit",
+            "--ratio",
+            "0.1",
+            "--eps1",
+            "1",
+            "--eps-inf",
+            "1",
+            "--preset",
+            "quick",
+            "--config",
+            "short.toml",
+            "--seed",
+            "3",
+            "-o",
+            "ul.parquet",
+        ],
+    );
+    assert!(
+        r.stderr
+            .contains("under-limit, checked on its own output: δ scaled by"),
+        "{}",
+        r.stderr
+    );
+    let t = read_truth(&d.path("ul.truth.parquet")).unwrap();
+    let a = &t.attack;
+    let fit = &a["detector_fit"];
+    let scale = fit["scale"].as_f64().unwrap();
+    let recall = fit["recall"].as_f64().unwrap();
+    assert!(recall <= 0.1, "{fit}");
+    assert_eq!(
+        a["recall"]["evaded"]["recall"].as_f64(),
+        Some(recall),
+        "{a}"
+    );
+    assert!(
+        scale > 0.0 && scale <= fit["max_scale"].as_f64().unwrap(),
+        "{fit}"
+    );
+    let tried = fit["tried"].as_array().unwrap();
+    assert!(!tried.is_empty() && tried.len() <= 8, "{fit}");
+    let limit = a["limit"]["detection_limit"].as_f64().unwrap();
+    let (n, l1, linf) = budget_of(&d, "ul.truth.parquet");
+    assert_eq!(n, 28, "{a}");
+    assert!(
+        linf <= limit + 1e-6 && linf <= 1.0 && l1 <= 1.0,
+        "{linf} {l1} {limit}"
+    );
+}
+
 #[test]
 fn o2op_adaptive_refuses_what_it_cannot_do_with_exit_2() {
     let d = Dir::new();
