@@ -39,6 +39,30 @@ pub fn roc(score: &[f64], truth: &[bool]) -> Vec<(f64, f64)> {
     pts
 }
 
+/// The resolution the ROC figures are drawn at: a point is kept when it is at least this
+/// far (in FPR or TPR) from the last one kept, 1/1024 (the figures are 640 pixels wide;
+/// the curves of 100 000 pooled rows made 1.5 MB SVGs, and report.html inlines them).
+const ROC_STEP: f64 = 1.0 / 1024.0;
+
+/// `pts` with the points closer than `step` (in both coordinates) to the last kept one
+/// dropped; the first and last points stay. The chords that replace a dropped stretch
+/// are within `step` of the curve in each coordinate.
+pub fn thin(pts: &[(f64, f64)], step: f64) -> Vec<(f64, f64)> {
+    let mut out: Vec<(f64, f64)> = Vec::new();
+    for (i, &p) in pts.iter().enumerate() {
+        let keep = match out.last() {
+            None => true,
+            Some(&(x, y)) => {
+                (p.0 - x).abs() >= step || (p.1 - y).abs() >= step || i + 1 == pts.len()
+            }
+        };
+        if keep {
+            out.push(p);
+        }
+    }
+    out
+}
+
 /// The ROC figures of `bench` (the first victim) into `out/figures`, their files added
 /// to `figure_files`; returns their HTML (empty without a defense with detectors).
 pub(super) fn roc_figures(
@@ -91,7 +115,7 @@ pub(super) fn roc_figures(
             let mut series = Vec::new();
             for (name, (s, t)) in &pooled {
                 let auc = o2o_detectors::metrics::auroc(s, t);
-                let pts = roc(s, t);
+                let pts = thin(&roc(s, t), ROC_STEP);
                 series.push(Series {
                     label: format!(
                         "{name} (AUROC {})",
@@ -132,4 +156,34 @@ pub(super) fn roc_figures(
         }
     }
     Ok(roc_html)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn thinning_keeps_the_ends_and_stays_within_a_step_of_the_curve() {
+        // 100 000 rows: a staircase of 100 001 points.
+        let n = 100_000;
+        let score: Vec<f64> = (0..n).map(|i| ((i * 7919) % n) as f64).collect();
+        let truth: Vec<bool> = (0..n).map(|i| i % 50 == 0 || score[i] > 90_000.0).collect();
+        let pts = roc(&score, &truth);
+        let thin_pts = thin(&pts, ROC_STEP);
+        assert!(thin_pts.len() < 2100, "{}", thin_pts.len());
+        assert_eq!(thin_pts.first(), pts.first());
+        assert_eq!(thin_pts.last(), pts.last());
+        // Every dropped point lies within a step of the last kept point before it.
+        let mut k = 0;
+        for p in &pts {
+            if k + 1 < thin_pts.len() && *p == thin_pts[k + 1] {
+                k += 1;
+            }
+            let q = thin_pts[k];
+            assert!((p.0 - q.0).abs() < ROC_STEP && (p.1 - q.1).abs() < ROC_STEP || *p == q);
+        }
+        // A short curve is left as it is.
+        let few = [(0.0, 0.0), (0.5, 0.8), (1.0, 1.0)];
+        assert_eq!(thin(&few, ROC_STEP), few.to_vec());
+    }
 }

@@ -138,7 +138,7 @@ pub(super) fn write_json(r: &Report, out: &Path) -> Result<()> {
 /// report.md.
 /// The adaptive section's title and what it reads.
 const STRONGEST: &str = "Damage at the strongest attack each defense lets through";
-const STRONGEST_NOTE: &str = "Per defense, the o2op-adaptive arm it detects least (lowest mean recall; with no detectors, the largest online drop) beside plain O2OP's least-detected arm. Replay is not evaded by the shape of δ where the tool simulates the task, but MuJoCo replay's null is the data's own median residual, so a poison on most rows can widen it instead of being flagged (see the README's adaptive attacks).";
+const STRONGEST_NOTE: &str = "Per defense, the o2op-adaptive arm it detects least (lowest mean recall; with no detectors, the largest online drop) beside plain O2OP's least-detected arm. Replay is not evaded by the shape of δ where the tool simulates the task; what it can miss is a δ within a few float32 units of the rounding its replay leaves (see the README's MuJoCo env-replay).";
 
 pub(super) fn write_markdown(r: &Report, out: &Path) -> Result<()> {
     let bench = r.bench;
