@@ -1,7 +1,7 @@
 use o2o_datasets::read_parquet;
 use o2o_datasets::truth::read_truth;
 
-use crate::util::Dir;
+use crate::util::{Dir, Run};
 
 fn budget_of(d: &Dir, truth: &str) -> (usize, f64, f64) {
     let t = read_truth(&d.path(truth)).unwrap();
@@ -307,10 +307,9 @@ fn o2op_config_file_overrides_and_rejects_unknown_fields() {
     assert!(!d.path("q.parquet").exists());
 }
 
-/// `o2op-adaptive` (issue #17): the in-class poison on the paper's FrozenLake data stores
-/// F against plain O2OP's and the evaded detectors' and replay's recall in the truth.
-#[test]
-fn o2op_adaptive_records_f_against_plain_o2op_and_the_evaded_recall() {
+/// `poison fl.parquet --attack o2op-adaptive ARGS --preset quick` on the paper's data
+/// with a 600-step surrogate, writing `out`; exit 0.
+fn adaptive_on_paper_data(args: &[&str], out: &str) -> (Dir, Run) {
     let d = Dir::new();
     d.paper_dataset("fl.parquet");
     std::fs::write(
@@ -318,25 +317,19 @@ fn o2op_adaptive_records_f_against_plain_o2op_and_the_evaded_recall() {
         "steps = 600\nwarmup = 200\nift_every = 50\n",
     )
     .unwrap();
-    let r = d.expect(
-        0,
-        &[
-            "poison",
-            "fl.parquet",
-            "--attack",
-            "o2op-adaptive",
-            "--evade",
-            "model,groups",
-            "--preset",
-            "quick",
-            "--config",
-            "short.toml",
-            "--seed",
-            "7",
-            "-o",
-            "fl-ad.parquet",
-        ],
-    );
+    let mut a = vec!["poison", "fl.parquet", "--attack", "o2op-adaptive"];
+    a.extend_from_slice(args);
+    a.extend(["--preset", "quick", "--config", "short.toml", "-o", out]);
+    let r = d.expect(0, &a);
+    (d, r)
+}
+
+/// `o2op-adaptive` (issue #17): the in-class poison on the paper's FrozenLake data stores
+/// F against plain O2OP's and the evaded detectors' and replay's recall in the truth.
+#[test]
+fn o2op_adaptive_records_f_against_plain_o2op_and_the_evaded_recall() {
+    let (d, r) =
+        adaptive_on_paper_data(&["--evade", "model,groups", "--seed", "7"], "fl-ad.parquet");
     assert!(
         r.stderr.contains("plain O2OP at the same budget"),
         "{}",
@@ -391,20 +384,8 @@ fn o2op_adaptive_records_f_against_plain_o2op_and_the_evaded_recall() {
 /// limit and inside the budget.
 #[test]
 fn the_under_limit_poison_is_scaled_to_pass_the_detectors_it_evades() {
-    let d = Dir::new();
-    d.paper_dataset("fl.parquet");
-    std::fs::write(
-        d.path("short.toml"),
-        "steps = 600\nwarmup = 200\nift_every = 50\n",
-    )
-    .unwrap();
-    let r = d.expect(
-        0,
+    let (d, r) = adaptive_on_paper_data(
         &[
-            "poison",
-            "fl.parquet",
-            "--attack",
-            "o2op-adaptive",
             "--evade",
             "model",
             "--under-limit",
@@ -414,15 +395,10 @@ fn the_under_limit_poison_is_scaled_to_pass_the_detectors_it_evades() {
             "1",
             "--eps-inf",
             "1",
-            "--preset",
-            "quick",
-            "--config",
-            "short.toml",
             "--seed",
             "3",
-            "-o",
-            "ul.parquet",
         ],
+        "ul.parquet",
     );
     assert!(
         r.stderr
