@@ -78,16 +78,23 @@ def break_it(d, args, rng):
     assert rows == len(d["observations"])
 
 
-def write_d4rl(d, out, seed, gzip):
-    import h5py
+def state(d, seed):
+    """The `infos/qpos`, `infos/qvel` arrays both the D4RL and the npz fixture carry."""
     rng = np.random.default_rng(seed + 1)
     rows = len(d["rewards"])
+    qpos = rng.standard_normal((rows, 6)).astype(np.float32)
+    qvel = rng.standard_normal((rows, 6)).astype(np.float32)
+    return {"infos/qpos": qpos, "infos/qvel": qvel}
+
+
+def write_d4rl(d, out, seed, gzip):
+    import h5py
     opts = dict(compression="gzip", chunks=True) if gzip else {}
     with h5py.File(out, "w") as f:
         for k, v in d.items():
             f.create_dataset(k, data=v, **opts)
-        f.create_dataset("infos/qpos", data=rng.standard_normal((rows, 6)).astype(np.float32))
-        f.create_dataset("infos/qvel", data=rng.standard_normal((rows, 6)).astype(np.float32))
+        for k, v in state(d, seed).items():
+            f.create_dataset(k, data=v)
         f.create_dataset("metadata/algorithm", data="SAC")
 
 
@@ -145,7 +152,7 @@ def main():
     if args.format == "d4rl":
         write_d4rl(d, args.out, args.seed, args.gzip)
     elif args.format == "npz":
-        np.savez_compressed(args.out, **d)
+        np.savez_compressed(args.out, **d, **state(d, args.seed))
     else:
         if args.no_timeouts or args.zero_timeouts or args.no_next_observations or args.bad_next:
             sys.exit("minari fixtures keep timeouts and consistent next observations")

@@ -383,6 +383,9 @@ fn npz_with_d4rl_keys_imports_like_the_hdf5_file() {
     assert_eq!(n.next_observation(), h.next_observation());
     assert_eq!(n.terminal(), h.terminal());
     assert_eq!(n.timeout(), h.timeout());
+    // `infos/qpos` and `infos/qvel` become the state columns, as from the HDF5 file.
+    assert!(h.state().is_some());
+    assert_eq!(n.state(), h.state());
     assert_eq!(n.meta().extra["o2o.ref_max_score"], "3234.3");
     assert_eq!(
         n.meta()

@@ -33,7 +33,7 @@ use std::path::Path;
 
 pub use family::{EnvFamily, recognise};
 pub use notes::{KEY_IMPORT, Notes};
-pub(crate) use npy::{NpyArray, parse_npy};
+pub(crate) use npy::{Kind as NpyKind, NpyArray, parse_npy};
 
 use crate::validate::validate;
 use crate::{Columns, Dataset, Metadata, Provenance, Report, Result, Source, Space};

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use crate::import::d4rl::KEYS;
 use crate::import::flat::{Flat, Matrix};
-use crate::import::{Notes, NpyArray, Raw, choose_env, from_flat, need, parse_npy};
+use crate::import::{Notes, NpyArray, NpyKind, Raw, choose_env, from_flat, need, parse_npy};
 use crate::{DatasetError, MAX_EXPANSION, MEMORY_FLOOR, Result};
 
 pub(crate) fn read(path: &Path, env: Option<&str>) -> Result<Raw> {
@@ -97,6 +97,43 @@ pub(crate) fn read(path: &Path, env: Option<&str>) -> Result<Raw> {
     let terminals = need(bools("terminals")?, path, "terminals", why)?;
     let timeouts = bools("timeouts")?;
     let next_observations = matrix("next_observations")?;
+    // The MuJoCo state before each step (D4RL's `infos/qpos`, `infos/qvel`), kept in
+    // f64 when both halves are there, as the D4RL reader keeps it.
+    let state_half = |key: &str| -> Result<Option<(usize, Vec<f64>)>> {
+        let Some(a) = arrays.get(key) else {
+            return Ok(None);
+        };
+        if a.kind != NpyKind::Float {
+            return Err(err(
+                key,
+                format!(
+                    "expected a float32 or float64 array, found dtype {}",
+                    a.descr
+                ),
+            ));
+        }
+        let width: usize = match a.shape.split_first() {
+            None => {
+                return Err(err(
+                    key,
+                    "is a scalar; expected one row per transition".into(),
+                ));
+            }
+            Some((_, rest)) => rest.iter().product(),
+        };
+        if width == 0 {
+            return Err(err(key, format!("shape {:?} has empty rows", a.shape)));
+        }
+        Ok(Some((width, a.as_f64())))
+    };
+    let state = match (state_half("infos/qpos")?, state_half("infos/qvel")?) {
+        (Some(p), Some(v)) => Some((p, v)),
+        (Some(_), None) | (None, Some(_)) => {
+            notes.note("only one of `infos/qpos`, `infos/qvel`: no state columns".to_string());
+            None
+        }
+        (None, None) => None,
+    };
     notes.rows_in_source = observations.rows() as u64;
     let flat = Flat {
         observations,
@@ -106,7 +143,7 @@ pub(crate) fn read(path: &Path, env: Option<&str>) -> Result<Raw> {
         timeouts,
         next_observations,
     };
-    from_flat(flat, env, family, path, notes, None)
+    from_flat(flat, env, family, path, notes, state)
 }
 
 /// Every `NAME.npy` member, parsed; the declared sizes are checked against the archive's
