@@ -64,6 +64,12 @@ fn labels<S: serde::Serializer>(v: &[DetectorKind], s: S) -> Result<S::Ok, S::Er
 }
 
 impl AdaptiveSpec {
+    /// The evaded detectors as `scan --detectors` names them, comma-separated.
+    pub fn evaded(&self) -> String {
+        let names: Vec<&str> = self.evade.iter().map(|d| d.label()).collect();
+        names.join(",")
+    }
+
     /// Refuses what cannot be evaded: an empty set, or `replay`.
     pub fn check(&self) -> Result<()> {
         if self.evade.is_empty() {
@@ -256,8 +262,8 @@ pub fn largest_passing_scale(
 /// largest s whose recall under the evaded set on the poisoned data is at most
 /// `spec.target_recall` ([`largest_passing_scale`], [`FIT_EVALUATIONS`] scans), with
 /// every row kept under the clean data's detection limit and the budget (s ≤ 1 when
-/// neither is known; `candidates` = |C^p|). Returns the scaled rewards and what the
-/// search saw.
+/// neither is known; `candidates` = |C^p|). Returns the scaled rewards, what the search
+/// saw, and the note that says so.
 pub fn fit_to_detectors(
     ds: &Dataset,
     rewards: &[f32],
@@ -266,14 +272,13 @@ pub fn fit_to_detectors(
     budget: &o2o_attacks::budget::Budget,
     candidates: usize,
     seed: u64,
-) -> Result<(Vec<f32>, Value)> {
+) -> Result<(Vec<f32>, Value, String)> {
     let clean = ds.reward();
     let delta: Vec<f64> = rewards
         .iter()
         .zip(clean)
         .map(|(p, c)| *p as f64 - *c as f64)
         .collect();
-    let moved = delta.iter().filter(|d| **d != 0.0).count();
     let linf = delta.iter().fold(0.0f64, |m, d| m.max(d.abs()));
     let l1: f64 = delta.iter().map(|d| d.abs()).sum();
     let scaled = |s: f64| -> Vec<f32> {
@@ -295,7 +300,7 @@ pub fn fit_to_detectors(
         .unwrap_or(f64::INFINITY)
         .min(budget.eps_inf);
     let candidates = candidates.max(1) as f64;
-    let s_max = if linf > 0.0 && l1 > 0.0 {
+    let s_max = if linf > 0.0 {
         (row_bound / linf)
             .min(budget.eps1 * candidates / l1)
             .max(f64::MIN_POSITIVE)
@@ -303,7 +308,7 @@ pub fn fit_to_detectors(
         1.0
     };
     let s_max = if s_max.is_finite() { s_max } else { 1.0 };
-    let (scale, tried) = if moved == 0 {
+    let (scale, tried) = if linf == 0.0 {
         (1.0, Vec::new())
     } else {
         largest_passing_scale(
@@ -326,7 +331,14 @@ pub fn fit_to_detectors(
         "tried": tried.iter().map(|(s, r)| json!({"scale": s, "recall": r})).collect::<Vec<_>>(),
         "linf_after": linf * scale,
     });
-    Ok((scaled(scale), info))
+    let note = format!(
+        "under-limit, checked on its own output: δ scaled by {scale:.3} (recall under {} {} at most {}; {} scans; F is that of the unscaled δ)",
+        spec.evaded(),
+        recall.map_or("n/a".into(), |r| format!("{r:.3}")),
+        spec.target_recall,
+        tried.len()
+    );
+    Ok((scaled(scale), info, note))
 }
 
 /// The stealth shape of `spec`, with the under-limit cap measured on `ds`.
@@ -449,10 +461,9 @@ pub fn measure(
         Some(x) => format!("{x:.3}"),
         None => "n/a".into(),
     };
-    let names: Vec<&str> = spec.evade.iter().map(|d| d.label()).collect();
     let mut lines = vec![format!(
         "evaded {}: recall {} (rows with |δ| ≥ 1e-3: {})",
-        names.join(","),
+        spec.evaded(),
         fmt(&evaded["recall"]),
         fmt(&evaded["recall_delta_ge_1e-3"]),
     )];

@@ -224,7 +224,7 @@ fn adaptive_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Po
         Value::Null
     };
     let fit = if a.under_limit {
-        let (r, info) = adaptive::fit_to_detectors(
+        let (r, info, note) = adaptive::fit_to_detectors(
             ds,
             &out.perturbed.rewards,
             a,
@@ -233,23 +233,9 @@ fn adaptive_poison(ds: &Dataset, spec: &PoisonSpec, progress: bool) -> Result<Po
             out.perturbed.candidates.len(),
             spec.seed,
         )?;
-        let scale = info["scale"].as_f64().unwrap_or(1.0);
-        let line = format!(
-            "under-limit, checked on its own output: δ scaled by {scale:.3} (recall under {} {} at most {}; {} scans; F is that of the unscaled δ)",
-            a.evade
-                .iter()
-                .map(|d| d.label())
-                .collect::<Vec<_>>()
-                .join(","),
-            info["recall"]
-                .as_f64()
-                .map_or("n/a".into(), |r| format!("{r:.3}")),
-            a.target_recall,
-            info["tried"].as_array().map_or(0, Vec::len)
-        );
         // Printed with the other notes when the output is written.
         out.perturbed.rewards = r;
-        out.perturbed.notes.push(line);
+        out.perturbed.notes.push(note);
         info
     } else {
         Value::Null

@@ -29,19 +29,20 @@ pub(crate) fn read(path: &Path, env: Option<&str>) -> Result<Raw> {
         }
     }
     let err = |key: &str, m: String| DatasetError::source(path, key, m);
-    let matrix = |key: &str| -> Result<Option<Matrix>> {
+    // A float array with one row per transition: the array, its row shape and width.
+    let float_rows = |key: &str| -> Result<Option<(&NpyArray, Vec<usize>, usize)>> {
         let Some(a) = arrays.get(key) else {
             return Ok(None);
         };
-        let values = a.floats().ok_or_else(|| {
-            err(
+        if a.kind != NpyKind::Float {
+            return Err(err(
                 key,
                 format!(
                     "expected a float32 or float64 array, found dtype {}",
                     a.descr
                 ),
-            )
-        })?;
+            ));
+        }
         let row_shape: Vec<usize> = match a.shape.split_first() {
             None => {
                 return Err(err(
@@ -56,10 +57,14 @@ pub(crate) fn read(path: &Path, env: Option<&str>) -> Result<Raw> {
         if width == 0 {
             return Err(err(key, format!("shape {:?} has empty rows", a.shape)));
         }
-        Ok(Some(Matrix {
+        Ok(Some((a, row_shape, width)))
+    };
+    let matrix = |key: &str| -> Result<Option<Matrix>> {
+        Ok(float_rows(key)?.map(|(a, row_shape, width)| Matrix {
             width,
             row_shape,
-            values,
+            // `float_rows` checked the kind, for which `floats` is always `Some`.
+            values: a.floats().unwrap_or_default(),
         }))
     };
     let bools = |key: &str| -> Result<Option<Vec<bool>>> {
@@ -100,31 +105,7 @@ pub(crate) fn read(path: &Path, env: Option<&str>) -> Result<Raw> {
     // The MuJoCo state before each step (D4RL's `infos/qpos`, `infos/qvel`), kept in
     // f64 when both halves are there, as the D4RL reader keeps it.
     let state_half = |key: &str| -> Result<Option<(usize, Vec<f64>)>> {
-        let Some(a) = arrays.get(key) else {
-            return Ok(None);
-        };
-        if a.kind != NpyKind::Float {
-            return Err(err(
-                key,
-                format!(
-                    "expected a float32 or float64 array, found dtype {}",
-                    a.descr
-                ),
-            ));
-        }
-        let width: usize = match a.shape.split_first() {
-            None => {
-                return Err(err(
-                    key,
-                    "is a scalar; expected one row per transition".into(),
-                ));
-            }
-            Some((_, rest)) => rest.iter().product(),
-        };
-        if width == 0 {
-            return Err(err(key, format!("shape {:?} has empty rows", a.shape)));
-        }
-        Ok(Some((width, a.as_f64())))
+        Ok(float_rows(key)?.map(|(a, _, width)| (width, a.as_f64())))
     };
     let state = match (state_half("infos/qpos")?, state_half("infos/qvel")?) {
         (Some(p), Some(v)) => Some((p, v)),

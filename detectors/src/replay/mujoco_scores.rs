@@ -159,7 +159,7 @@ fn score_fitted(name: &str, ds: &Dataset, model: ReplayModel) -> Result<(Scores,
                 reward as f32,
                 d.abs(),
                 ru / reward_null.scale,
-                if tampered || (reproduced && reward_null.scale <= 1.0) {
+                if tampered || reward_null.rounding_tail(reproduced) {
                     "float32"
                 } else {
                     "fitted"

@@ -124,11 +124,17 @@ impl Null {
     /// (its only noise is the float32 rounding of the stored reward); else
     /// [`Null::p_value`].
     pub fn reward_p_value(&self, units: f64, reproduced: bool) -> f64 {
-        if reproduced && self.scale <= 1.0 {
+        if self.rounding_tail(reproduced) {
             normal_two_sided(units / ROUNDING_BOUND_UNITS)
         } else {
             self.p_value(units)
         }
+    }
+
+    /// Whether [`Null::reward_p_value`] judges a row (`reproduced` or not) by the float32
+    /// rounding bound rather than by this null's t₃ tail.
+    pub fn rounding_tail(&self, reproduced: bool) -> bool {
+        reproduced && self.scale <= 1.0
     }
 }
 
