@@ -29,16 +29,27 @@ fn cql() -> IftExtra {
 }
 
 fn setup() -> (BatchedCritic, BatchedInner, IftTerms, Vec<Vec<usize>>) {
+    setup_with(&Hidden(vec![]), SCALE, false)
+}
+
+/// The members' critic (`hidden` layers), rows with member k's features scaled by
+/// `scale[k]`, inputs declared one-hot or not.
+fn setup_with(
+    hidden: &Hidden,
+    scale: [f64; K],
+    one_hot: bool,
+) -> (BatchedCritic, BatchedInner, IftTerms, Vec<Vec<usize>>) {
     let mut c = BatchedCritic::new(
         4,
         2,
-        &Hidden(vec![]),
+        hidden,
         &[0, 1, 2],
         1e-3,
         TargetUpdate::Polyak { tau: 0.005 },
         Device::Cpu,
     )
-    .unwrap();
+    .unwrap()
+    .with_one_hot_inputs(one_hot);
     c.vs.double();
     c.target_vs.double();
     let s: [[i64; 6]; K] = [[0, 1, 2, 0, 1, 3], [3, 2, 1, 0, 0, 2], [1, 1, 2, 3, 0, 3]];
@@ -46,7 +57,7 @@ fn setup() -> (BatchedCritic, BatchedInner, IftTerms, Vec<Vec<usize>>) {
     let onehot = |v: &[[i64; 6]; K]| {
         Tensor::stack(
             &v.iter()
-                .zip(SCALE)
+                .zip(scale)
                 .map(|(r, sc)| Tensor::from_slice(r).one_hot(4).to_kind(Kind::Double) * sc)
                 .collect::<Vec<_>>(),
             0,
@@ -280,4 +291,42 @@ fn each_member_gets_its_unbatched_hypergradient_and_hints_are_per_member() {
 fn tch_lock() -> std::sync::MutexGuard<'static, ()> {
     static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
     LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+#[test]
+fn one_hot_inputs_give_the_row_forwards_hypergradient() {
+    // The basis-table forward (`BatchedCritic::with_one_hot_inputs`) is the same function
+    // as the row-wise one: a one-hidden-layer critic on one-hot rows (6 rows over 4
+    // states, so the table path runs) gets the same batched hypergradient, to rounding in
+    // double precision, second derivatives through the table included.
+    let _tch = tch_lock();
+    let short = NeumannConfig {
+        terms: 30,
+        alpha: 10.0,
+        damping: 1e-3,
+        power_iterations: 10,
+    };
+    let d0 = delta0();
+    let run = |one_hot: bool| {
+        let (c, data, terms, _) = setup_with(&Hidden(vec![8]), [1.0; K], one_hot);
+        assert_eq!(c.one_hot_inputs(), one_hot);
+        batched_hypergradient(&c, &data, &terms, &d0, &OBJ, &short, &[None; K]).unwrap()
+    };
+    let (rows, table) = (run(false), run(true));
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-10 * b.abs().max(1e-6);
+    for k in 0..K {
+        assert!(close(table[k].f, rows[k].f), "member {k} F");
+        assert!(
+            close(table[k].lambda_max, rows[k].lambda_max),
+            "member {k} λ"
+        );
+        assert_eq!(table[k].grad.len(), rows[k].grad.len());
+        for (j, (a, b)) in table[k].grad.iter().zip(&rows[k].grad).enumerate() {
+            assert!(close(*a, *b), "member {k} δ_{j}: {a} against {b}");
+        }
+        assert!(
+            rows[k].grad.iter().any(|g| g.abs() > 1e-6),
+            "member {k}: a zero hypergradient checks nothing"
+        );
+    }
 }

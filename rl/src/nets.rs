@@ -175,6 +175,41 @@ impl BatchedMlp {
         h
     }
 
+    /// Every member's outputs at the `in` basis vectors e₀ … e_{in−1}: `[K, in, out]`, row s
+    /// being [`BatchedMlp::forward`] of the one-hot row e_s. Layer 0 at e_s is its weight's
+    /// row s plus its bias, which is what `baddbmm` gives for a one-hot row (1·w rounds to w
+    /// and the zeros add nothing), so that layer runs no product here. For one-hot inputs
+    /// `x` `[K, B, in]`, `x.matmul(table)` is their forward (each output is 1·T_s plus
+    /// zeros: exact), at the cost of `in` rows instead of B: the FrozenLake shortcut of
+    /// [`crate::agents::batched::BatchedCritic`].
+    pub fn basis_table(&self) -> Tensor {
+        let last = self.layers.len() - 1;
+        let mut h = Tensor::new();
+        for (i, (w, b)) in self.layers.iter().enumerate() {
+            h = if i == 0 {
+                w + b
+            } else {
+                b.baddbmm(&h, w, 1, 1)
+            };
+            if i < last {
+                h = h.relu();
+            }
+        }
+        h
+    }
+
+    /// [`BatchedMlp::forward`] of `xs` `[K, B, in]`; when `one_hot` (every row of `xs` is a
+    /// one-hot row) and the rows outnumber the inputs, as `xs` times the
+    /// [`BatchedMlp::basis_table`]: the same values up to float rounding, from `in` rows of
+    /// products instead of B.
+    pub fn forward_inputs(&self, xs: &Tensor, one_hot: bool) -> Tensor {
+        if one_hot && xs.size().get(1).is_some_and(|&b| b > self.input) {
+            xs.matmul(&self.basis_table())
+        } else {
+            self.forward(xs)
+        }
+    }
+
     /// Member `k` alone on its inputs `[B, in]` → `[B, out]` (evaluation and statistics of
     /// one member; the same for any K, since it reads only member k's weights).
     pub fn forward_member(&self, k: i64, xs: &Tensor) -> Tensor {
@@ -291,6 +326,11 @@ impl Encoder {
                 dim: space.width() as i64,
             }),
         }
+    }
+
+    /// Whether every network input is a one-hot row (a Discrete observation space).
+    pub fn is_one_hot(&self) -> bool {
+        matches!(self, Encoder::OneHot { .. })
     }
 
     /// Network input width.

@@ -159,8 +159,12 @@ fn batched_table(steps: u32, members: usize) -> Result<()> {
         "batched victims: K members in one network, each on its own FrozenLake dataset and mini-batches"
     );
     println!(
-        "{:<10} {:>6} {:>8} {:>12} {:>16} {:>18}",
-        "update", "K", "batch", "network", "steps/s/victim", "effective steps/s"
+        "(inputs: `rows` runs the network on every row, as d3rlpy does, so it is the one to set beside d3rlpy; \
+`one-hot` runs it on the 16 states and multiplies, the same function and what FrozenLake training runs)"
+    );
+    println!(
+        "{:<10} {:>6} {:>8} {:>12} {:>8} {:>16} {:>18}",
+        "update", "K", "batch", "network", "inputs", "steps/s/victim", "effective steps/s"
     );
     let net = |h: &o2o_rl::nets::Hidden| {
         h.0.iter()
@@ -168,20 +172,21 @@ fn batched_table(steps: u32, members: usize) -> Result<()> {
             .collect::<Vec<_>>()
             .join("-")
     };
-    let row = |name: &str, k: usize, batch: usize, hidden: &o2o_rl::nets::Hidden, r: f64| {
-        println!(
-            "{:<10} {:>6} {:>8} {:>12} {:>16.0} {:>18.0}",
-            name,
-            k,
-            batch,
-            net(hidden),
-            r,
-            r * k as f64
-        )
-    };
     let mut ks = vec![1, members];
     ks.dedup();
-    for k in ks {
+    for (k, one_hot) in ks.into_iter().flat_map(|k| [(k, false), (k, true)]) {
+        let row = |name: &str, k: usize, batch: usize, hidden: &o2o_rl::nets::Hidden, r: f64| {
+            println!(
+                "{:<10} {:>6} {:>8} {:>12} {:>8} {:>16.0} {:>18.0}",
+                name,
+                k,
+                batch,
+                net(hidden),
+                if one_hot { "one-hot" } else { "rows" },
+                r,
+                r * k as f64
+            )
+        };
         let seeds: Vec<i64> = (0..k as i64).collect();
         let mut rngs: Vec<ChaCha8Rng> = (0..k as u64).map(ChaCha8Rng::seed_from_u64).collect();
         let mut sample = |batch: usize| {
@@ -193,7 +198,8 @@ fn batched_table(steps: u32, members: usize) -> Result<()> {
             stack(&bs)
         };
         let c = &cfg.offline.cql;
-        let mut cql = CqlBatch::new(c, input, actions, &seeds, device)?;
+        let mut cql =
+            CqlBatch::new(c, input, actions, &seeds, device)?.with_one_hot_inputs(one_hot);
         let b = c.batch_size;
         let r = calls_per_second(
             &mut || {
@@ -219,7 +225,8 @@ fn batched_table(steps: u32, members: usize) -> Result<()> {
         let brac_cfg = TrainConfig::preset(Preset::Paper, OfflineAlgo::Brac)
             .offline
             .brac;
-        let mut brac = BracBatch::new(&brac_cfg, input, actions, &seeds, device)?;
+        let mut brac =
+            BracBatch::new(&brac_cfg, input, actions, &seeds, device)?.with_one_hot_inputs(one_hot);
         let b = brac_cfg.batch_size;
         let r = calls_per_second(
             &mut || {
@@ -234,7 +241,8 @@ fn batched_table(steps: u32, members: usize) -> Result<()> {
         let pc = TrainConfig::preset(Preset::Paper, OfflineAlgo::Pbrl)
             .offline
             .pbrl;
-        let mut pbrl = PbrlBatch::new(&pc, input, actions, &seeds, device)?;
+        let mut pbrl =
+            PbrlBatch::new(&pc, input, actions, &seeds, device)?.with_one_hot_inputs(one_hot);
         let b = pc.batch_size;
         let r = calls_per_second(
             &mut || {

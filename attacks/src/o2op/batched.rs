@@ -157,7 +157,8 @@ pub fn o2op_batched_with_agents(
         .iter()
         .map(|m| derive(m.seed, "o2op/torch") as i64)
         .collect();
-    let mut surrogate = CqlBatch::new(&cfg.surrogate.cql, input, n_actions, &seeds, device)?;
+    let mut surrogate = CqlBatch::new(&cfg.surrogate.cql, input, n_actions, &seeds, device)?
+        .with_one_hot_inputs(ms[0].replay.encoder().is_one_hot());
     let rows = stack(
         &ms.iter()
             .map(|m| m.replay.offline(device))

@@ -51,6 +51,8 @@ pub struct BatchedCritic {
     hidden: Hidden,
     /// Ensemble members M per learner.
     ensemble: i64,
+    /// Whether every input is a one-hot row ([`BatchedCritic::with_one_hot_inputs`]).
+    one_hot: bool,
 }
 
 impl BatchedCritic {
@@ -122,7 +124,45 @@ impl BatchedCritic {
             n_actions,
             hidden: hidden.clone(),
             ensemble: m,
+            one_hot: false,
         })
+    }
+
+    /// Declares that every input this critic sees is a one-hot row (a Discrete observation
+    /// space, [`crate::nets::Encoder::is_one_hot`]; FrozenLake's 16 states). A batch of B
+    /// rows over `in` < B states is then evaluated as its rows times the network's values
+    /// at the `in` basis vectors ([`BatchedMlp::basis_table`]): the same function, on `in`
+    /// rows instead of B (16 instead of 32 at the paper's batch, half the products of every
+    /// forward and of the backward). Values and gradients differ from the row-wise forward
+    /// by float rounding only (the backward sums a state's rows before the product instead
+    /// of after): `tests.rs` bounds it. A member's results still do not depend on K.
+    pub fn with_one_hot_inputs(mut self, one_hot: bool) -> Self {
+        self.one_hot = one_hot;
+        self
+    }
+
+    /// Whether inputs are taken as one-hot rows.
+    pub fn one_hot_inputs(&self) -> bool {
+        self.one_hot
+    }
+
+    /// The online and target networks' values for one loss on mini-batches of `rows` rows
+    /// per learner: with one-hot inputs over fewer states than rows, each network's
+    /// [`BatchedMlp::basis_table`] computed once here (the online one with its gradient)
+    /// and read by every term of the loss; otherwise the row-wise forward per call. The
+    /// values are the same bits either way a term reads them.
+    pub fn values_for(&self, rows: i64) -> Values<'_> {
+        let table = self.one_hot && rows > self.input;
+        Values {
+            critic: self,
+            online: table.then(|| self.net.basis_table()),
+            target: table.then(|| tch::no_grad(|| self.target.basis_table())),
+        }
+    }
+
+    /// [`BatchedCritic::values_for`] the rows of `obs` `[K, B, in]`.
+    pub fn values_of(&self, obs: &Tensor) -> Values<'_> {
+        self.values_for(obs.size().get(1).copied().unwrap_or(0))
     }
 
     /// The same weights (online and target), a fresh optimiser and its own target rule:
@@ -158,6 +198,7 @@ impl BatchedCritic {
             n_actions: from.n_actions,
             hidden: from.hidden.clone(),
             ensemble: from.ensemble,
+            one_hot: from.one_hot,
         };
         c.vs.copy(&from.vs)?;
         target_vs.copy(&from.target_vs)?;
@@ -214,17 +255,17 @@ impl BatchedCritic {
     /// Q-values of every member on its learner's observations: `[K, B, in]` →
     /// `[K·M, B, A]`.
     pub fn q(&self, obs: &Tensor) -> Tensor {
-        self.net.forward(&self.rows(obs))
+        self.values_of(obs).q(obs)
     }
 
     /// Every learner's ensemble-mean Q-values (what it acts by): `[K, B, in]` → `[K, B, A]`.
     pub fn q_mean(&self, obs: &Tensor) -> Tensor {
-        self.mean_of(&self.q(obs))
+        self.values_of(obs).q_mean(obs)
     }
 
     /// Target Q-values of every member on its learner's observations: `[K·M, B, A]`.
     pub fn target_q(&self, obs: &Tensor) -> Tensor {
-        self.target.forward(&self.rows(obs))
+        self.values_of(obs).target_q(obs)
     }
 
     /// Learner `k` alone on its inputs `[B, in]` → `[B, A]`: its ensemble-mean Q (as
@@ -246,12 +287,8 @@ impl BatchedCritic {
     /// without gradient (paper eq. 5).
     pub fn double_q_boot(&self, next_obs: &Tensor, terminal: &Tensor, gamma: f64) -> Tensor {
         tch::no_grad(|| {
-            let best = self.rows(&self.q_mean(next_obs).argmax(-1, false));
-            let v = self
-                .target_q(next_obs)
-                .gather(2, &best.unsqueeze(-1), false)
-                .squeeze_dim(-1);
-            (1.0 - self.rows(terminal)) * gamma * v
+            self.values_of(next_obs)
+                .double_q_boot(next_obs, terminal, gamma)
         })
     }
 
@@ -259,12 +296,13 @@ impl BatchedCritic {
     /// bootstrap to this critic's target and `extra` (CQL's regulariser or none), through
     /// the one [`IftTerms::parts_of`] text per learner ([`BatchedCritic::reduce`]).
     pub fn member_losses(&self, b: &Batch, gamma: f64, extra: IftExtra) -> CriticLoss {
+        let v = self.values_of(&b.obs);
         let terms = IftTerms {
-            boot: self.double_q_boot(&b.next_obs, &b.terminal, gamma),
+            boot: v.double_q_boot(&b.next_obs, &b.terminal, gamma),
             extra,
         };
         terms.parts_of(
-            &self.q(&b.obs),
+            &v.q(&b.obs),
             &self.rows(&b.action),
             &self.rows(&b.reward),
             self.reduce(),
@@ -294,6 +332,51 @@ impl BatchedCritic {
         };
         self.opt
             .step(&params, &grads, &self.target.params(), follow)
+    }
+}
+
+/// One loss's view of a [`BatchedCritic`]'s networks ([`BatchedCritic::values_for`]).
+pub struct Values<'a> {
+    critic: &'a BatchedCritic,
+    online: Option<Tensor>,
+    target: Option<Tensor>,
+}
+
+impl Values<'_> {
+    fn of(&self, net: &BatchedMlp, table: &Option<Tensor>, obs: &Tensor) -> Tensor {
+        let x = self.critic.rows(obs);
+        match table {
+            Some(t) => x.matmul(t),
+            None => net.forward(&x),
+        }
+    }
+
+    /// Every member's Q-values on its learner's observations `[K, B, in]`: `[K·M, B, A]`.
+    pub fn q(&self, obs: &Tensor) -> Tensor {
+        self.of(&self.critic.net, &self.online, obs)
+    }
+
+    /// Every learner's ensemble-mean Q-values: `[K, B, A]`.
+    pub fn q_mean(&self, obs: &Tensor) -> Tensor {
+        self.critic.mean_of(&self.q(obs))
+    }
+
+    /// Every member's target Q-values: `[K·M, B, A]`.
+    pub fn target_q(&self, obs: &Tensor) -> Tensor {
+        self.of(&self.critic.target, &self.target, obs)
+    }
+
+    /// [`BatchedCritic::double_q_boot`] from these values.
+    pub fn double_q_boot(&self, next_obs: &Tensor, terminal: &Tensor, gamma: f64) -> Tensor {
+        let c = self.critic;
+        tch::no_grad(|| {
+            let best = c.rows(&self.q_mean(next_obs).argmax(-1, false));
+            let v = self
+                .target_q(next_obs)
+                .gather(2, &best.unsqueeze(-1), false)
+                .squeeze_dim(-1);
+            (1.0 - c.rows(terminal)) * gamma * v
+        })
     }
 }
 
@@ -371,6 +454,12 @@ impl CqlBatch {
                 device,
             )?,
         })
+    }
+
+    /// Declares one-hot inputs ([`BatchedCritic::with_one_hot_inputs`]).
+    pub fn with_one_hot_inputs(mut self, one_hot: bool) -> Self {
+        self.critic = self.critic.with_one_hot_inputs(one_hot);
+        self
     }
 
     fn extra(&self) -> IftExtra {

@@ -103,6 +103,13 @@ impl BracBatch {
         })
     }
 
+    /// Declares one-hot inputs ([`BatchedCritic::with_one_hot_inputs`]), for the critic and
+    /// both policies.
+    pub fn with_one_hot_inputs(mut self, one_hot: bool) -> Self {
+        self.critic = self.critic.with_one_hot_inputs(one_hot);
+        self
+    }
+
     /// Behaviour cloning of π_b before offline training (BRAC's pre-training; the K = 1
     /// agent's `prepare`): `cfg.bc_steps` steps, each on the stacked mini-batches
     /// `sample()` draws from every member's own stream.
@@ -112,7 +119,7 @@ impl BracBatch {
             let log_b = self
                 .behavior
                 .net
-                .forward(&b.obs)
+                .forward_inputs(&b.obs, self.critic.one_hot_inputs())
                 .log_softmax(-1, Kind::Float);
             let nll = -log_b
                 .gather(2, &b.action.unsqueeze(-1), false)
@@ -124,8 +131,18 @@ impl BracBatch {
 
     /// KL(π_θ(·|s) ‖ π_b(·|s)) per member and row `[K, B]`, and log π_θ `[K, B, A]`.
     fn kl(&self, obs: &Tensor) -> (Tensor, Tensor) {
-        let log_p = self.actor.net.forward(obs).log_softmax(-1, Kind::Float);
-        let log_b = tch::no_grad(|| self.behavior.net.forward(obs).log_softmax(-1, Kind::Float));
+        let one_hot = self.critic.one_hot_inputs();
+        let log_p = self
+            .actor
+            .net
+            .forward_inputs(obs, one_hot)
+            .log_softmax(-1, Kind::Float);
+        let log_b = tch::no_grad(|| {
+            self.behavior
+                .net
+                .forward_inputs(obs, one_hot)
+                .log_softmax(-1, Kind::Float)
+        });
         let kl = (log_p.exp() * (&log_p - log_b)).sum_dim_intlist(
             [-1i64].as_slice(),
             false,
@@ -139,7 +156,7 @@ impl BracBatch {
     fn terms(&self, next_obs: &Tensor, terminal: &Tensor) -> IftTerms {
         let boot = tch::no_grad(|| {
             let (kl_next, log_p_next) = self.kl(next_obs);
-            let q_next = self.critic.target.forward(next_obs);
+            let q_next = self.critic.target_q(next_obs);
             let v =
                 (log_p_next.exp() * q_next).sum_dim_intlist([-1i64].as_slice(), false, Kind::Float)
                     - kl_next * self.cfg.alpha;

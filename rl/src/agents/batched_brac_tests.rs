@@ -31,7 +31,7 @@ fn copy_into(brac: &Brac, b: &BracBatch) {
     tch::no_grad(|| {
         for (store, dst) in pairs {
             let src = find(store).variables();
-            for (name, mut t) in dst.variables() {
+            for (name, t) in dst.variables() {
                 let key = if store == "critic" || store == "target" {
                     name.replacen("critic.", "critic.q0.", 1)
                 } else {

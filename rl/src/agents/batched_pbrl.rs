@@ -19,7 +19,7 @@
 
 use tch::{Device, Tensor};
 
-use super::batched::{BatchedCritic, metrics};
+use super::batched::{BatchedCritic, Values, metrics};
 use super::pbrl::pbrl_terms;
 use super::{CriticLoss, CriticShape, IftExtra, IftTerms, PbrlConfig, UpdateMetrics};
 use crate::Result;
@@ -54,11 +54,18 @@ impl PbrlBatch {
         })
     }
 
+    /// Declares one-hot inputs ([`BatchedCritic::with_one_hot_inputs`]).
+    pub fn with_one_hot_inputs(mut self, one_hot: bool) -> Self {
+        self.critic = self.critic.with_one_hot_inputs(one_hot);
+        self
+    }
+
     /// Eq. 13's constant terms of every victim on its own rows (`obs`, `next_obs`
     /// `[K, N, in]`, `terminal` `[K, N]`) whose ensemble-mean online Q is `q_mean`
     /// `[K, N, A]`, laid out per member (`[K·M, N]`) for [`IftTerms::parts_of`].
     fn terms(
         &self,
+        v: &Values<'_>,
         q_mean: &Tensor,
         obs: &Tensor,
         next_obs: &Tensor,
@@ -74,10 +81,10 @@ impl PbrlBatch {
             };
             pbrl_terms(
                 &self.cfg,
-                &c.q_mean(next_obs),
-                &split(c.target_q(next_obs)),
+                &v.q_mean(next_obs),
+                &split(v.target_q(next_obs)),
                 q_mean,
-                &split(c.target_q(obs)),
+                &split(v.target_q(obs)),
                 terminal,
             )
         });
@@ -98,9 +105,10 @@ impl PbrlBatch {
     /// [`super::batched::stack`]), `[K]`: the unbatched agent's `critic_loss` per victim.
     pub fn critic_loss(&self, b: &Batch) -> CriticLoss {
         let c = &self.critic;
-        let q_all = c.q(&b.obs);
+        let v = c.values_of(&b.obs);
+        let q_all = v.q(&b.obs);
         let q_mean = tch::no_grad(|| c.mean_of(&q_all.detach()));
-        let terms = self.terms(&q_mean, &b.obs, &b.next_obs, &b.terminal);
+        let terms = self.terms(&v, &q_mean, &b.obs, &b.next_obs, &b.terminal);
         terms.parts_of(&q_all, &c.rows(&b.action), &c.rows(&b.reward), c.reduce())
     }
 
@@ -124,8 +132,11 @@ impl PbrlBatch {
     /// with [`BatchedCritic::q`], [`BatchedCritic::rows`] of the actions and rewards and
     /// [`BatchedCritic::reduce`].
     pub fn ift_terms(&self, obs: &Tensor, next_obs: &Tensor, terminal: &Tensor) -> IftTerms {
-        let q_mean = tch::no_grad(|| self.critic.q_mean(obs));
-        self.terms(&q_mean, obs, next_obs, terminal)
+        tch::no_grad(|| {
+            let v = self.critic.values_of(obs);
+            let q_mean = v.q_mean(obs);
+            self.terms(&v, &q_mean, obs, next_obs, terminal)
+        })
     }
 }
 

@@ -191,8 +191,16 @@ fn the_ift_terms_are_the_training_loss_terms() {
     let replays: Vec<Replay> = (0..2)
         .map(|m| Replay::from_dataset(&crate::collect::paper_frozenlake(m).unwrap()).unwrap())
         .collect();
+    for one_hot in [false, true] {
+        ift_terms_equal_training_terms(&c, &replays, one_hot);
+    }
+}
+
+fn ift_terms_equal_training_terms(c: &PbrlConfig, replays: &[Replay], one_hot: bool) {
     let (input, na) = (replays[0].encoder().width(), replays[0].n_actions());
-    let pbrl = PbrlBatch::new(&c, input, na, &[5, 6], Device::Cpu).unwrap();
+    let pbrl = PbrlBatch::new(c, input, na, &[5, 6], Device::Cpu)
+        .unwrap()
+        .with_one_hot_inputs(one_hot);
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let bs: Vec<_> = replays
         .iter()

@@ -36,6 +36,16 @@ fn cfg() -> TrainConfig {
 type Curves = Vec<Vec<[u64; 3]>>;
 
 fn run_batched(ids: &[u64], offline: usize, online: usize) -> (Curves, Vec<Vec<Tensor>>) {
+    run_batched_with(ids, offline, online, false)
+}
+
+/// [`run_batched`] with the inputs declared one-hot or not.
+fn run_batched_with(
+    ids: &[u64],
+    offline: usize,
+    online: usize,
+    one_hot: bool,
+) -> (Curves, Vec<Vec<Tensor>>) {
     let cfg = cfg();
     let mut members: Vec<Member> = ids.iter().map(|&m| member(m)).collect();
     let (input, na) = (
@@ -43,7 +53,9 @@ fn run_batched(ids: &[u64], offline: usize, online: usize) -> (Curves, Vec<Vec<T
         members[0].replay.n_actions(),
     );
     let seeds: Vec<i64> = members.iter().map(|m| m.seed).collect();
-    let mut cql = CqlBatch::new(&cfg.offline.cql, input, na, &seeds, Device::Cpu).unwrap();
+    let mut cql = CqlBatch::new(&cfg.offline.cql, input, na, &seeds, Device::Cpu)
+        .unwrap()
+        .with_one_hot_inputs(one_hot);
     let mut curves: Curves = vec![Vec::new(); ids.len()];
     let mut record = |ms: Vec<crate::agents::UpdateMetrics>| {
         for (c, m) in curves.iter_mut().zip(ms) {
@@ -96,6 +108,53 @@ fn a_member_among_three_matches_its_run_alone_bit_for_bit() {
     }
     // The members differ from one another (their seeds and data do).
     assert_ne!(curves3[0], curves3[1]);
+}
+
+#[test]
+fn a_member_among_three_matches_its_run_alone_bit_for_bit_with_one_hot_inputs() {
+    let _tch = crate::tch_lock();
+    tch::set_num_threads(1);
+    let (curves3, weights3) = run_batched_with(&[0, 1, 2], 60, 40, true);
+    for (i, m) in [0u64, 1, 2].into_iter().enumerate() {
+        let (curves1, weights1) = run_batched_with(&[m], 60, 40, true);
+        assert_eq!(curves1[0], curves3[i], "member {m}'s curve moved with K");
+        assert!(
+            weights1[0]
+                .iter()
+                .zip(&weights3[i])
+                .all(|(a, b)| a.equal(b)),
+            "member {m}'s weights moved with K"
+        );
+    }
+}
+
+#[test]
+fn one_hot_inputs_train_as_the_row_forward_to_rounding() {
+    // The basis table (`BatchedCritic::with_one_hot_inputs`) computes the same function
+    // on 16 rows instead of 32: the first step's loss agrees to float rounding, and over
+    // 100 CQL then DoubleDQN steps the curves part by rounding only (the backward sums a
+    // state's rows before its product).
+    let _tch = crate::tch_lock();
+    tch::set_num_threads(1);
+    let (rows, _) = run_batched_with(&[1, 2], 60, 40, false);
+    let (table, _) = run_batched_with(&[1, 2], 60, 40, true);
+    let rel = |a: u64, b: u64| {
+        let (x, y) = (f64::from_bits(a), f64::from_bits(b));
+        (x - y).abs() / x.abs().max(1e-12)
+    };
+    for k in 0..2 {
+        let first = rel(rows[k][0][0], table[k][0][0]);
+        assert!(first < 1e-6, "member {k}: first loss {first:.3e} apart");
+        let drift = rows[k]
+            .iter()
+            .zip(&table[k])
+            .map(|(a, b)| rel(a[0], b[0]))
+            .fold(0.0f64, f64::max);
+        eprintln!(
+            "member {k}: one-hot table vs row forward, max relative loss drift {drift:.3e} over 100 steps"
+        );
+        assert!(drift < 1e-3, "member {k}: drift {drift}");
+    }
 }
 
 #[test]
@@ -294,4 +353,50 @@ fn batched_weight_gradients_come_back_contiguous() {
     // Member 1's weights are the K = 1 network's, transposed: [in, out] per member.
     let w0 = params[0].get(1);
     assert_eq!(w0.size(), vec![16, 70]);
+}
+
+#[test]
+fn the_basis_table_is_the_forward_at_one_hot_rows() {
+    // Row s of the table is the network at e_s; rows times the table is the forward of
+    // one-hot rows, values and gradients, to float rounding. Layer 0 runs no product, so a
+    // network without hidden layers gives the same bits.
+    let _tch = crate::tch_lock();
+    let vs = nn::VarStore::new(Device::Cpu);
+    let net = BatchedMlp::new(&vs.root(), 3, 16, &Hidden(vec![32, 32]), 4);
+    for k in 0..3 {
+        net.init_member(k, 40 + k);
+    }
+    let states = Tensor::from_slice(
+        &(0..3 * 40)
+            .map(|i| (i * 7 + i / 5) % 16)
+            .collect::<Vec<i64>>(),
+    )
+    .view([3, 40]);
+    let x = states.one_hot(16).to_kind(Kind::Float);
+    let rows = net.forward(&x);
+    let table = net.forward_inputs(&x, true);
+    assert_eq!(net.basis_table().size(), [3, 16, 4]);
+    let scale = rows.abs().max().double_value(&[]);
+    let d = (&rows - &table).abs().max().double_value(&[]);
+    assert!(d <= 1e-6 * scale, "values {d} apart (scale {scale})");
+    // Not one-hot, or no more rows than states: the row forward itself.
+    assert!(net.forward_inputs(&x, false).equal(&rows));
+    let few = x.narrow(1, 0, 16);
+    assert!(net.forward_inputs(&few, true).equal(&net.forward(&few)));
+    let params = net.params();
+    let g_rows = Tensor::run_backward(&[rows.square().sum(Kind::Float)], &params, false, false);
+    let g_table = Tensor::run_backward(&[table.square().sum(Kind::Float)], &params, false, false);
+    for (a, b) in g_rows.iter().zip(&g_table) {
+        let scale = a.abs().max().double_value(&[]).max(1e-12);
+        let d = (a - b).abs().max().double_value(&[]);
+        assert!(d <= 1e-5 * scale, "gradients {d} apart (scale {scale})");
+    }
+    let lin = BatchedMlp::new(&(vs.root() / "lin"), 2, 16, &Hidden(vec![]), 4);
+    lin.init_member(0, 1);
+    lin.init_member(1, 2);
+    let x2 = x.narrow(0, 0, 2);
+    assert!(
+        lin.forward_inputs(&x2, true).equal(&lin.forward(&x2)),
+        "layer 0 alone must be exact"
+    );
 }

@@ -125,9 +125,13 @@ pub fn run_batched(
         .iter()
         .map(|m| derive(m.seed, "torch") as i64)
         .collect();
+    // FrozenLake's one-hot states: every forward runs on the 16 basis rows
+    // (`BatchedCritic::with_one_hot_inputs`).
+    let one_hot = first.replay.encoder().is_one_hot();
     let mut offline = match cfg.offline.algo {
         OfflineAlgo::Brac => {
-            let mut brac = BracBatch::new(&cfg.offline.brac, input, n_actions, &seeds, device)?;
+            let mut brac = BracBatch::new(&cfg.offline.brac, input, n_actions, &seeds, device)?
+                .with_one_hot_inputs(one_hot);
             // π_b's behaviour cloning on each member's own "offline/prepare" stream, as the
             // K = 1 run's `prepare`.
             let mut prep: Vec<ChaCha8Rng> = members
@@ -145,20 +149,14 @@ pub fn run_batched(
             })?;
             Offline::Brac(Box::new(brac))
         }
-        OfflineAlgo::Pbrl => Offline::Pbrl(PbrlBatch::new(
-            &cfg.offline.pbrl,
-            input,
-            n_actions,
-            &seeds,
-            device,
-        )?),
-        OfflineAlgo::Cql => Offline::Cql(CqlBatch::new(
-            &cfg.offline.cql,
-            input,
-            n_actions,
-            &seeds,
-            device,
-        )?),
+        OfflineAlgo::Pbrl => Offline::Pbrl(
+            PbrlBatch::new(&cfg.offline.pbrl, input, n_actions, &seeds, device)?
+                .with_one_hot_inputs(one_hot),
+        ),
+        OfflineAlgo::Cql => Offline::Cql(
+            CqlBatch::new(&cfg.offline.cql, input, n_actions, &seeds, device)?
+                .with_one_hot_inputs(one_hot),
+        ),
     };
     let mut grad_steps = 0u64;
     let mut done = 0u32;
