@@ -166,18 +166,21 @@ fn bench_speed_prints_steps_per_second() {
         );
     }
     // The batched table: K = 1 and K = 3 rows for every discrete learner (PBRL with its
-    // ensemble of 10), effective = K × per victim.
+    // ensemble of 10), each with the row-wise and the one-hot input path, effective = K ×
+    // per victim.
     for k in ["1", "3"] {
         for algo in ["cql", "ddqn", "brac", "pbrl×10"] {
-            let row: Vec<&str> = r
-                .stdout
-                .lines()
-                .map(|l| l.split_whitespace().collect::<Vec<_>>())
-                .find(|w| w.len() == 6 && w[0] == algo && w[1] == k)
-                .unwrap_or_else(|| panic!("{algo} K = {k} missing:\n{}", r.stdout));
-            let (per, eff): (f64, f64) = (row[4].parse().unwrap(), row[5].parse().unwrap());
-            let k: f64 = k.parse().unwrap();
-            assert!(per > 0.0 && (eff - per * k).abs() <= k, "{row:?}");
+            for inputs in ["rows", "one-hot"] {
+                let row: Vec<&str> = r
+                    .stdout
+                    .lines()
+                    .map(|l| l.split_whitespace().collect::<Vec<_>>())
+                    .find(|w| w.len() == 7 && w[0] == algo && w[1] == k && w[4] == inputs)
+                    .unwrap_or_else(|| panic!("{algo} K = {k} {inputs} missing:\n{}", r.stdout));
+                let (per, eff): (f64, f64) = (row[5].parse().unwrap(), row[6].parse().unwrap());
+                let k: f64 = k.parse().unwrap();
+                assert!(per > 0.0 && (eff - per * k).abs() <= k, "{row:?}");
+            }
         }
     }
 }
