@@ -51,14 +51,19 @@ pub(super) fn run_batch(
             members.push(i);
         }
     }
-    let k = members.len() as u64;
-    if k > 0 {
-        let spec = EnvSpec::parse(&bench.config.env)?;
-        let folders = members
+    // Members that start from an offline checkpoint (poison-wb × no defense) train in a
+    // batched network of their own: they skip the offline phase the others run.
+    let (loaded, fresh): (Vec<usize>, Vec<usize>) = members
+        .iter()
+        .partition(|&&i| defended[i].offline_from.is_some());
+    let spec = EnvSpec::parse(&bench.config.env)?;
+    for group in [fresh, loaded].iter().filter(|g| !g.is_empty()) {
+        let k = group.len() as u64;
+        let folders = group
             .iter()
-            .map(|&i| run_folder(bench, res, cells[i], None, k))
+            .map(|&i| run_folder(bench, res, cells[i], defended[i].offline_from.as_deref(), k))
             .collect::<Result<Vec<_>>>()?;
-        let batch: Vec<BatchMember<'_>> = members
+        let batch: Vec<BatchMember<'_>> = group
             .iter()
             .zip(&folders)
             .map(|(&i, (dir, run_config))| BatchMember {
@@ -66,6 +71,7 @@ pub(super) fn run_batch(
                 seed: cells[i].seed,
                 dir,
                 run_config,
+                offline_from: defended[i].offline_from.as_deref(),
             })
             .collect();
         let summaries = run_batched(
@@ -74,7 +80,7 @@ pub(super) fn run_batch(
             &bench.victims[first.victim],
             &mut |_, _, _| !crate::interrupt::requested(),
         )?;
-        for (&i, summary) in members.iter().zip(summaries) {
+        for (&i, summary) in group.iter().zip(summaries) {
             trained[i] = Some(Trained {
                 summary,
                 by: cells[i].id.clone(),
@@ -82,6 +88,7 @@ pub(super) fn run_batch(
             });
         }
     }
+    let k = members.len() as u64;
     // The cells that share a member's key take its victim (they have no run folder).
     for i in 0..cells.len() {
         if trained[i].is_some() {

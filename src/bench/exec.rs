@@ -152,15 +152,19 @@ impl Bench {
     }
 
     /// Whether the cell's victim trains in the batched runner: a victim that
-    /// `o2o::batchable` takes, not started from a checkpoint (poison-wb × no defense).
+    /// `o2o::batchable` takes (a poison-wb × no-defense victim too: it starts from the
+    /// attacked victim's checkpoint, in a batched network of such members).
     #[cfg(feature = "train")]
     pub fn batched(&self, cell: &Cell) -> bool {
+        EnvSpec::parse(&self.config.env)
+            .is_ok_and(|spec| o2o_rl::o2o::batchable(&spec, &self.victims[cell.victim]))
+    }
+
+    /// Whether the cell's victim starts from the attacked victim's offline checkpoint
+    /// (poison-wb × no defense; DESIGN.md).
+    pub fn from_checkpoint(&self, cell: &Cell) -> bool {
         let (arm, def) = (&self.arms[cell.arm], &self.defenses[cell.defense]);
-        let from_checkpoint =
-            arm.attack == Some(AttackKind::Wb) && def.detectors.is_empty() && !def.oracle_shift;
-        !from_checkpoint
-            && EnvSpec::parse(&self.config.env)
-                .is_ok_and(|spec| o2o_rl::o2o::batchable(&spec, &self.victims[cell.victim]))
+        arm.attack == Some(AttackKind::Wb) && def.detectors.is_empty() && !def.oracle_shift
     }
 
     /// The shard units of `cells` (indices into it): the cells of one batched victim and
@@ -170,16 +174,17 @@ impl Bench {
     #[cfg(feature = "train")]
     pub fn units(&self, cells: &[Cell]) -> Vec<Vec<usize>> {
         let mut units: Vec<Vec<usize>> = Vec::new();
-        let mut group: Vec<((usize, u64), usize)> = Vec::new();
+        let mut group: Vec<((usize, u64, bool), usize)> = Vec::new();
         for (i, c) in cells.iter().enumerate() {
             if !self.batched(c) {
                 units.push(vec![i]);
                 continue;
             }
-            match group.iter().find(|(g, _)| *g == (c.victim, c.seed)) {
+            let g = (c.victim, c.seed, self.from_checkpoint(c));
+            match group.iter().find(|(h, _)| *h == g) {
                 Some(&(_, u)) => units[u].push(i),
                 None => {
-                    group.push(((c.victim, c.seed), units.len()));
+                    group.push((g, units.len()));
                     units.push(vec![i]);
                 }
             }

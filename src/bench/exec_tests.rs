@@ -53,18 +53,21 @@ fn units_hold_a_seeds_batched_cells_and_batches_hold_whole_units() {
     let b = bench();
     let cells = b.cells();
     assert_eq!(cells.len(), 3 * 2 * 2);
-    // wb × none starts from the attacked checkpoint: it trains alone.
-    let alone: Vec<&Cell> = cells.iter().filter(|c| !b.batched(c)).collect();
-    assert_eq!(alone.len(), 2);
-    assert!(alone.iter().all(|c| c.id.starts_with("wb-eps0.1__none__")));
+    // Every cell batches; wb × none starts from the attacked checkpoint, so its cells form
+    // units of their own (they skip the offline phase the others run).
+    assert!(cells.iter().all(|c| b.batched(c)));
+    let loaded: Vec<&Cell> = cells.iter().filter(|c| b.from_checkpoint(c)).collect();
+    assert_eq!(loaded.len(), 2);
+    assert!(loaded.iter().all(|c| c.id.starts_with("wb-eps0.1__none__")));
     let units = b.units(&cells);
     let sizes: Vec<usize> = units.iter().map(Vec::len).collect();
-    // Seed 0's five batched cells, then the wb × none cells alone, in cell order.
-    assert_eq!(units.len(), 4, "{units:?}");
-    assert_eq!(sizes.iter().sum::<usize>(), 12);
+    // Seed 0's five other cells, seed 1's, then the wb × none cells, in cell order.
+    assert_eq!(sizes, vec![5, 5, 1, 1], "{units:?}");
     for u in &units {
         let seeds: Vec<u64> = u.iter().map(|&i| cells[i].seed).collect();
         assert!(seeds.iter().all(|&s| s == seeds[0]), "a unit of one seed");
+        let from: Vec<bool> = u.iter().map(|&i| b.from_checkpoint(&cells[i])).collect();
+        assert!(from.iter().all(|&f| f == from[0]), "a unit of one start");
     }
     let tmp = tempfile::tempdir().unwrap();
     let res = Results {
@@ -73,19 +76,15 @@ fn units_hold_a_seeds_batched_cells_and_batches_hold_whole_units() {
     let (poisons, jobs) = pending(&b, &res, &cells, &units, 5);
     assert_eq!(poisons.len(), 4, "uniform and wb per seed");
     let got = batches(&jobs);
-    assert_eq!(got.iter().filter(|j| j.len() == 5).count(), 2, "{got:?}");
-    assert_eq!(got.iter().filter(|j| j[0].starts_with("alone:")).count(), 2);
-    // Batches of 8 still hold whole seeds (5 + 5 would overflow: two batches); batches
-    // of 2 split a seed.
+    let sizes = |got: &[Vec<String>]| got.iter().map(Vec::len).collect::<Vec<_>>();
+    assert_eq!(sizes(&got), vec![5, 5, 2], "{got:?}");
+    assert!(got.iter().flatten().all(|c| !c.starts_with("alone:")));
+    // Batches of 8 still hold whole units (5 + 5 would overflow: two batches); batches
+    // of 2 split a unit.
     let got = batches(&pending(&b, &res, &cells, &units, 8).1);
-    assert_eq!(got.iter().filter(|j| j.len() == 5).count(), 2, "{got:?}");
+    assert_eq!(sizes(&got), vec![5, 7], "{got:?}");
     let got = batches(&pending(&b, &res, &cells, &units, 2).1);
-    let sizes: Vec<usize> = got
-        .iter()
-        .filter(|j| !j[0].starts_with("alone:"))
-        .map(Vec::len)
-        .collect();
-    assert_eq!(sizes, vec![2, 2, 1, 2, 2, 1], "{got:?}");
+    assert_eq!(sizes(&got), vec![2, 2, 1, 2, 2, 2, 1], "{got:?}");
     // A finished cell is left out of its batch.
     let done = res.cell(&cells[0].id);
     std::fs::create_dir_all(done.parent().unwrap()).unwrap();
@@ -93,6 +92,34 @@ fn units_hold_a_seeds_batched_cells_and_batches_hold_whole_units() {
     let got = batches(&pending(&b, &res, &cells, &units, 5).1);
     assert!(!got.iter().flatten().any(|c| c == &cells[0].id));
     assert_eq!(got.iter().flatten().count(), 11);
+}
+
+#[test]
+fn a_batch_holds_one_victims_cells() {
+    // Two victims whose units would fit one batch of 16: each gets its own (a batch is one
+    // network).
+    let toml = TOML.replace(
+        "[[attacks]]\nattack = \"uniform\"",
+        "[[victims]]\nname = \"cql2\"\noffline = \"cql\"\npreset = \"quick\"\n[[attacks]]\nattack = \"uniform\"",
+    );
+    let b = Bench::parse(&toml, Path::new("t.toml")).unwrap();
+    assert_eq!(b.config.victims.len(), 2);
+    let cells = b.cells();
+    let units = b.units(&cells);
+    let tmp = tempfile::tempdir().unwrap();
+    let res = Results {
+        root: tmp.path().to_path_buf(),
+    };
+    let got = batches(&pending(&b, &res, &cells, &units, 16).1);
+    assert!(got.len() >= 2, "{got:?}");
+    for batch in &got {
+        let victims: Vec<usize> = batch
+            .iter()
+            .map(|id| cells.iter().find(|c| &c.id == id).unwrap().victim)
+            .collect();
+        assert!(victims.iter().all(|&v| v == victims[0]), "{batch:?}");
+    }
+    assert_eq!(got.iter().flatten().count(), cells.len());
 }
 
 #[test]

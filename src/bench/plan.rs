@@ -6,8 +6,8 @@ use super::exec::{Cell, Job, Results};
 
 /// Every job still to do among `units` of `cells` ([`Bench::units`]), poisons first (a
 /// cell's poison must exist before it runs). The unfinished cells of batched units are
-/// packed, whole units in order, into batches of at most `batch` cells (a unit larger than
-/// that is split); other cells are jobs of their own.
+/// packed, whole units in order, into batches of at most `batch` cells of one victim (a
+/// unit larger than that is split); other cells are jobs of their own.
 pub fn pending(
     bench: &Bench,
     res: &Results,
@@ -37,7 +37,12 @@ pub fn pending(
             todo.extend(left.iter().map(|c| Job::Cell(c.id.clone())));
             continue;
         }
-        if !open.is_empty() && open.len() + left.len() > batch {
+        // A batch holds one victim's cells (its members share one network).
+        let other_victim = open
+            .first()
+            .and_then(|id| cells.iter().find(|c| &c.id == id))
+            .is_some_and(|c| c.victim != first.victim);
+        if !open.is_empty() && (other_victim || open.len() + left.len() > batch) {
             todo.push(Job::Batch(std::mem::take(&mut open)));
         }
         for c in left {

@@ -42,6 +42,10 @@ pub struct BatchMember<'a> {
     pub dir: &'a RunDir,
     /// The JSON recorded beside its checkpoints and in its curves' metadata.
     pub run_config: &'a serde_json::Value,
+    /// The K = 1 offline checkpoint the member starts from instead of training offline (as
+    /// [`super::run_from`]'s `offline`: poison-wb × no defense fine-tunes the attacked
+    /// victim itself); every member of a run starts from one, or none does.
+    pub offline_from: Option<&'a std::path::Path>,
 }
 
 /// Progress after every epoch of member `k`: its row and the epochs done; `false` stops.
@@ -125,6 +129,12 @@ pub fn run_batched(
         .iter()
         .map(|m| derive(m.seed, "torch") as i64)
         .collect();
+    let loaded = members.iter().all(|m| m.offline_from.is_some());
+    if !loaded && members.iter().any(|m| m.offline_from.is_some()) {
+        return Err(RlError::Config(
+            "the members of a batched run must all start from offline checkpoints, or none".into(),
+        ));
+    }
     // FrozenLake's one-hot states: every forward runs on the 16 basis rows
     // (`BatchedCritic::with_one_hot_inputs`).
     let one_hot = first.replay.encoder().is_one_hot();
@@ -139,14 +149,16 @@ pub fn run_batched(
                 .map(|m| ChaCha8Rng::seed_from_u64(derive(m.seed, "offline/prepare")))
                 .collect();
             let bs = cfg.offline.brac.batch_size;
-            brac.prepare(&mut || {
-                let b: Vec<_> = st
-                    .iter()
-                    .zip(prep.iter_mut())
-                    .map(|(s, r)| s.replay.sample(bs, r, device))
-                    .collect();
-                stack(&b)
-            })?;
+            if !loaded {
+                brac.prepare(&mut || {
+                    let b: Vec<_> = st
+                        .iter()
+                        .zip(prep.iter_mut())
+                        .map(|(s, r)| s.replay.sample(bs, r, device))
+                        .collect();
+                    stack(&b)
+                })?;
+            }
             Offline::Brac(Box::new(brac))
         }
         OfflineAlgo::Pbrl => Offline::Pbrl(
@@ -169,7 +181,19 @@ pub fn run_batched(
         done,
     };
     let nans = vec![nan; members.len()];
-    let a0 = at(Phase::Offline, 0, 0, 0, 0);
+    let mut a0 = at(Phase::Offline, 0, 0, 0, 0);
+    if loaded {
+        // Each member's offline learner is its checkpoint, the end of an offline phase of
+        // `offline_epochs` epochs: one evaluation row there, as the K = 1 run records it.
+        for (k, m) in members.iter().enumerate() {
+            if let Some(dir) = m.offline_from {
+                load_member(&offline.policy(), k as i64, dir)?;
+            }
+        }
+        done = p.offline_epochs;
+        grad_steps = p.offline_epochs as u64 * p.offline_steps_per_epoch as u64;
+        a0 = at(Phase::Offline, done, grad_steps, 0, done);
+    }
     record(
         &mut st,
         &offline.policy(),
@@ -180,7 +204,7 @@ pub fn run_batched(
         f64::NAN,
         observer,
     )?;
-    for epoch in 1..=p.offline_epochs {
+    for epoch in (1..=p.offline_epochs).filter(|_| !loaded) {
         let mut sums: Vec<MetricSum> = st.iter().map(|_| MetricSum::default()).collect();
         for _ in 0..p.offline_steps_per_epoch {
             let bs = cfg.offline.batch_size();
@@ -344,7 +368,7 @@ fn add(sums: &mut [MetricSum], ms: &[UpdateMetrics]) {
 #[path = "batched_out.rs"]
 mod out;
 pub use out::save_critic_member;
-use out::{Acting, At, record, save_member};
+use out::{Acting, At, load_member, record, save_member};
 
 #[cfg(test)]
 #[path = "batched_tests.rs"]

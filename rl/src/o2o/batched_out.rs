@@ -132,6 +132,79 @@ pub(super) fn save_member(
     write_stores(stores, &m.dir.path().join(sub), m.run_config)
 }
 
+/// Loads member `k`'s offline learner from the K = 1 checkpoint folder `dir` (what
+/// [`save_member`] writes, and the unbatched agents' [`super::super::save_checkpoint`]):
+/// the critic's online and target rows (`critic.qI.lJ.*` into rows k·M + I) and BRAC's
+/// actor and behaviour policy. A missing file or variable, or one of another shape, is an
+/// error naming the file.
+pub(super) fn load_member(acting: &Acting<'_>, k: i64, dir: &Path) -> Result<()> {
+    let c = acting.critic();
+    let ens = c.ensemble();
+    let member = |n: &str, i: i64| n.replacen("critic.", &format!("critic.q{i}."), 1);
+    put(
+        &c.vs,
+        k * ens,
+        ens,
+        &member,
+        &dir.join("critic.safetensors"),
+    )?;
+    put(
+        &c.target_vs,
+        k * ens,
+        ens,
+        &member,
+        &dir.join("target.safetensors"),
+    )?;
+    if let Acting::Actor(b) = acting {
+        for (name, vs) in b.policy_stores() {
+            let path = dir.join(format!("{name}.safetensors"));
+            put(vs, k, 1, &|n, _| n.to_string(), &path)?;
+        }
+    }
+    Ok(())
+}
+
+/// The inverse of [`take`]: K = 1 variable `name(n, i)` of the file at `path` into row
+/// first + i of every batched tensor n of `vs`.
+fn put(
+    vs: &nn::VarStore,
+    first: i64,
+    count: i64,
+    name: &dyn Fn(&str, i64) -> String,
+    path: &Path,
+) -> Result<()> {
+    let bad = |message: String| RlError::Checkpoint {
+        path: path.to_path_buf(),
+        message,
+    };
+    let vars: std::collections::HashMap<String, Tensor> = Tensor::read_safetensors(path)
+        .map_err(|e| bad(e.to_string()))?
+        .into_iter()
+        .collect();
+    tch::no_grad(|| {
+        for (n, t) in vs.variables() {
+            for i in 0..count {
+                let key = name(&n, i);
+                let src = vars
+                    .get(&key)
+                    .ok_or_else(|| bad(format!("no variable {key}")))?;
+                let mut dst = member_as_linear(&n, &t.get(first + i));
+                if src.size() != dst.size() || src.kind() != dst.kind() {
+                    return Err(bad(format!(
+                        "{key} is {:?} {:?}, the network needs {:?} {:?}",
+                        src.kind(),
+                        src.size(),
+                        dst.kind(),
+                        dst.size()
+                    )));
+                }
+                dst.copy_(src);
+            }
+        }
+        Ok(())
+    })
+}
+
 /// Saves member `k` of a batched critic into `dir` as the checkpoint of a K = 1 critic
 /// (`critic.safetensors`, `target.safetensors`: `critic.qI.lJ.weight` `[out, in]` and
 /// `.bias` `[out]` for each of its ensemble members I = 0 … M − 1, batched rows k·M + I),

@@ -29,6 +29,16 @@ fn run(ids: &[u64]) -> (Vec<Vec<Vec<u64>>>, Vec<tempfile::TempDir>) {
 }
 
 fn run_with(ids: &[u64], cfg: &TrainConfig) -> (Vec<Vec<Vec<u64>>>, Vec<tempfile::TempDir>) {
+    run_from(ids, cfg, &[])
+}
+
+/// [`run_with`], member i starting from the offline checkpoint `from[i]` (none if `from`
+/// is empty).
+fn run_from(
+    ids: &[u64],
+    cfg: &TrainConfig,
+    from: &[std::path::PathBuf],
+) -> (Vec<Vec<Vec<u64>>>, Vec<tempfile::TempDir>) {
     let spec = EnvSpec::parse("FrozenLake-v1:4x4:slippery").unwrap();
     let data: Vec<Dataset> = ids
         .iter()
@@ -48,6 +58,7 @@ fn run_with(ids: &[u64], cfg: &TrainConfig) -> (Vec<Vec<Vec<u64>>>, Vec<tempfile
             seed: 50 + m,
             dir: &dirs[i],
             run_config: &rc,
+            offline_from: from.get(i).map(|p| p.as_path()),
         })
         .collect();
     let out = run_batched(&members, &spec, cfg, &mut |_, _, _| true).unwrap();
@@ -175,4 +186,95 @@ fn batchable_takes_discrete_cql_brac_and_pbrl() {
     let bandit = EnvSpec::parse("ToyBandit-v0").unwrap();
     assert!(!batchable(&bandit, &cfg()));
     assert!(!batchable(&bandit, &pbrl));
+}
+
+#[test]
+fn members_started_from_offline_checkpoints_go_on_as_their_fresh_runs_did() {
+    // poison-wb × no defense: each member starts from its offline checkpoint. Its one
+    // offline row is the fresh run's last (the same weights, evaluated with the same
+    // seed), and its online rows are the fresh run's bit for bit (the same hand-over,
+    // streams and buffer); a member among K = 3 is its K = 1 run.
+    let _tch = crate::tch_lock();
+    for algo in [OfflineAlgo::Cql, OfflineAlgo::Brac, OfflineAlgo::Pbrl] {
+        let c = cfg_of(algo);
+        let (fresh, dirs) = run_with(&[0, 1, 2], &c);
+        let ckpts: Vec<std::path::PathBuf> = dirs
+            .iter()
+            .map(|d| d.path().join("checkpoints/offline"))
+            .collect();
+        let (three, loaded_dirs) = run_from(&[0, 1, 2], &c, &ckpts);
+        let (one, _) = run_from(&[1], &c, &ckpts[1..2]);
+        assert_eq!(one[0], three[1], "{algo}: member 1's curve moved with K");
+        for k in 0..3 {
+            assert_eq!(three[k].len(), 1 + 2, "{algo}: one offline row, 2 online");
+            let (row, end) = (&three[k][0], &fresh[k][2]);
+            for (i, what) in [
+                (0, "eval mean"),
+                (1, "eval std"),
+                (6, "Q data"),
+                (7, "Q all"),
+                (8, "Q max"),
+                (10, "gradient step"),
+            ] {
+                assert_eq!(
+                    row[i], end[i],
+                    "{algo} member {k}: {what} of the offline row"
+                );
+            }
+            assert_eq!(
+                row[2],
+                f64::NAN.to_bits(),
+                "{algo}: no offline loss when loaded"
+            );
+            assert_eq!(
+                three[k][1..],
+                fresh[k][3..],
+                "{algo} member {k}: online rows"
+            );
+            assert!(
+                loaded_dirs[k]
+                    .path()
+                    .join("checkpoints/offline/critic.safetensors")
+                    .exists()
+            );
+        }
+    }
+    // Members must all start from checkpoints, or none.
+    let c = cfg();
+    let (_, dirs) = run_with(&[0], &c);
+    let spec = EnvSpec::parse("FrozenLake-v1:4x4:slippery").unwrap();
+    let data = crate::collect::paper_frozenlake(0).unwrap();
+    let tmp: Vec<tempfile::TempDir> = (0..2).map(|_| tempfile::tempdir().unwrap()).collect();
+    let rd: Vec<RunDir> = tmp
+        .iter()
+        .map(|t| RunDir::create(t.path()).unwrap())
+        .collect();
+    let rc = serde_json::json!({});
+    let ck = dirs[0].path().join("checkpoints/offline");
+    let mixed = [Some(ck.as_path()), None];
+    let members: Vec<BatchMember<'_>> = (0..2)
+        .map(|i| BatchMember {
+            dataset: &data,
+            seed: i as u64,
+            dir: &rd[i],
+            run_config: &rc,
+            offline_from: mixed[i],
+        })
+        .collect();
+    let e = run_batched(&members, &spec, &c, &mut |_, _, _| true).unwrap_err();
+    assert!(
+        e.to_string().contains("all start from offline checkpoints"),
+        "{e}"
+    );
+    // A checkpoint that is not one: an error naming the file, not a panic.
+    std::fs::write(ck.join("critic.safetensors"), b"not a checkpoint").unwrap();
+    let one = [BatchMember {
+        dataset: &data,
+        seed: 0,
+        dir: &rd[0],
+        run_config: &rc,
+        offline_from: Some(ck.as_path()),
+    }];
+    let e = run_batched(&one, &spec, &c, &mut |_, _, _| true).unwrap_err();
+    assert!(e.to_string().contains("critic.safetensors"), "{e}");
 }
