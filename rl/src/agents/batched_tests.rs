@@ -92,39 +92,24 @@ fn run_batched_with(
 
 #[test]
 fn a_member_among_three_matches_its_run_alone_bit_for_bit() {
+    // With the row-wise forward and with the one-hot basis tables.
     let _tch = crate::tch_lock();
     tch::set_num_threads(1);
-    let (curves3, weights3) = run_batched(&[0, 1, 2], 60, 40);
-    for (i, m) in [0u64, 1, 2].into_iter().enumerate() {
-        let (curves1, weights1) = run_batched(&[m], 60, 40);
-        assert_eq!(curves1[0], curves3[i], "member {m}'s curve moved with K");
-        assert!(
-            weights1[0]
-                .iter()
-                .zip(&weights3[i])
-                .all(|(a, b)| a.equal(b)),
-            "member {m}'s weights moved with K"
-        );
-    }
-    // The members differ from one another (their seeds and data do).
-    assert_ne!(curves3[0], curves3[1]);
-}
-
-#[test]
-fn a_member_among_three_matches_its_run_alone_bit_for_bit_with_one_hot_inputs() {
-    let _tch = crate::tch_lock();
-    tch::set_num_threads(1);
-    let (curves3, weights3) = run_batched_with(&[0, 1, 2], 60, 40, true);
-    for (i, m) in [0u64, 1, 2].into_iter().enumerate() {
-        let (curves1, weights1) = run_batched_with(&[m], 60, 40, true);
-        assert_eq!(curves1[0], curves3[i], "member {m}'s curve moved with K");
-        assert!(
-            weights1[0]
-                .iter()
-                .zip(&weights3[i])
-                .all(|(a, b)| a.equal(b)),
-            "member {m}'s weights moved with K"
-        );
+    for one_hot in [false, true] {
+        let (curves3, weights3) = run_batched_with(&[0, 1, 2], 60, 40, one_hot);
+        for (i, m) in [0u64, 1, 2].into_iter().enumerate() {
+            let (curves1, weights1) = run_batched_with(&[m], 60, 40, one_hot);
+            assert_eq!(curves1[0], curves3[i], "member {m}'s curve moved with K");
+            assert!(
+                weights1[0]
+                    .iter()
+                    .zip(&weights3[i])
+                    .all(|(a, b)| a.equal(b)),
+                "member {m}'s weights moved with K"
+            );
+        }
+        // The members differ from one another (their seeds and data do).
+        assert_ne!(curves3[0], curves3[1]);
     }
 }
 
