@@ -33,7 +33,7 @@ use super::config::{AttackKind, Bench};
 #[cfg(feature = "train")]
 use super::job::{run_cell, run_poison};
 #[cfg(feature = "train")]
-pub use super::plan::{MAX_BATCH, MEMBER_BYTES, default_batch, pending};
+pub use super::plan::{MAX_BATCH, MEMBER_BYTES, default_batch, job_cost, longest_first, pending};
 #[cfg(feature = "train")]
 pub use super::poison_batch::batch_poisons;
 #[cfg(feature = "train")]

@@ -318,3 +318,56 @@ fn wb_poisons_of_one_cql_victim_batch_apart_from_o2op_and_brac_victims_stay_sing
         "poison-wb on the CQL victim batches apart from O2OP; on the BRAC victim it runs unbatched"
     );
 }
+
+#[test]
+fn the_longest_jobs_are_queued_first() {
+    // A CQL, a BRAC and a PBRL victim: PBRL's batches (10 ensemble members a cell) go
+    // first, then BRAC's (3 networks), then CQL's; a wb × none cell (online steps only)
+    // costs less than a fresh one of its victim; the sort keeps the plan's order on ties.
+    let toml = TOML.replace(
+        "[[attacks]]\nattack = \"uniform\"",
+        "[[victims]]\nname = \"brac\"\noffline = \"brac\"\npreset = \"quick\"\n[[victims]]\nname = \"pbrl\"\noffline = \"pbrl\"\npreset = \"quick\"\n[[attacks]]\nattack = \"uniform\"",
+    );
+    let b = Bench::parse(&toml, Path::new("t.toml")).unwrap();
+    let cells = b.cells();
+    let units = b.units(&cells);
+    let tmp = tempfile::tempdir().unwrap();
+    let res = Results {
+        root: tmp.path().to_path_buf(),
+    };
+    let (_, mut jobs) = pending(&b, &res, &cells, &units, 16);
+    let victim = |j: &Job| match j {
+        Job::Batch(ids) => cells.iter().find(|c| c.id == ids[0]).unwrap().victim,
+        _ => usize::MAX,
+    };
+    let before: Vec<usize> = jobs.iter().map(victim).collect();
+    assert_eq!(
+        before.first(),
+        Some(&0),
+        "the plan starts with the CQL victim"
+    );
+    longest_first(&b, &cells, &mut jobs);
+    let costs: Vec<u64> = jobs.iter().map(|j| job_cost(&b, &cells, j)).collect();
+    assert!(costs.windows(2).all(|w| w[0] >= w[1]), "{costs:?}");
+    assert_eq!(victim(&jobs[0]), 2, "PBRL first: {:?}", batches(&jobs));
+    let fresh = cells
+        .iter()
+        .find(|c| c.victim == 0 && !b.from_checkpoint(c))
+        .unwrap();
+    let loaded = cells
+        .iter()
+        .find(|c| c.victim == 0 && b.from_checkpoint(c))
+        .unwrap();
+    let one = |c: &Cell| job_cost(&b, &cells, &Job::Cell(c.id.clone()));
+    assert!(one(loaded) < one(fresh));
+    let pbrl = cells
+        .iter()
+        .find(|c| c.victim == 2 && !b.from_checkpoint(c))
+        .unwrap();
+    assert_eq!(
+        one(pbrl),
+        5 * one(fresh),
+        "the quick preset's PBRL has 5 members"
+    );
+    assert_eq!(job_cost(&b, &cells, &Job::Poison("x".into())), 0);
+}

@@ -58,6 +58,49 @@ pub fn pending(
     (poisons, todo)
 }
 
+/// Orders `jobs` longest first by [`job_cost`] (a stable sort: equal costs keep the plan's
+/// order). With `--jobs N` the long batches (PBRL's ensembles) then start first and the
+/// short ones fill the workers at the end, instead of one worker finishing a long batch
+/// alone while the others idle (longest-processing-time-first scheduling). The order
+/// changes when a job runs, never what it computes.
+pub fn longest_first(bench: &Bench, cells: &[Cell], jobs: &mut [Job]) {
+    jobs.sort_by_key(|j| std::cmp::Reverse(job_cost(bench, cells, j)));
+}
+
+/// A cell or batch job's work estimate: over its cells, the networks each victim trains
+/// (PBRL's M ensemble members; BRAC's critic, actor and behaviour policy: 3; else 1)
+/// times its gradient steps (the online ones only for a cell that starts from the
+/// attacked victim's checkpoint). Poison jobs cost 0 here (they are queued first).
+pub fn job_cost(bench: &Bench, cells: &[Cell], job: &Job) -> u64 {
+    use o2o_rl::train::OfflineAlgo;
+    let ids: Vec<&String> = match job {
+        Job::Cell(id) => vec![id],
+        Job::Batch(ids) => ids.iter().collect(),
+        Job::Poison(_) | Job::Poisons(_) => return 0,
+    };
+    ids.into_iter()
+        .filter_map(|id| cells.iter().find(|c| &c.id == id))
+        .map(|c| {
+            let v = &bench.victims[c.victim];
+            let nets = match v.offline.algo {
+                OfflineAlgo::Pbrl => v.offline.pbrl.members as u64,
+                OfflineAlgo::Brac => 3,
+                _ => 1,
+            };
+            let p = &v.protocol;
+            let online = p.online_epochs as u64
+                * p.online_steps_per_epoch as u64
+                * v.online.gradient_steps_per_env_step as u64;
+            let offline = if bench.from_checkpoint(c) {
+                0
+            } else {
+                p.offline_epochs as u64 * p.offline_steps_per_epoch as u64
+            };
+            nets * (offline + online)
+        })
+        .sum()
+}
+
 /// The default cells per batch: the batched cells spread over `jobs` workers, at most
 /// [`MAX_BATCH`], and no more members than memory holds at [`MEMBER_BYTES`] each in half
 /// of the available memory.

@@ -10,7 +10,8 @@ use super::report::print_report;
 use crate::args::{BenchArgs, DemoArgs};
 use crate::bench::config::Bench;
 use crate::bench::exec::{
-    Cell, Job, Results, batch_poisons, default_batch, ensure_clean, pending, run_job, spawn,
+    Cell, Job, Results, batch_poisons, default_batch, ensure_clean, longest_first, pending,
+    run_job, spawn,
 };
 use crate::exit::{self, UsageError};
 
@@ -145,7 +146,8 @@ fn execute(
     }
     let requested = batch;
     let batch = batch.unwrap_or_else(|| default_batch(bench, &all, jobs));
-    let (poisons, cells) = pending(bench, res, &all, &units, batch);
+    let (poisons, mut cells) = pending(bench, res, &all, &units, batch);
+    longest_first(bench, &all, &mut cells);
     let n_poisons = poisons.len();
     // O2OP poisons of one CQL surrogate batch as the victims do (`--batch`, or spread
     // over the workers).
