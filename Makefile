@@ -29,7 +29,7 @@ LEAN_FEATURES := --no-default-features --features mujoco
 
 help:
 	@echo "make demo       the built-in FrozenLake benchmark (minutes; report in $(DEMO_DIR)/report/)"
-	@echo "make reproduce  the paper's FrozenLake experiment (about 30 min on 2 cores; reports/frozenlake-paper/)"
+	@echo "make reproduce  the paper's FrozenLake experiment (about 15 min on 2 cores; reports/frozenlake-paper/)"
 	@echo "make test   build and run every test (release profile)"
 	@echo "make build  build the o2o-audit binary into $(BIN)"
 	@echo "make build-lean  the scan-only build (no libtorch, no Python) into $(LEAN_BIN)"
@@ -92,9 +92,10 @@ demo: build
 	echo "make demo: $$(( $$(date +%s) - start )) s wall (exit $$code); CPU user and system time of this shell, then of the demo and its jobs (bash times):"; \
 	times; exit $$code
 
-# The paper's FrozenLake experiment (section 5.1) at the paper preset, 5 seeds (hours on 2
-# cores). Results in $(RESULTS_DIR)/frozenlake-paper (resumable: rerun to
-# continue), the report in reports/frozenlake-paper/.
+# The paper's FrozenLake experiment (section 5.1) at the paper preset, 5 seeds (807 s wall
+# on 2 Zen cores: reports/frozenlake-paper/runs.log). Results in
+# $(RESULTS_DIR)/frozenlake-paper (resumable: rerun to continue), the report in
+# reports/frozenlake-paper/.
 reproduce: build
 	@mkdir -p reports/frozenlake-paper
 	@start=$$(date +%s); \

@@ -75,8 +75,8 @@ pub struct BenchArgs {
     /// Continue a results folder: finished cells are skipped, the rest run.
     #[arg(long)]
     pub resume: bool,
-    /// Cells per batched job: cells of one discrete CQL victim train as the K members of
-    /// one batched network (K ≤ this; cells with the same defended data, victim and seed
+    /// Cells per batched job: cells of one discrete CQL, BRAC or PBRL victim train as the
+    /// K members of one batched network (K ≤ this; cells with the same defended data, victim and seed
     /// share a member) [default: the batched cells over --jobs, at most 16 and what half
     /// the available memory holds at 256 MiB a member].
     #[arg(long, value_name = "K")]

@@ -39,7 +39,12 @@ pub fn wb_dir(output: &Path) -> PathBuf {
 /// The attacked victim's offline checkpoint inside [`wb_dir`] (what a wb × no-defense
 /// cell fine-tunes).
 pub fn wb_checkpoint(output: &Path) -> PathBuf {
-    wb_dir(output).join("checkpoints/offline")
+    checkpoint_in(&wb_dir(output))
+}
+
+/// The offline checkpoint folder inside a victim folder `dir`.
+fn checkpoint_in(dir: &Path) -> PathBuf {
+    dir.join("checkpoints/offline")
 }
 
 /// What to poison with.
@@ -391,7 +396,9 @@ fn o2op_poison(
 
 /// Writes the poisoned dataset to `output` (provenance: `source`, the attack, `seed`), its
 /// truth sidecar beside it and, for poison-wb, the attacked victim's offline checkpoint
-/// into `wb_dir(output)`. On failure nothing of it is left behind.
+/// into `wb_dir(output)`. On failure nothing of it is left behind. The checkpoint is
+/// written beside its folder and renamed into place, so `wb_dir(output)` exists only
+/// complete (the bench starts a wb × no-defense cell when it appears).
 pub fn write_outputs(
     ds: &Dataset,
     source: Source,
@@ -421,12 +428,23 @@ pub fn write_outputs(
     if let Some(agent) = &out.wb_agent {
         // The checkpoint first: the dataset's presence then means all of it is there.
         let dir = wb_dir(output);
-        let saved = agent.save_checkpoint(
-            &wb_checkpoint(output),
-            &json!({"attack": truth.attack, "seed": seed}),
-        );
+        let mut name = dir.file_name().unwrap_or_default().to_os_string();
+        name.push(".partial");
+        let staging = dir.with_file_name(name);
+        let _ = std::fs::remove_dir_all(&staging);
+        let saved = agent
+            .save_checkpoint(
+                &checkpoint_in(&staging),
+                &json!({"attack": truth.attack, "seed": seed}),
+            )
+            .map_err(anyhow::Error::from)
+            .and_then(|()| {
+                let _ = std::fs::remove_dir_all(&dir);
+                std::fs::rename(&staging, &dir)
+                    .with_context(|| format!("renaming {} to {}", staging.display(), dir.display()))
+            });
         if let Err(e) = saved {
-            let _ = std::fs::remove_dir_all(&dir);
+            let _ = std::fs::remove_dir_all(&staging);
             return Err(e)
                 .with_context(|| format!("writing the attacked victim to {}", dir.display()));
         }

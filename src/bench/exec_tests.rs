@@ -95,6 +95,48 @@ fn units_hold_a_seeds_batched_cells_and_batches_hold_whole_units() {
 }
 
 #[test]
+fn a_wb_poison_without_its_checkpoint_runs_again_for_its_none_cell() {
+    let b = bench();
+    let cells = b.cells();
+    let units = b.units(&cells);
+    let tmp = tempfile::tempdir().unwrap();
+    let res = Results {
+        root: tmp.path().to_path_buf(),
+    };
+    let poison_jobs = |res: &Results| {
+        let mut got: Vec<String> = batches(&pending(&b, res, &cells, &units, 16).0)
+            .into_iter()
+            .flatten()
+            .collect();
+        got.sort();
+        got
+    };
+    assert_eq!(poison_jobs(&res).len(), 4);
+    // Every poison file written, but no wb checkpoint: only the wb poisons are pending,
+    // and only while a wb × none cell of theirs is unfinished.
+    let keys: Vec<String> = cells.iter().filter_map(|c| b.poison_key(c)).collect();
+    for k in &keys {
+        let p = res.poison(k);
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        std::fs::write(&p, b"x").unwrap();
+    }
+    let got = poison_jobs(&res);
+    assert_eq!(got.len(), 2, "{got:?}");
+    assert!(got.iter().all(|j| j.starts_with("poison:wb-")), "{got:?}");
+    let wb = cells.iter().find(|c| b.from_checkpoint(c)).unwrap();
+    let key = b.poison_key(wb).unwrap();
+    std::fs::create_dir_all(crate::audit::poisoning::wb_checkpoint(&res.poison(&key))).unwrap();
+    assert_eq!(poison_jobs(&res).len(), 1);
+    // With every wb × none cell finished, a missing checkpoint no longer matters.
+    for c in cells.iter().filter(|c| b.from_checkpoint(c)) {
+        let done = res.cell(&c.id);
+        std::fs::create_dir_all(done.parent().unwrap()).unwrap();
+        std::fs::write(&done, b"x").unwrap();
+    }
+    assert!(poison_jobs(&res).is_empty());
+}
+
+#[test]
 fn a_batch_holds_one_victims_cells() {
     // Two victims whose units would fit one batch of 16: each gets its own (a batch is one
     // network).

@@ -3,9 +3,13 @@
 
 use super::config::Bench;
 use super::exec::{Cell, Job, Results};
+use crate::audit::poisoning::wb_checkpoint;
 
 /// Every job still to do among `units` of `cells` ([`Bench::units`]), poisons first (a
-/// cell's poison must exist before it runs). The unfinished cells of batched units are
+/// cell's poison must exist before it runs; a poison-wb × no-defense cell also needs the
+/// attacked victim's offline checkpoint, so a poison whose checkpoint is missing, e.g. a
+/// results folder copied without its `.wb-victim/` folders, runs again: the same seed
+/// gives the same poison). The unfinished cells of batched units are
 /// packed, whole units in order, into batches of at most `batch` cells of one victim (a
 /// unit larger than that is split); other cells are jobs of their own.
 pub fn pending(
@@ -27,7 +31,10 @@ pub fn pending(
         for c in &left {
             if let Some(k) = bench.poison_key(c) {
                 let j = Job::Poison(k.clone());
-                if !res.poison(&k).exists() && !poisons.contains(&j) {
+                let path = res.poison(&k);
+                let missing =
+                    !path.exists() || (bench.from_checkpoint(c) && !wb_checkpoint(&path).exists());
+                if missing && !poisons.contains(&j) {
                     poisons.push(j);
                 }
             }

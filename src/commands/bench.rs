@@ -8,6 +8,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use super::report::print_report;
 use crate::args::{BenchArgs, DemoArgs};
+use crate::audit::poisoning::wb_dir;
 use crate::bench::config::Bench;
 use crate::bench::exec::{
     Cell, Job, Results, batch_poisons, default_batch, ensure_clean, longest_first, pending,
@@ -234,8 +235,13 @@ fn poisons_read(bench: &Bench, res: &Results, all: &[Cell], job: &Job) -> Vec<Pa
     for c in all.iter().filter(|c| ids.contains(&c.id)) {
         if let Some(k) = bench.poison_key(c) {
             let p = res.poison(&k);
-            if !out.contains(&p) {
-                out.push(p);
+            // wb × no defense also starts from the attacked victim's checkpoint, whose
+            // folder appears only complete (`write_outputs`).
+            let checkpoint = bench.from_checkpoint(c).then(|| wb_dir(&p));
+            for need in std::iter::once(p).chain(checkpoint) {
+                if !out.contains(&need) {
+                    out.push(need);
+                }
             }
         }
     }

@@ -235,4 +235,29 @@ fn poison_wb_on_two_seeds_runs_as_one_batched_job_and_its_cells_fine_tune_the_ch
         .filter(|c| c["arm"] == "wb-eps0.1")
         .count();
     assert_eq!(wb, 2, "{cells}");
+    // A results folder that lost seed 1's checkpoint (copied without its .wb-victim/
+    // folders) and the cell that fine-tunes it: --resume makes the poison again, the same
+    // victim bit for bit, before that cell runs.
+    let key = "wb-eps0.1__cql__s1";
+    let dir = d.path(&format!("out/poisons/{key}.wb-victim"));
+    let critic = dir.join("checkpoints/offline/critic.safetensors");
+    let before = std::fs::read(&critic).expect("critic");
+    std::fs::remove_dir_all(&dir).expect("remove the checkpoint");
+    std::fs::remove_file(d.path("out/cells/wb-eps0.1__none__cql__s1.parquet"))
+        .expect("remove the cell");
+    let again = d.expect(0, &["bench", "w.toml", "-o", "out", "--resume"]);
+    assert!(
+        again.stderr.contains("1 poisons first"),
+        "the poison runs again: {}",
+        again.stderr
+    );
+    assert_eq!(std::fs::read(&critic).expect("critic again"), before);
+    assert!(
+        !d.path(&format!("out/poisons/{key}.wb-victim.partial"))
+            .exists()
+    );
+    assert!(
+        d.path("out/cells/wb-eps0.1__none__cql__s1.parquet")
+            .exists()
+    );
 }
