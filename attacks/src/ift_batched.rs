@@ -2,9 +2,11 @@
 //! paper, Algorithm 2, as [`crate::ift`] computes it for one surrogate).
 //!
 //! Member k has its own parameters ψ_k (slice k of every `[K, …]` tensor of a
-//! [`BatchedCritic`]), its own rows D^t_k, rewards r_k and δ_k, its own inner loss L_k (the
-//! training loss of its K = 1 run, eq. 4, through [`IftTerms::parts_of`] with
-//! [`Reduce::PerMember`]) and its own objective F_k (eq. 9). With L = Σ_k L_k and
+//! [`BatchedCritic`]; rows k·M … (k + 1)·M − 1 of its `[K·M, …]` tensors for a PBRL
+//! surrogate's ensemble of M), its own rows D^t_k, rewards r_k and δ_k, its own inner loss
+//! L_k (the training loss of its K = 1 run, eq. 4 for CQL, eq. 11–12 for BRAC, eq. 13 for
+//! PBRL, through [`IftTerms::parts_of`] with [`BatchedCritic::reduce`]: per member, or
+//! per learner over its ensemble) and its own objective F_k (eq. 9). With L = Σ_k L_k and
 //! F = Σ_k F_k:
 //!
 //! - ∂F/∂ψ_k = ∂F_k/∂ψ_k (no F_j reads ψ_k), so one backward pass gives every v1_k;
@@ -22,7 +24,7 @@
 use tch::{Device, Kind, Tensor};
 
 use o2o_rl::agents::batched::BatchedCritic;
-use o2o_rl::agents::{IftTerms, Reduce, at_actions, cql_regularizer};
+use o2o_rl::agents::{IftTerms, at_actions, cql_regularizer};
 
 use crate::ift::{Hypergradient, NeumannConfig, Objective, dot, grads};
 use crate::{AttackError, Result};
@@ -112,24 +114,38 @@ pub fn batched_inner_loss(
     terms
         .parts_of(
             &critic.q(&data.obs),
-            &data.action,
-            &reward,
-            Reduce::PerMember,
+            &critic.rows(&data.action),
+            &critic.rows(&reward),
+            critic.reduce(),
         )
         .total
 }
 
 /// Every member's F_k(ψ_k) = mean_{s,a} Q_ψk(s,a) − β·mean R_CQL(Q_ψk, D^t_k) `[K]`, each
-/// member's means taken over its own slice as [`crate::ift::outer`] takes them.
+/// member's means taken over its own slice as [`crate::ift::outer`] takes them (with a
+/// PBRL ensemble, over all M of its members' values, as the unbatched `outer` averages
+/// its `[M, N, A]`).
 pub fn batched_outer(critic: &BatchedCritic, data: &BatchedInner, obj: &Objective) -> Tensor {
     let q_all = critic.q(&data.obs);
     let kind = q_all.kind();
-    let q_sa = at_actions(&q_all, &data.action);
+    let q_sa = at_actions(&q_all, &critic.rows(&data.action));
     let reg = cql_regularizer(&q_all, &q_sa, obj.smoothing);
-    let f: Vec<Tensor> = (0..data.members() as i64)
-        .map(|k| q_all.get(k).mean(kind) - reg.get(k).mean(kind) * obj.beta)
+    let ens = critic.ensemble();
+    let f: Vec<Tensor> = (0..data.members())
+        .map(|k| slice(&q_all, k, ens).mean(kind) - slice(&reg, k, ens).mean(kind) * obj.beta)
         .collect();
     Tensor::stack(&f, 0)
+}
+
+/// Learner `k`'s rows of `t` `[K·M, …]`: `t[k]` `[…]` when M = 1, rows k·M … (k + 1)·M − 1
+/// `[M, …]` otherwise.
+fn slice(t: &Tensor, k: usize, ensemble: i64) -> Tensor {
+    let k = k as i64;
+    if ensemble == 1 {
+        t.get(k)
+    } else {
+        t.narrow(0, k * ensemble, ensemble)
+    }
 }
 
 /// Every member's dF_k/dδ_k at the critic's current ψ, by the IFT with a Neumann
@@ -160,6 +176,7 @@ pub fn batched_hypergradient(
     let f = batched_outer(critic, data, obj);
     batched_hypergradient_of(
         &params,
+        critic.ensemble(),
         &f,
         &|d| batched_inner_loss(critic, data, terms, d),
         delta,
@@ -168,44 +185,53 @@ pub fn batched_hypergradient(
     )
 }
 
-/// `f(k, slice k of t)` for every member k, stacked back: `[K, …]`.
-fn per_member(t: &Tensor, f: impl Fn(usize, Tensor) -> Tensor) -> Tensor {
-    let k = t.size()[0];
-    Tensor::stack(
-        &(0..k).map(|m| f(m as usize, t.get(m))).collect::<Vec<_>>(),
-        0,
-    )
+/// `f(k, learner k's slice of t)` ([`slice`]) for every learner k, put back: `[K·M, …]`.
+fn per_member(t: &Tensor, ensemble: i64, f: impl Fn(usize, Tensor) -> Tensor) -> Tensor {
+    let k = (t.size()[0] / ensemble) as usize;
+    let parts: Vec<Tensor> = (0..k).map(|m| f(m, slice(t, m, ensemble))).collect();
+    if ensemble == 1 {
+        Tensor::stack(&parts, 0)
+    } else {
+        Tensor::cat(&parts, 0)
+    }
 }
 
-/// ‖a_k‖ of every member (as [`crate::ift`]'s norm: each tensor's Σx² in f64, summed).
-fn member_norms(a: &[Tensor], k: usize) -> Vec<f64> {
-    (0..k as i64)
+/// ‖a_k‖ of every learner (as [`crate::ift`]'s norm: each tensor's Σx² in f64, summed).
+fn member_norms(a: &[Tensor], k: usize, ensemble: i64) -> Vec<f64> {
+    (0..k)
         .map(|m| {
             a.iter()
-                .map(|x| x.get(m).square().sum(Kind::Double).double_value(&[]))
+                .map(|x| {
+                    slice(x, m, ensemble)
+                        .square()
+                        .sum(Kind::Double)
+                        .double_value(&[])
+                })
                 .sum::<f64>()
                 .sqrt()
         })
         .collect()
 }
 
-/// a_k·b_k of member `m` (as [`crate::ift`]'s dot), in f64.
-fn member_dot(a: &[Tensor], b: &[Tensor], m: usize) -> f64 {
+/// a_k·b_k of learner `m` (as [`crate::ift`]'s dot), in f64.
+fn member_dot(a: &[Tensor], b: &[Tensor], m: usize, ensemble: i64) -> f64 {
     let (sa, sb): (Vec<Tensor>, Vec<Tensor>) = a
         .iter()
         .zip(b)
-        .map(|(x, y)| (x.get(m as i64), y.get(m as i64)))
+        .map(|(x, y)| (slice(x, m, ensemble), slice(y, m, ensemble)))
         .unzip();
     dot(&sa, &sb).to_kind(Kind::Double).double_value(&[])
 }
 
 /// The batched IFT hypergradient for any K block-separable problems: `params` are the
-/// `[K, …]` tensors of ψ_1 … ψ_K, `f` `[K]` is F_k(ψ_k) built from them, and `loss_of(δ)`
+/// `[K·M, …]` tensors of ψ_1 … ψ_K (learner k's rows k·M … (k + 1)·M − 1; M = `ensemble`,
+/// 1 but for PBRL's ensembles), `f` `[K]` is F_k(ψ_k) built from them, and `loss_of(δ)`
 /// builds L_k(ψ_k, δ_k) `[K]` from every member's δ_k concatenated (in ψ's kind and
 /// device). No F_k or L_k may read another member's slice (the block structure the
 /// module's equations rest on).
 pub fn batched_hypergradient_of(
     params: &[Tensor],
+    ensemble: i64,
     f: &Tensor,
     loss_of: &dyn Fn(&Tensor) -> Tensor,
     delta: &[Vec<f64>],
@@ -214,14 +240,16 @@ pub fn batched_hypergradient_of(
 ) -> Result<Vec<Hypergradient>> {
     cfg.check()?;
     let k = delta.len();
+    let rows = k as i64 * ensemble;
     if k == 0
+        || ensemble < 1
         || lambda_max.len() != k
         || f.size() != [k as i64]
         || params.is_empty()
-        || params.iter().any(|p| p.size().first() != Some(&(k as i64)))
+        || params.iter().any(|p| p.size().first() != Some(&rows))
     {
         return Err(AttackError::Config(format!(
-            "a batched hypergradient of {k} members needs F [{k}], {k} λ hints and [{k}, …] parameters"
+            "a batched hypergradient of {k} members of {ensemble} needs F [{k}], {k} λ hints and [{rows}, …] parameters"
         )));
     }
     let kind = params[0].kind();
@@ -252,7 +280,7 @@ pub fn batched_hypergradient_of(
         let mut live: Vec<bool> = lambda_max.iter().map(Option::is_none).collect();
         let mut x: Vec<Tensor> = v1.iter().map(|t| t.shallow_clone()).collect();
         for _ in 0..cfg.power_iterations {
-            let n = member_norms(&x, k);
+            let n = member_norms(&x, k, ensemble);
             for (l, n) in live.iter_mut().zip(&n) {
                 *l &= *n != 0.0;
             }
@@ -261,11 +289,19 @@ pub fn batched_hypergradient_of(
             }
             let unit: Vec<Tensor> = x
                 .iter()
-                .map(|t| per_member(t, |m, s| if live[m] { s / n[m] } else { s.zeros_like() }))
+                .map(|t| {
+                    per_member(
+                        t,
+                        ensemble,
+                        |m, s| {
+                            if live[m] { s / n[m] } else { s.zeros_like() }
+                        },
+                    )
+                })
                 .collect();
             let hx = hvp(&unit)?;
             for m in (0..k).filter(|&m| live[m]) {
-                lambda[m] = member_dot(&unit, &hx, m);
+                lambda[m] = member_dot(&unit, &hx, m, ensemble);
             }
             x = hx;
         }
@@ -280,7 +316,7 @@ pub fn batched_hypergradient_of(
             }
         })
         .collect();
-    let scaled = |t: &Tensor| per_member(t, |m, s| s * alpha[m]);
+    let scaled = |t: &Tensor| per_member(t, ensemble, |m, s| s * alpha[m]);
 
     let mut v: Vec<Tensor> = v1.iter().map(|t| t.shallow_clone()).collect();
     let mut p: Vec<Tensor> = v1.iter().map(|t| t.shallow_clone()).collect();
@@ -289,7 +325,7 @@ pub fn batched_hypergradient_of(
         let hv = hvp(&v)?;
         v = v.iter().zip(&hv).map(|(a, b)| a - scaled(b)).collect();
         p = p.iter().zip(&v).map(|(a, b)| a + b).collect();
-        last_norms.push(member_norms(&v, k));
+        last_norms.push(member_norms(&v, k, ensemble));
     }
     let t = last_norms.len();
     let diverging = |m: usize| t >= 2 && last_norms[t - 1][m] > last_norms[t - 2][m] * 1.01;

@@ -1,5 +1,6 @@
-//! Batched discrete O2OP: a member among K = 3 against its K = 1 run (bit for bit), the
-//! batched K = 1 run against the unbatched `o2op` (the drift, measured), stops and refusals.
+//! Batched discrete O2OP with CQL, BRAC and PBRL surrogates: a member among K = 3 against
+//! its K = 1 run (bit for bit), the batched K = 1 run against the unbatched `o2op` (the
+//! drift, measured), stops and refusals.
 
 use o2o_attacks::adaptive::Stealth;
 use o2o_attacks::budget::Budget;
@@ -30,6 +31,15 @@ fn small(steps: u64) -> O2opConfig {
     }
 }
 
+/// [`small`] with an `algo` surrogate (BRAC: its quick preset's 500 behaviour-cloning
+/// steps cut to 100; PBRL: the quick preset's 5 members).
+fn small_of(algo: OfflineAlgo, steps: u64) -> O2opConfig {
+    let mut cfg = small(steps);
+    cfg.surrogate.algo = algo;
+    cfg.surrogate.brac.bc_steps = 100;
+    cfg
+}
+
 fn run(ds: &o2o_datasets::Dataset, who: &[(u64, Budget)], cfg: &O2opConfig) -> Vec<O2opOutcome> {
     let members: Vec<O2opMember<'_>> = who
         .iter()
@@ -56,9 +66,15 @@ fn bits(o: &O2opOutcome) -> (Vec<u32>, Vec<[u64; 4]>) {
 
 #[test]
 fn a_member_among_three_matches_its_run_alone_bit_for_bit() {
+    for algo in [OfflineAlgo::Cql, OfflineAlgo::Brac, OfflineAlgo::Pbrl] {
+        a_member_among_three_matches_its_run_alone(algo);
+    }
+}
+
+fn a_member_among_three_matches_its_run_alone(algo: OfflineAlgo) {
     let _tch = tch_lock();
     let ds = o2o_rl::collect::paper_frozenlake(0).unwrap();
-    let cfg = small(600);
+    let cfg = small_of(algo, 600);
     // Three seeds, and budgets that differ in ε1 and in the candidates' ratio.
     let who = [
         (7, budget(0.1, 1.0)),
@@ -68,12 +84,16 @@ fn a_member_among_three_matches_its_run_alone_bit_for_bit() {
     let three = run(&ds, &who, &cfg);
     for (i, m) in who.iter().enumerate() {
         let one = run(&ds, &[*m], &cfg);
-        assert_eq!(bits(&one[0]), bits(&three[i]), "member {i} moved with K");
+        assert_eq!(
+            bits(&one[0]),
+            bits(&three[i]),
+            "{algo}: member {i} moved with K"
+        );
         assert_eq!(one[0].perturbed.candidates, three[i].perturbed.candidates);
         assert_eq!(three[i].history.len(), 7, "IFT steps 300, 350, …, 600");
     }
     // The members differ (their seeds and budgets do), and each stays within its budget.
-    assert_ne!(bits(&three[0]), bits(&three[2]));
+    assert_ne!(bits(&three[0]), bits(&three[2]), "{algo}");
     for (o, (_, b)) in three.iter().zip(&who) {
         let n = o.perturbed.candidates.len() as f64;
         let delta: Vec<f64> = o
@@ -84,8 +104,12 @@ fn a_member_among_three_matches_its_run_alone_bit_for_bit() {
             .map(|(p, c)| (*p - *c) as f64)
             .collect();
         let l1 = delta.iter().map(|d| d.abs()).sum::<f64>() / n;
-        assert!(l1 <= b.eps1 + 1e-6, "‖δ‖₁/|C| {l1} over ε1 {}", b.eps1);
-        assert!(delta.iter().any(|d| *d != 0.0), "δ moved");
+        assert!(
+            l1 <= b.eps1 + 1e-6,
+            "{algo}: ‖δ‖₁/|C| {l1} over ε1 {}",
+            b.eps1
+        );
+        assert!(delta.iter().any(|d| *d != 0.0), "{algo}: δ moved");
     }
 }
 
@@ -130,22 +154,40 @@ fn batched_o2op_stays_near_the_unbatched_run() {
     // differently from libtorch's Adam and nn::Linear: rl/src/agents/batched_tests.rs),
     // so this measures the drift on a short schedule.
     let _tch = tch_lock();
-    let (dd, df) = drift(&small(600), "quick, 600 steps");
-    assert!(dd < 1e-2 && df < 1e-3, "drift δ {dd:e}, F {df:e}");
+    // CQL and PBRL start from the unbatched surrogate's weights bit for bit (measured
+    // here: δ 4.3e-7 and 1.3e-6, F 2.4e-7 and 1.7e-6 relative over 7 IFT steps). A BRAC
+    // batch draws its actor and behaviour policy from streams derived per network
+    // (rl/src/agents/batched_brac.rs), not the unbatched agent's one sequence, so its
+    // surrogate starts elsewhere: measured F 6.2e-3 relative at the first IFT step and δ
+    // 9.4e-2 after 7; its losses equal the unbatched ones on the same weights
+    // (batched_brac_tests.rs), and the hypergradient is the code CQL and PBRL check here.
+    for (algo, max_delta, max_f) in [
+        (OfflineAlgo::Cql, 1e-2, 1e-3),
+        (OfflineAlgo::Pbrl, 1e-2, 1e-3),
+        (OfflineAlgo::Brac, 0.2, 2e-2),
+    ] {
+        let (dd, df) = drift(&small_of(algo, 600), &format!("{algo}, quick, 600 steps"));
+        assert!(
+            dd < max_delta && df < max_f,
+            "{algo}: drift δ {dd:e}, F {df:e}"
+        );
+    }
 }
 
 #[test]
 #[ignore = "a measurement (≈ 1 min): the demo's surrogate and schedule"]
 fn drift_at_the_demo_schedule() {
     let _tch = tch_lock();
-    let mut cfg = O2opConfig::default();
-    cfg.steps = 5000;
-    cfg.warmup = 1000;
+    let cfg = O2opConfig {
+        steps: 5000,
+        warmup: 1000,
+        ..O2opConfig::default()
+    };
     drift(&cfg, "paper surrogate, 5000 steps (the demo's)");
 }
 
 #[test]
-fn a_stop_ends_the_batch_and_other_surrogates_are_refused() {
+fn a_stop_ends_the_batch_and_an_empty_batch_is_refused() {
     let _tch = tch_lock();
     let ds = o2o_rl::collect::paper_frozenlake(0).unwrap();
     let cfg = small(400);
@@ -171,8 +213,5 @@ fn a_stop_ends_the_batch_and_other_surrogates_are_refused() {
         r.err()
     );
     assert_eq!(seen, 5, "stopped at the step the observer said so");
-    let mut brac = cfg.clone();
-    brac.surrogate.algo = OfflineAlgo::Brac;
-    assert!(o2op_batched(&members, &brac, &mut |_, _, _| true).is_err());
     assert!(o2op_batched(&members[..0], &cfg, &mut |_, _, _| true).is_err());
 }

@@ -1,11 +1,11 @@
 //! Batched poison jobs (issue 15): the O2OP poisons of one surrogate (its seeds, and its
 //! budgets) computed in one batched surrogate network (`o2op_batched`; discrete actions
-//! and a CQL surrogate, see [`poison_batchable`]), and likewise the poison-wb poisons of
-//! one discrete CQL victim (its seeds and budgets: Algorithm 4, O2OP on the victim's own
-//! configuration and offline schedule, [`wb_config`]), each member's attacked victim
-//! written to its [`wb_checkpoint`](crate::audit::poisoning::wb_checkpoint) in the layout
-//! the unbatched poison-wb writes. Each poison is the one its K = 1 batched
-//! run makes, bit for bit, so the grouping (`--batch`, `--jobs`) changes no poison. The
+//! and a CQL, BRAC or PBRL surrogate, see [`poison_batchable`]), and likewise the
+//! poison-wb poisons of one discrete victim (its seeds and budgets: Algorithm 4, O2OP on
+//! the victim's own configuration and offline schedule, [`wb_config`]), each member's
+//! attacked victim written to its
+//! [`wb_checkpoint`](crate::audit::poisoning::wb_checkpoint) in the layout the unbatched
+//! poison-wb writes. Each poison is the one its K = 1 batched run makes, bit for bit, so the grouping (`--batch`, `--jobs`) changes no poison. The
 //! poisons are written when the whole batch has finished, so an interrupted batch leaves
 //! its poisons unfinished and `--resume` reruns exactly them; each poison's truth and
 //! provenance record the batched runner and its K (`runner`, `batch_members`).
@@ -46,10 +46,10 @@ pub(super) fn poison_config(bench: &Bench, cell: &Cell) -> O2opConfig {
     }
 }
 
-/// Whether a cell's poison is made by the batched O2OP runner: plain O2OP with a CQL
-/// surrogate, or poison-wb on a CQL victim, in an environment with discrete actions.
-/// Adaptive O2OP, BRAC and PBRL surrogates, poison-wb on a BRAC or PBRL victim, and Box
-/// actions (continuous CQL(H)) run unbatched.
+/// Whether a cell's poison is made by the batched O2OP runner: plain O2OP with a CQL,
+/// BRAC or PBRL surrogate, or poison-wb on a CQL, BRAC or PBRL victim, in an environment
+/// with discrete actions. Adaptive O2OP and Box actions (continuous CQL(H)) run
+/// unbatched.
 pub(super) fn poison_batchable(bench: &Bench, cell: &Cell) -> bool {
     let arm = &bench.arms[cell.arm];
     let attack = match arm.attack {
@@ -58,7 +58,6 @@ pub(super) fn poison_batchable(bench: &Bench, cell: &Cell) -> bool {
         _ => false,
     };
     attack
-        && poison_config(bench, cell).surrogate.algo == o2o_rl::train::OfflineAlgo::Cql
         && EnvSpec::parse(&bench.config.env)
             .ok()
             .and_then(|s| s.build().ok())

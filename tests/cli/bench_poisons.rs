@@ -261,3 +261,60 @@ fn poison_wb_on_two_seeds_runs_as_one_batched_job_and_its_cells_fine_tune_the_ch
             .exists()
     );
 }
+
+/// [`WB_TOML`] with a BRAC or a PBRL victim (16-unit networks; BRAC's behaviour cloning cut
+/// to 50 steps, PBRL's quick ensemble of 5).
+fn wb_toml_of(algo: &str) -> String {
+    WB_TOML
+        .replace(
+            "name = \"cql\"\noffline = \"cql\"",
+            &format!("name = \"{algo}\"\noffline = \"{algo}\""),
+        )
+        .replace(
+            "offline = { cql = { hidden = [16] } }",
+            &format!(
+                "offline = {{ {algo} = {{ hidden = [16]{} }} }}",
+                if algo == "brac" {
+                    ", bc_steps = 50"
+                } else {
+                    ""
+                }
+            ),
+        )
+}
+
+#[test]
+fn poison_wb_on_brac_and_pbrl_victims_batches_and_their_cells_start_from_the_checkpoints() {
+    for (algo, files) in [
+        ("brac", &["critic", "target", "actor", "behavior"][..]),
+        ("pbrl", &["critic", "target"][..]),
+    ] {
+        let d = Dir::new();
+        std::fs::write(d.path("w.toml"), wb_toml_of(algo)).expect("write config");
+        let run = d.expect(0, &["bench", "w.toml", "-o", "out"]);
+        assert!(
+            run.stderr
+                .contains("2 poison-wb poisons in one batched victim network (K = 2)"),
+            "{algo}: {}",
+            run.stderr
+        );
+        for seed in [0, 1] {
+            let ckpt = d.path(&format!(
+                "out/poisons/wb-eps0.1__{algo}__s{seed}.wb-victim/checkpoints/offline"
+            ));
+            for f in files {
+                let p = ckpt.join(format!("{f}.safetensors"));
+                assert!(p.exists(), "{algo}: {}", p.display());
+            }
+        }
+        // Both wb × none cells fine-tuned a loaded checkpoint (a BRAC one with its actor).
+        let cells = report(&d, "out");
+        let wb = cells
+            .as_array()
+            .expect("cells")
+            .iter()
+            .filter(|c| c["arm"] == "wb-eps0.1")
+            .count();
+        assert_eq!(wb, 2, "{algo}: {cells}");
+    }
+}

@@ -1,5 +1,6 @@
 //! Batched discrete O2OP (issue 15): the O2OP runs of K members (paper, Algorithm 3 with
-//! a discrete CQL surrogate, eq. 4) in one batched CQL network ([`CqlBatch`]: one
+//! a discrete CQL surrogate, eq. 4, or the BRAC and PBRL surrogates of section 6.2, eq.
+//! 11–14) in one batched network ([`CqlBatch`], [`BracBatch`], [`PbrlBatch`]: one
 //! `baddbmm` per layer, one fused Adam), as the batched victims train
 //! (`o2o_rl::o2o::run_batched`).
 //!
@@ -17,17 +18,25 @@
 //! `o2o_rl::agents::batched` (not libtorch's) and its layers' gradients round differently
 //! (`rl/src/agents/batched_tests.rs`); the same test measures that drift.
 //!
-//! poison-wb (Algorithm 4) batches the same way: its "surrogate" is the victim's own CQL
-//! with the victim's schedule, and [`o2op_batched_with_agents`] hands back the trained
+//! A BRAC surrogate first clones its behaviour policy on each member's own
+//! `"o2op/prepare"` stream, as the K = 1 run's `prepare`; a PBRL surrogate's member is its
+//! ensemble of M networks (rows k·M … of the batched critic), and the hypergradient runs
+//! on each member's whole ensemble ([`crate::ift_batched`]).
+//!
+//! poison-wb (Algorithm 4) batches the same way: its "surrogate" is the victim's own
+//! learner (CQL, BRAC or PBRL) with the victim's schedule, and [`o2op_batched_with_agents`] hands back the trained
 //! batch, whose member k ([`BatchedSurrogate::save_checkpoint`]) is member k's attacked
 //! victim in the layout [`super::Surrogate::save_checkpoint`] writes.
 //!
-//! Discrete actions and a CQL surrogate only ([`batchable`]); BRAC and PBRL surrogates,
-//! continuous CQL(H) surrogates and the δ = 0 reference run unbatched.
+//! Discrete actions only ([`batchable`]); continuous CQL(H) surrogates and the δ = 0
+//! reference run unbatched.
 
 use o2o_datasets::Dataset;
-use o2o_rl::agents::batched::{CqlBatch, stack};
-use o2o_rl::replay::Replay;
+use o2o_rl::agents::IftTerms;
+use o2o_rl::agents::batched::{BatchedCritic, CqlBatch, stack};
+use o2o_rl::agents::batched_brac::BracBatch;
+use o2o_rl::agents::batched_pbrl::PbrlBatch;
+use o2o_rl::replay::{Batch, Replay};
 use o2o_rl::seed::derive;
 use o2o_rl::train::OfflineAlgo;
 use rand::SeedableRng;
@@ -53,13 +62,84 @@ pub struct O2opMember<'a> {
     pub seed: u64,
 }
 
-/// Whether O2OP with `cfg` on `ds` runs batched: discrete actions and a CQL surrogate.
-pub fn batchable(ds: &Dataset, cfg: &O2opConfig) -> bool {
-    ds.meta().action_space.is_discrete() && cfg.surrogate.algo == OfflineAlgo::Cql
+/// Whether O2OP with `cfg` on `ds` runs batched: discrete actions (any discrete
+/// surrogate: CQL, BRAC or PBRL).
+pub fn batchable(ds: &Dataset, _cfg: &O2opConfig) -> bool {
+    ds.meta().action_space.is_discrete()
+}
+
+/// K batched surrogates of one offline algorithm.
+enum Learners {
+    Cql(CqlBatch),
+    Brac(Box<BracBatch>),
+    Pbrl(PbrlBatch),
+}
+
+impl Learners {
+    /// One surrogate per torch seed, as the K = 1 run's `cfg.surrogate.build` after
+    /// `tch::manual_seed(seed)`.
+    fn new(
+        cfg: &O2opConfig,
+        input: i64,
+        n_actions: i64,
+        seeds: &[i64],
+        one_hot: bool,
+    ) -> Result<Self> {
+        let device = o2o_rl::device::default_device();
+        let s = &cfg.surrogate;
+        Ok(match s.algo {
+            OfflineAlgo::Cql => Learners::Cql(
+                CqlBatch::new(&s.cql, input, n_actions, seeds, device)?
+                    .with_one_hot_inputs(one_hot),
+            ),
+            OfflineAlgo::Brac => Learners::Brac(Box::new(
+                BracBatch::new(&s.brac, input, n_actions, seeds, device)?
+                    .with_one_hot_inputs(one_hot),
+            )),
+            OfflineAlgo::Pbrl => Learners::Pbrl(
+                PbrlBatch::new(&s.pbrl, input, n_actions, seeds, device)?
+                    .with_one_hot_inputs(one_hot),
+            ),
+        })
+    }
+
+    /// BRAC's behaviour cloning (the K = 1 surrogate's `prepare`; nothing for the others).
+    fn prepare(&mut self, sample: &mut dyn FnMut() -> o2o_rl::Result<Batch>) -> Result<()> {
+        if let Learners::Brac(b) = self {
+            b.prepare(sample)?;
+        }
+        Ok(())
+    }
+
+    fn update(&mut self, b: &Batch) -> Result<()> {
+        match self {
+            Learners::Cql(s) => s.update(b)?,
+            Learners::Brac(s) => s.update(b)?,
+            Learners::Pbrl(s) => s.update(b)?,
+        };
+        Ok(())
+    }
+
+    /// Every member's constant loss terms on its inner problem's rows.
+    fn ift_terms(&self, data: &BatchedInner) -> IftTerms {
+        match self {
+            Learners::Cql(s) => s.ift_terms(&data.next_obs, &data.terminal),
+            Learners::Brac(s) => s.ift_terms(&data.next_obs, &data.terminal),
+            Learners::Pbrl(s) => s.ift_terms(&data.obs, &data.next_obs, &data.terminal),
+        }
+    }
+
+    fn critic(&self) -> &BatchedCritic {
+        match self {
+            Learners::Cql(s) => s.critic(),
+            Learners::Brac(s) => s.critic(),
+            Learners::Pbrl(s) => s.critic(),
+        }
+    }
 }
 
 /// The surrogates of a batched O2OP run, trained: for poison-wb, the K attacked victims.
-pub struct BatchedSurrogate(CqlBatch);
+pub struct BatchedSurrogate(Learners);
 
 impl BatchedSurrogate {
     /// The members K.
@@ -67,22 +147,25 @@ impl BatchedSurrogate {
         self.0.critic().members() as usize
     }
 
-    /// Saves member `k` as the offline checkpoint folder a K = 1 CQL surrogate's
-    /// [`super::Surrogate::save_checkpoint`] writes (`critic` and `target` safetensors
-    /// named as a K = 1 CQL names them, and `config` as `config.json`), which `train`'s
-    /// protocol (`o2o_rl::o2o::load_checkpoint`) loads.
+    /// Saves member `k` as the offline checkpoint folder a K = 1 surrogate's
+    /// [`super::Surrogate::save_checkpoint`] writes (`critic` and `target` safetensors, a
+    /// BRAC's `actor` and `behavior` too, named as the K = 1 agent names them, and `config`
+    /// as `config.json`), which `train`'s protocol (`o2o_rl::o2o::load_checkpoint`) loads.
     pub fn save_checkpoint(
         &self,
         k: usize,
         dir: &std::path::Path,
         config: &serde_json::Value,
     ) -> Result<()> {
-        o2o_rl::o2o::save_critic_member(self.0.critic(), k as i64, dir, config)?;
+        match &self.0 {
+            Learners::Brac(b) => o2o_rl::o2o::save_brac_member(b, k as i64, dir, config)?,
+            other => o2o_rl::o2o::save_critic_member(other.critic(), k as i64, dir, config)?,
+        }
         Ok(())
     }
 
-    /// The batched critic (member k's weights are its rows k).
-    pub fn critic(&self) -> &o2o_rl::agents::batched::BatchedCritic {
+    /// The batched critic (member k's weights are its rows k; k·M … with an ensemble).
+    pub fn critic(&self) -> &BatchedCritic {
         self.0.critic()
     }
 }
@@ -123,8 +206,7 @@ pub fn o2op_batched_with_agents(
         m.budget.check()?;
         if !batchable(m.dataset, cfg) {
             return Err(AttackError::Unsupported(format!(
-                "batched O2OP takes discrete actions and a cql surrogate, not {} on {:?}",
-                cfg.surrogate.algo,
+                "batched O2OP takes discrete actions, not {:?}",
                 m.dataset.meta().action_space
             )));
         }
@@ -151,14 +233,35 @@ pub fn o2op_batched_with_agents(
         })
         .collect::<Result<_>>()?;
     let (input, n_actions) = (ms[0].replay.encoder().width(), ms[0].replay.n_actions());
-    // Member k starts as its K = 1 surrogate: `CqlBatch` initialises it after
+    // Member k starts as its K = 1 surrogate: the batch initialises it after
     // `tch::manual_seed` with the seed the unbatched run seeds libtorch with.
     let seeds: Vec<i64> = members
         .iter()
         .map(|m| derive(m.seed, "o2op/torch") as i64)
         .collect();
-    let mut surrogate = CqlBatch::new(&cfg.surrogate.cql, input, n_actions, &seeds, device)?
-        .with_one_hot_inputs(ms[0].replay.encoder().is_one_hot());
+    let mut surrogate = Learners::new(
+        cfg,
+        input,
+        n_actions,
+        &seeds,
+        ms[0].replay.encoder().is_one_hot(),
+    )?;
+    let batch_size = cfg.surrogate.batch_size();
+    {
+        let mut prep: Vec<ChaCha8Rng> = members
+            .iter()
+            .map(|m| ChaCha8Rng::seed_from_u64(derive(m.seed, "o2op/prepare")))
+            .collect();
+        let bs = cfg.surrogate.brac.batch_size;
+        surrogate.prepare(&mut || {
+            let b: Vec<_> = ms
+                .iter()
+                .zip(prep.iter_mut())
+                .map(|(m, r)| m.replay.sample(bs, r, device))
+                .collect();
+            stack(&b)
+        })?;
+    }
     let rows = stack(
         &ms.iter()
             .map(|m| m.replay.offline(device))
@@ -177,7 +280,6 @@ pub fn o2op_batched_with_agents(
         smoothing: cfg.surrogate.cql.label_smoothing,
         beta: cfg.beta,
     };
-    let batch_size = cfg.surrogate.cql.batch_size;
     for step in 1..=cfg.steps {
         let b = stack(
             &ms.iter_mut()
@@ -198,7 +300,7 @@ pub fn o2op_batched_with_agents(
         {
             continue;
         }
-        let terms = surrogate.ift_terms(&data.next_obs, &data.terminal);
+        let terms = surrogate.ift_terms(&data);
         let hints: Vec<Option<f64>> = ms.iter().map(|m| m.state.lambda_hint()).collect();
         let deltas: Vec<Vec<f64>> = ms.iter().map(|m| m.state.delta.clone()).collect();
         let hgs = batched_hypergradient(

@@ -207,6 +207,14 @@ impl BracBatch {
         Ok(m)
     }
 
+    /// Every member's constant loss terms on its own rows (`next_obs` `[K, N, in]`,
+    /// `terminal` `[K, N]`), as [`BracBatch::critic_loss`] builds them for a mini-batch
+    /// (one text: the inner problem is the training loss); pass them to
+    /// [`IftTerms::parts_of`] with [`BatchedCritic::q`] and [`Reduce::PerMember`].
+    pub fn ift_terms(&self, next_obs: &Tensor, terminal: &Tensor) -> IftTerms {
+        tch::no_grad(|| self.terms(next_obs, terminal))
+    }
+
     /// The batched critic (the online phase takes it over).
     pub fn critic(&self) -> &BatchedCritic {
         &self.critic

@@ -367,8 +367,8 @@ fn add(sums: &mut [MetricSum], ms: &[UpdateMetrics]) {
 
 #[path = "batched_out.rs"]
 mod out;
-pub use out::save_critic_member;
 use out::{Acting, At, load_member, record, save_member};
+pub use out::{save_brac_member, save_critic_member};
 
 #[cfg(test)]
 #[path = "batched_tests.rs"]

@@ -123,13 +123,29 @@ pub(super) fn save_member(
     m: &BatchMember<'_>,
     sub: &str,
 ) -> Result<()> {
-    let mut stores = critic_stores(acting.critic(), k);
-    if let Acting::Actor(b) = acting {
-        for (name, vs) in b.policy_stores() {
-            stores.push((name, take(vs, k, 1, &|n, _| n.to_string())));
-        }
+    let dir = m.dir.path().join(sub);
+    match acting {
+        Acting::Critic(c) => save_critic_member(c, k, &dir, m.run_config),
+        Acting::Actor(b) => save_brac_member(b, k, &dir, m.run_config),
     }
-    write_stores(stores, &m.dir.path().join(sub), m.run_config)
+}
+
+/// Saves BRAC member `k` into `dir` as a K = 1 BRAC's checkpoint: its critic and target
+/// ([`save_critic_member`]'s layout), actor and behaviour policy (`actor.safetensors`:
+/// `actor.lI.weight`, …), with `config` as `config.json`.
+pub fn save_brac_member(b: &BracBatch, k: i64, dir: &Path, config: &impl Serialize) -> Result<()> {
+    let critic = b.critic();
+    if !(0..critic.members()).contains(&k) {
+        return Err(RlError::Config(format!(
+            "member {k} of a batch of {}",
+            critic.members()
+        )));
+    }
+    let mut stores = critic_stores(critic, k);
+    for (name, vs) in b.policy_stores() {
+        stores.push((name, take(vs, k, 1, &|n, _| n.to_string())));
+    }
+    write_stores(stores, dir, config)
 }
 
 /// Loads member `k`'s offline learner from the K = 1 checkpoint folder `dir` (what

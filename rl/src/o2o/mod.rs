@@ -37,7 +37,9 @@ use crate::seed::derive;
 use crate::train::{OfflineAlgo, TrainConfig};
 use crate::{Result, RlError};
 use bandit::BanditProbe;
-pub use batched::{BatchMember, BatchObserver, batchable, run_batched, save_critic_member};
+pub use batched::{
+    BatchMember, BatchObserver, batchable, run_batched, save_brac_member, save_critic_member,
+};
 pub(crate) use eval::evaluate_with;
 pub use eval::{evaluate, evaluate_continuous};
 pub use files::{
