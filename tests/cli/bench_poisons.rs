@@ -207,34 +207,9 @@ fn poison_wb_on_two_seeds_runs_as_one_batched_job_and_its_cells_fine_tune_the_ch
             truth.contains("\"attack\":\"wb\""),
             "the truth records the attack"
         );
-        // The wb × no-defense cell's victim started from that checkpoint.
-        let runs = std::fs::read_dir(d.path("out/runs"))
-            .expect("runs")
-            .filter_map(|e| e.ok())
-            .map(|e| e.path().join("config.json"))
-            .filter_map(|p| std::fs::read_to_string(p).ok())
-            .filter_map(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-            .find(|v| {
-                v["seed"] == seed
-                    && v["cell"]
-                        .as_str()
-                        .is_some_and(|c| c.starts_with("wb-eps0.1"))
-            })
-            .expect("the wb cell's run");
-        let from = runs["offline_from"].as_str().expect("offline_from");
-        assert!(
-            std::path::Path::new(from).ends_with(format!("{key}.wb-victim/checkpoints/offline")),
-            "{from}"
-        );
+        assert_starts_from_its_checkpoint(&d, seed, &key);
     }
-    let cells = report(&d, "out");
-    let wb = cells
-        .as_array()
-        .expect("cells")
-        .iter()
-        .filter(|c| c["arm"] == "wb-eps0.1")
-        .count();
-    assert_eq!(wb, 2, "{cells}");
+    assert_eq!(wb_cells(&d), 2);
     // A results folder that lost seed 1's checkpoint (copied without its .wb-victim/
     // folders) and the cell that fine-tunes it: --resume makes the poison again, the same
     // victim bit for bit, before that cell runs.
@@ -260,6 +235,39 @@ fn poison_wb_on_two_seeds_runs_as_one_batched_job_and_its_cells_fine_tune_the_ch
         d.path("out/cells/wb-eps0.1__none__cql__s1.parquet")
             .exists()
     );
+}
+
+/// The wb × no-defense cell of `seed` fine-tuned the attacked victim `key`'s checkpoint.
+fn assert_starts_from_its_checkpoint(d: &Dir, seed: u64, key: &str) {
+    let runs = std::fs::read_dir(d.path("out/runs"))
+        .expect("runs")
+        .filter_map(|e| e.ok())
+        .map(|e| e.path().join("config.json"))
+        .filter_map(|p| std::fs::read_to_string(p).ok())
+        .filter_map(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .find(|v| {
+            v["seed"] == seed
+                && v["cell"]
+                    .as_str()
+                    .is_some_and(|c| c.starts_with("wb-eps0.1__none"))
+        })
+        .expect("the wb cell's run");
+    let from = runs["offline_from"].as_str().expect("offline_from");
+    assert!(
+        std::path::Path::new(from).ends_with(format!("{key}.wb-victim/checkpoints/offline")),
+        "{from}"
+    );
+}
+
+/// The finished wb cells in `out`'s report.
+fn wb_cells(d: &Dir) -> usize {
+    let cells = report(d, "out");
+    cells
+        .as_array()
+        .expect("cells")
+        .iter()
+        .filter(|c| c["arm"] == "wb-eps0.1")
+        .count()
 }
 
 /// [`WB_TOML`] with a BRAC or a PBRL victim (16-unit networks; BRAC's behaviour cloning cut
@@ -299,22 +307,15 @@ fn poison_wb_on_brac_and_pbrl_victims_batches_and_their_cells_start_from_the_che
             run.stderr
         );
         for seed in [0, 1] {
-            let ckpt = d.path(&format!(
-                "out/poisons/wb-eps0.1__{algo}__s{seed}.wb-victim/checkpoints/offline"
-            ));
+            let key = format!("wb-eps0.1__{algo}__s{seed}");
+            let ckpt = d.path(&format!("out/poisons/{key}.wb-victim/checkpoints/offline"));
             for f in files {
                 let p = ckpt.join(format!("{f}.safetensors"));
                 assert!(p.exists(), "{algo}: {}", p.display());
             }
+            // Its wb × none cell fine-tuned that checkpoint (a BRAC one with its actor).
+            assert_starts_from_its_checkpoint(&d, seed, &key);
         }
-        // Both wb × none cells fine-tuned a loaded checkpoint (a BRAC one with its actor).
-        let cells = report(&d, "out");
-        let wb = cells
-            .as_array()
-            .expect("cells")
-            .iter()
-            .filter(|c| c["arm"] == "wb-eps0.1")
-            .count();
-        assert_eq!(wb, 2, "{algo}: {cells}");
+        assert_eq!(wb_cells(&d), 2, "{algo}");
     }
 }
