@@ -229,8 +229,10 @@ fn o2op_poisons_of_one_cql_surrogate_batch_across_seeds_and_budgets() {
             _ => None,
         })
         .collect();
-    // Default: the six CQL-surrogate poisons spread over two workers; the BRAC surrogate's
-    // and poison-uniform's stay single jobs, after the batches.
+    // Default: the nine O2OP poisons spread over two workers (K = 5), each surrogate's
+    // in batches of its own, split evenly (the CQL surrogate's six as 3 + 3, the BRAC
+    // surrogate's three as one batch, first: three networks); poison-uniform's stay single
+    // jobs, after the batches.
     let jobs = batch_poisons(&b, poisons.clone(), None, 2);
     let sizes: Vec<usize> = jobs
         .iter()
@@ -248,33 +250,43 @@ fn o2op_poisons_of_one_cql_surrogate_batch_across_seeds_and_budgets() {
         .collect();
     let singles = jobs.iter().filter(|j| matches!(j, Job::Poison(_))).count();
     assert_eq!(batched.len() + singles, 12, "{jobs:?}");
-    assert_eq!(batched.len(), 6, "{jobs:?}");
-    assert_eq!(sizes[..2], [3, 3], "{jobs:?}");
+    assert_eq!(batched.len(), 9, "{jobs:?}");
+    assert_eq!(sizes[..4], [3, 3, 3, 0], "{jobs:?}");
     assert!(
         batched.iter().any(|k| k.contains("eps0.2")),
         "budgets batch together"
     );
-    let mut sorted = batched.clone();
-    sorted.sort();
-    let mut want = cql_keys.clone();
-    want.sort();
+    let surrogate_batches = |jobs: &[Job]| -> Vec<(bool, usize)> {
+        jobs.iter()
+            .filter_map(|j| match j {
+                Job::Poisons(ks) => {
+                    let cql = ks.iter().all(|k| cql_keys.contains(k));
+                    assert!(
+                        cql || ks.iter().all(|k| k.starts_with("brac-")),
+                        "one surrogate per batch: {ks:?}"
+                    );
+                    Some((cql, ks.len()))
+                }
+                _ => None,
+            })
+            .collect()
+    };
     assert_eq!(
-        sorted, want,
-        "exactly the CQL surrogate's O2OP poisons batch"
+        surrogate_batches(&jobs),
+        [(false, 3), (true, 3), (true, 3)],
+        "the CQL surrogate's O2OP poisons and the BRAC surrogate's batch apart"
     );
-    // --batch caps K (a group of one still runs batched); --jobs 1 takes all six at once.
+    // --batch caps K (a group of one still runs batched; a group is split evenly); --jobs 1
+    // takes each surrogate's poisons at once.
     let two = batch_poisons(&b, poisons.clone(), Some(4), 2);
-    assert_eq!(
-        batches(&two)[..2].iter().map(Vec::len).collect::<Vec<_>>(),
-        [4, 2]
-    );
+    assert_eq!(surrogate_batches(&two), [(false, 3), (true, 3), (true, 3)]);
     let one = batch_poisons(&b, poisons.clone(), Some(1), 2);
     assert_eq!(
         one.iter().filter(|j| matches!(j, Job::Poisons(_))).count(),
-        6
+        9
     );
     let all = batch_poisons(&b, poisons, None, 1);
-    assert_eq!(batches(&all)[0].len(), 6);
+    assert_eq!(surrogate_batches(&all), [(false, 3), (true, 6)]);
     // A finished poison is not pending, so no batch holds it (resume reruns the rest).
     let done = res.poison(&cql_keys[0]);
     std::fs::create_dir_all(done.parent().unwrap()).unwrap();
@@ -336,7 +348,7 @@ eps1 = [0.1]
 "#;
 
 #[test]
-fn wb_poisons_of_one_cql_victim_batch_apart_from_o2op_and_brac_victims_stay_single() {
+fn wb_poisons_batch_per_victim_apart_from_o2op_the_most_work_first() {
     let b = Bench::parse(WB_POISONS, Path::new("w.toml")).unwrap();
     let cells = b.cells();
     let units = b.units(&cells);
@@ -347,17 +359,17 @@ fn wb_poisons_of_one_cql_victim_batch_apart_from_o2op_and_brac_victims_stay_sing
     let (poisons, _) = pending(&b, &res, &cells, &units, 4);
     let jobs = batch_poisons(&b, poisons, None, 1);
     let keys = |ks: &[&str]| ks.iter().map(|k| k.to_string()).collect::<Vec<_>>();
-    // The batches first, the longest schedule first (poison-wb's 6000 steps), then the
-    // single jobs.
+    // The batches first, the most work first (networks × steps: poison-wb on BRAC's three
+    // networks, then on the CQL victim's 6000 steps, then O2OP's 3000), then the single
+    // jobs.
     assert_eq!(
         jobs,
         [
+            Job::Poisons(keys(&["wb-eps0.1__brac__s0", "wb-eps0.1__brac__s1"])),
             Job::Poisons(keys(&["wb-eps0.1__cql__s0", "wb-eps0.1__cql__s1"])),
             Job::Poisons(keys(&["o2op-eps0.1__s0", "o2op-eps0.1__s1"])),
-            Job::Poison("wb-eps0.1__brac__s0".into()),
-            Job::Poison("wb-eps0.1__brac__s1".into()),
         ],
-        "poison-wb on the CQL victim batches apart from O2OP; on the BRAC victim it runs unbatched"
+        "poison-wb on each victim batches apart from the other victim's and from O2OP"
     );
 }
 

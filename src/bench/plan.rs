@@ -74,12 +74,22 @@ pub fn longest_first(bench: &Bench, cells: &[Cell], jobs: &mut [Job]) {
     jobs.sort_by_key(|j| std::cmp::Reverse(job_cost(bench, cells, j)));
 }
 
+/// The networks an offline learner trains, as a cost weight: PBRL's M ensemble members,
+/// BRAC's critic, actor and behaviour policy (3), else 1.
+pub fn networks(offline: &o2o_rl::train::OfflineConfig) -> u64 {
+    use o2o_rl::train::OfflineAlgo;
+    match offline.algo {
+        OfflineAlgo::Pbrl => offline.pbrl.members as u64,
+        OfflineAlgo::Brac => 3,
+        _ => 1,
+    }
+}
+
 /// A cell or batch job's work estimate: over its cells, the networks each victim trains
 /// (PBRL's M ensemble members; BRAC's critic, actor and behaviour policy: 3; else 1)
 /// times its gradient steps (the online ones only for a cell that starts from the
 /// attacked victim's checkpoint). Poison jobs cost 0 here (they are queued first).
 pub fn job_cost(bench: &Bench, cells: &[Cell], job: &Job) -> u64 {
-    use o2o_rl::train::OfflineAlgo;
     let ids: Vec<&String> = match job {
         Job::Cell(id) => vec![id],
         Job::Batch(ids) => ids.iter().collect(),
@@ -89,11 +99,7 @@ pub fn job_cost(bench: &Bench, cells: &[Cell], job: &Job) -> u64 {
         .filter_map(|id| cells.iter().find(|c| &c.id == id))
         .map(|c| {
             let v = &bench.victims[c.victim];
-            let nets = match v.offline.algo {
-                OfflineAlgo::Pbrl => v.offline.pbrl.members as u64,
-                OfflineAlgo::Brac => 3,
-                _ => 1,
-            };
+            let nets = networks(&v.offline);
             let p = &v.protocol;
             let online = p.online_epochs as u64
                 * p.online_steps_per_epoch as u64

@@ -22,7 +22,7 @@ use serde_json::json;
 use super::config::{AttackKind, Bench};
 use super::exec::{Cell, Job, Results};
 use super::job::poison_line;
-use super::plan::{MAX_BATCH, MEMBER_BYTES, available_memory};
+use super::plan::{MAX_BATCH, MEMBER_BYTES, available_memory, networks};
 use crate::audit::config::{o2op_preset, parquet_source};
 use crate::audit::poisoning::{
     ObjectiveTrace, PoisonOutcome, WbVictim, wb_config, wb_dir, write_outputs,
@@ -118,18 +118,22 @@ pub fn batch_poisons(
         n.div_ceil(jobs.max(1)).clamp(1, MAX_BATCH).min(by_memory)
     });
     // The longest first (poison-wb's victim schedule is 50 000 steps at the paper preset,
-    // O2OP's surrogate 20 000), so that it does not start last; ties in their order.
+    // O2OP's surrogate 20 000; a PBRL learner trains 10 networks, BRAC 3), so that it does
+    // not start last; ties in their order.
     groups.sort_by_key(|(_, keys)| {
         std::cmp::Reverse(
             cell_of(&keys[0])
-                .map(|c| poison_config(bench, c).steps)
+                .map(|c| {
+                    let cfg = poison_config(bench, c);
+                    networks(&cfg.surrogate) * cfg.steps
+                })
                 .unwrap_or(0),
         )
     });
     let mut batched: Vec<Job> = groups
         .into_iter()
         .flat_map(|(_, keys)| {
-            keys.chunks(k.max(1))
+            balanced(&keys, k)
                 .map(|c| Job::Poisons(c.to_vec()))
                 .collect::<Vec<_>>()
         })
@@ -137,6 +141,20 @@ pub fn batch_poisons(
     // The batches first: they are the long jobs.
     batched.extend(out);
     batched
+}
+
+/// `keys` in the fewest chunks of at most `k`, their sizes apart by at most one (6 at
+/// K = 4 runs as 3 + 3, not 4 + 2: the two batches finish together).
+fn balanced(keys: &[String], k: usize) -> impl Iterator<Item = &[String]> {
+    let parts = keys.len().div_ceil(k.max(1));
+    let size = keys.len().checked_div(parts).unwrap_or(0);
+    let extra = keys.len().checked_rem(parts).unwrap_or(0);
+    (0..parts).scan(0, move |start, i| {
+        let len = size + usize::from(i < extra);
+        let chunk = &keys[*start..*start + len];
+        *start += len;
+        Some(chunk)
+    })
 }
 
 /// Runs the batched poison job of `keys` (each the poison of `cells[i]`); returns its

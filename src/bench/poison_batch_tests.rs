@@ -20,6 +20,7 @@ use o2o_rl::train::{OfflineAlgo, Preset, TrainConfig};
 use serde_json::json;
 
 use super::super::config::AttackKind;
+use super::balanced;
 use crate::audit::config::o2op_preset;
 use crate::audit::poisoning::{PoisonSpec, WbVictim, generate, wb_config};
 
@@ -294,4 +295,25 @@ fn batched_wb_stays_near_the_unbatched_poison_wb() {
         dd < 1e-2 && df < 1e-3 && dw < 1e-2,
         "drift δ {dd:e}, F {df:e}, weights {dw:e}"
     );
+}
+
+#[test]
+fn balanced_chunks_hold_every_key_once_and_differ_in_size_by_at_most_one() {
+    for n in 0..20usize {
+        let keys: Vec<String> = (0..n).map(|i| i.to_string()).collect();
+        for k in 1..8usize {
+            let chunks: Vec<&[String]> = balanced(&keys, k).collect();
+            assert_eq!(chunks.len(), n.div_ceil(k), "n {n}, k {k}");
+            assert_eq!(chunks.concat(), keys, "n {n}, k {k}: in order, each once");
+            let sizes: Vec<usize> = chunks.iter().map(|c| c.len()).collect();
+            assert!(sizes.iter().all(|&s| (1..=k).contains(&s)), "{sizes:?}");
+            let (lo, hi) = (sizes.iter().min(), sizes.iter().max());
+            if let (Some(lo), Some(hi)) = (lo, hi) {
+                assert!(hi - lo <= 1, "n {n}, k {k}: {sizes:?}");
+            }
+        }
+    }
+    let keys: Vec<String> = (0..6).map(|i| i.to_string()).collect();
+    let sizes: Vec<usize> = balanced(&keys, 4).map(<[String]>::len).collect();
+    assert_eq!(sizes, [3, 3]);
 }
