@@ -375,9 +375,10 @@ fn wb_poisons_batch_per_victim_apart_from_o2op_the_most_work_first() {
 
 #[test]
 fn the_longest_jobs_are_queued_first() {
-    // A CQL, a BRAC and a PBRL victim: PBRL's batches (10 ensemble members a cell) go
-    // first, then BRAC's (3 networks), then CQL's; a wb × none cell (online steps only)
-    // costs less than a fresh one of its victim; the sort keeps the plan's order on ties.
+    // A CQL, a BRAC and a PBRL victim: the wb × none jobs (from the attacked victims'
+    // checkpoints) first, then PBRL's batches (10 ensemble members a cell), then BRAC's (3
+    // networks), then CQL's; a wb × none cell (online steps only) costs less than a fresh
+    // one of its victim; the sort keeps the plan's order on ties.
     let toml = TOML.replace(
         "[[attacks]]\nattack = \"uniform\"",
         "[[victims]]\nname = \"brac\"\noffline = \"brac\"\npreset = \"quick\"\n[[victims]]\nname = \"pbrl\"\noffline = \"pbrl\"\npreset = \"quick\"\n[[attacks]]\nattack = \"uniform\"",
@@ -401,9 +402,29 @@ fn the_longest_jobs_are_queued_first() {
         "the plan starts with the CQL victim"
     );
     longest_first(&b, &cells, &mut jobs);
-    let costs: Vec<u64> = jobs.iter().map(|j| job_cost(&b, &cells, j)).collect();
-    assert!(costs.windows(2).all(|w| w[0] >= w[1]), "{costs:?}");
-    assert_eq!(victim(&jobs[0]), 2, "PBRL first: {:?}", batches(&jobs));
+    let loads = |j: &Job| match j {
+        Job::Batch(ids) => ids
+            .iter()
+            .all(|id| b.from_checkpoint(cells.iter().find(|c| &c.id == id).unwrap())),
+        _ => false,
+    };
+    let n_loads = jobs.iter().filter(|j| loads(j)).count();
+    assert!(n_loads > 0, "the bench has wb × none cells");
+    assert!(
+        jobs[..n_loads].iter().all(loads) && !jobs[n_loads..].iter().any(loads),
+        "the jobs from checkpoints first: {:?}",
+        batches(&jobs)
+    );
+    for part in [&jobs[..n_loads], &jobs[n_loads..]] {
+        let costs: Vec<u64> = part.iter().map(|j| job_cost(&b, &cells, j)).collect();
+        assert!(costs.windows(2).all(|w| w[0] >= w[1]), "{costs:?}");
+    }
+    assert_eq!(
+        victim(&jobs[n_loads]),
+        2,
+        "then PBRL first: {:?}",
+        batches(&jobs)
+    );
     let fresh = cells
         .iter()
         .find(|c| c.victim == 0 && !b.from_checkpoint(c))

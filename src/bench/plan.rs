@@ -68,10 +68,33 @@ pub fn pending(
 /// Orders `jobs` longest first by [`job_cost`] (a stable sort: equal costs keep the plan's
 /// order). With `--jobs N` the long batches (PBRL's ensembles) then start first and the
 /// short ones fill the workers at the end, instead of one worker finishing a long batch
-/// alone while the others idle (longest-processing-time-first scheduling). The order
-/// changes when a job runs, never what it computes.
+/// alone while the others idle (longest-processing-time-first scheduling). One exception
+/// goes before them all: the poison-wb × no-defense jobs, which fine-tune the attacked
+/// victims from their checkpoints. They are short (online steps only) and each waits for
+/// its poison, so a worker takes them as soon as the checkpoints exist; once they are done
+/// no cell needs the checkpoints any more, and a results folder copied without them (the
+/// largest files in it) resumes without making any poison-wb again. The order changes
+/// when a job runs, never what it computes.
 pub fn longest_first(bench: &Bench, cells: &[Cell], jobs: &mut [Job]) {
-    jobs.sort_by_key(|j| std::cmp::Reverse(job_cost(bench, cells, j)));
+    jobs.sort_by_key(|j| {
+        (
+            !from_checkpoint(bench, cells, j),
+            std::cmp::Reverse(job_cost(bench, cells, j)),
+        )
+    });
+}
+
+/// Whether a cell job starts from a poison-wb victim's checkpoint (a batch holds one
+/// victim's cells of one kind, so its first cell says).
+fn from_checkpoint(bench: &Bench, cells: &[Cell], job: &Job) -> bool {
+    let first = match job {
+        Job::Cell(id) => Some(id),
+        Job::Batch(ids) => ids.first(),
+        Job::Poison(_) | Job::Poisons(_) => None,
+    };
+    first
+        .and_then(|id| cells.iter().find(|c| &c.id == id))
+        .is_some_and(|c| bench.from_checkpoint(c))
 }
 
 /// The networks an offline learner trains, as a cost weight: PBRL's M ensemble members,
