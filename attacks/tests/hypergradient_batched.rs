@@ -3,7 +3,9 @@
 //! the unbatched hypergradient of each member alone: a tabular (linear, one-hot) Q with
 //! the squared TD loss (bootstrap held fixed) plus the CQL regulariser, in double
 //! precision. The members differ in their rows, rewards, candidates and curvature (member
-//! 2's features are scaled by 1.5, so its λ_max and α differ).
+//! 2's features are scaled by 1.5, so its λ_max and α differ). The finite-difference check
+//! also runs on learners of a 2-member ensemble with PBRL's OOD term (K = 3 learners, 6
+//! networks).
 
 use o2o_attacks::ift::{InnerData, NeumannConfig, Objective, hypergradient};
 use o2o_attacks::ift_batched::{
@@ -39,10 +41,25 @@ fn setup_with(
     scale: [f64; K],
     one_hot: bool,
 ) -> (BatchedCritic, BatchedInner, IftTerms, Vec<Vec<usize>>) {
-    let mut c = BatchedCritic::new(
-        4,
-        2,
-        hidden,
+    setup_ensemble(hidden, scale, one_hot, 1)
+}
+
+/// [`setup_with`] for learners of `members` ensemble members each (PBRL's shape; the CQL
+/// regulariser as the extra term, which the ensemble test replaces).
+fn setup_ensemble(
+    hidden: &Hidden,
+    scale: [f64; K],
+    one_hot: bool,
+    members: usize,
+) -> (BatchedCritic, BatchedInner, IftTerms, Vec<Vec<usize>>) {
+    let shape = CriticShape {
+        input: 4,
+        n_actions: 2,
+        hidden: hidden.clone(),
+        members,
+    };
+    let mut c = BatchedCritic::of_shape(
+        &shape,
         &[0, 1, 2],
         1e-3,
         TargetUpdate::Polyak { tau: 0.005 },
@@ -86,11 +103,14 @@ fn flat(delta: &[Vec<f64>]) -> Tensor {
     Tensor::from_slice(&delta.concat())
 }
 
-/// Gradient descent on Σ_k L_k(·, δ_k) (member k at step 0.5/scale_k²) until ‖∇‖ < 1e-11.
+/// Gradient descent on Σ_k L_k(·, δ_k) (learner k's members at step 0.5/scale_k²) until
+/// ‖∇‖ < 1e-11.
 fn solve(c: &BatchedCritic, data: &BatchedInner, terms: &IftTerms, delta: &[Vec<f64>]) {
     let params = c.net.params();
     let d = flat(delta);
-    let lr = Tensor::from_slice(&SCALE.map(|s| 0.5 / (s * s))).view([K as i64, 1, 1]);
+    let lr = c
+        .rows(&Tensor::from_slice(&SCALE.map(|s| 0.5 / (s * s))))
+        .view([-1, 1, 1]);
     for it in 0..400_000 {
         let loss = batched_inner_loss(c, data, terms, &d).sum(Kind::Double);
         let g = Tensor::run_backward(&[&loss], &params, false, false);
@@ -150,10 +170,49 @@ fn delta0() -> Vec<Vec<f64>> {
 fn batched_hypergradient_matches_finite_differences_for_every_member() {
     let _tch = tch_lock();
     let (c, data, terms, _) = setup();
+    check_against_finite_differences(&c, &data, &terms);
+}
+
+/// PBRL's OOD term on learners of a 2-member ensemble each (K = 3 learners, 6 networks in
+/// the batch), with fixed per-member greedy actions, pseudo-targets and bootstrap: the
+/// shape session 16's batched PBRL surrogate and poison-wb run (`BatchedPbrl::ift_terms`).
+#[test]
+fn batched_hypergradient_matches_finite_differences_for_ensembles_with_an_ood_term() {
+    let _tch = tch_lock();
+    let (c, data, cql_terms, _) = setup_ensemble(&Hidden(vec![]), SCALE, false, 2);
+    assert_eq!(c.ensemble(), 2);
+    assert_eq!(c.net.members(), 2 * K as i64);
+    let per_member = |v: &[f64]| Tensor::from_slice(v).view([2 * K as i64, 6]);
+    // Each member its own bootstrap (PBRL's targets differ per member) and targets.
+    assert_eq!(
+        cql_terms.boot.size(),
+        [2 * K as i64, 6],
+        "one bootstrap row per member"
+    );
+    let spread = Tensor::from_slice(&[0.0f64, 0.05, -0.05, 0.1, 0.02, -0.08]).view([-1, 1]);
+    let terms = IftTerms {
+        boot: &cql_terms.boot + spread,
+        extra: IftExtra::Ood {
+            actions: c.rows(
+                &Tensor::from_slice(&[1i64, 0, 1, 0, 1, 0, 0, 0, 1, 1, 0, 1, 1, 1, 0, 0, 1, 0])
+                    .view([K as i64, 6]),
+            ),
+            targets: per_member(&[
+                0.3, -0.2, 0.1, 0.4, 0.0, -0.1, 0.2, 0.1, 0.0, 0.3, -0.3, 0.2, //
+                0.1, 0.0, 0.2, -0.1, 0.3, 0.1, -0.2, 0.2, 0.1, 0.0, 0.1, 0.3, //
+                0.0, 0.1, -0.1, 0.2, 0.2, 0.0, 0.3, -0.1, 0.0, 0.1, 0.2, -0.2,
+            ]),
+        },
+    };
+    check_against_finite_differences(&c, &data, &terms);
+}
+
+fn check_against_finite_differences(c: &BatchedCritic, data: &BatchedInner, terms: &IftTerms) {
+    let (c, data, terms) = (c, data, terms);
     let d0 = delta0();
-    solve(&c, &data, &terms, &d0);
-    let at_opt = snapshot(&c);
-    let hgs = batched_hypergradient(&c, &data, &terms, &d0, &OBJ, &cfg(), &[None; K]).unwrap();
+    solve(c, data, terms, &d0);
+    let at_opt = snapshot(c);
+    let hgs = batched_hypergradient(c, data, terms, &d0, &OBJ, &cfg(), &[None; K]).unwrap();
     // Each member its own curvature, so its own step size.
     assert!(
         (hgs[2].lambda_max - hgs[0].lambda_max).abs() > 0.1 * hgs[0].lambda_max,
@@ -169,11 +228,11 @@ fn batched_hypergradient_matches_finite_differences_for_every_member() {
         for j in [0, d0[k].len() - 1] {
             let mut f = [0.0; 2];
             for (i, sign) in [1.0, -1.0].into_iter().enumerate() {
-                restore(&c, &at_opt);
+                restore(c, &at_opt);
                 let mut d = d0.clone();
                 d[k][j] += sign * h;
-                solve(&c, &data, &terms, &d);
-                f[i] = f_at(&c, &data, k);
+                solve(c, data, terms, &d);
+                f[i] = f_at(c, data, k);
             }
             let fd = (f[0] - f[1]) / (2.0 * h);
             let err = (hg.grad[j] - fd).abs();
@@ -190,13 +249,13 @@ fn batched_hypergradient_matches_finite_differences_for_every_member() {
             );
         }
         // The sign: moving δ_k along its hypergradient raises F_k.
-        restore(&c, &at_opt);
+        restore(c, &at_opt);
         let mut up = d0.clone();
         for (x, g) in up[k].iter_mut().zip(&hg.grad) {
             *x += 0.01 * g;
         }
-        solve(&c, &data, &terms, &up);
-        assert!(f_at(&c, &data, k) > hg.f, "member {k}: ascent must raise F");
+        solve(c, data, terms, &up);
+        assert!(f_at(c, data, k) > hg.f, "member {k}: ascent must raise F");
     }
 }
 
