@@ -33,7 +33,7 @@
 
 use o2o_datasets::Dataset;
 use o2o_rl::agents::IftTerms;
-use o2o_rl::agents::batched::{BatchedCritic, CqlBatch, stack};
+use o2o_rl::agents::batched::{BatchedCritic, CqlBatch, sample_stacked, stack, stream_sampler};
 use o2o_rl::agents::batched_brac::BracBatch;
 use o2o_rl::agents::batched_pbrl::PbrlBatch;
 use o2o_rl::replay::{Batch, Replay};
@@ -248,19 +248,14 @@ pub fn o2op_batched_with_agents(
     )?;
     let batch_size = cfg.surrogate.batch_size();
     {
-        let mut prep: Vec<ChaCha8Rng> = members
-            .iter()
-            .map(|m| ChaCha8Rng::seed_from_u64(derive(m.seed, "o2op/prepare")))
-            .collect();
-        let bs = cfg.surrogate.brac.batch_size;
-        surrogate.prepare(&mut || {
-            let b: Vec<_> = ms
-                .iter()
-                .zip(prep.iter_mut())
-                .map(|(m, r)| m.replay.sample(bs, r, device))
-                .collect();
-            stack(&b)
-        })?;
+        let seeds: Vec<u64> = members.iter().map(|m| m.seed).collect();
+        surrogate.prepare(&mut stream_sampler(
+            ms.iter().map(|m| &m.replay).collect(),
+            &seeds,
+            "o2op/prepare",
+            cfg.surrogate.brac.batch_size,
+            device,
+        ))?;
     }
     let rows = stack(
         &ms.iter()
@@ -281,10 +276,10 @@ pub fn o2op_batched_with_agents(
         beta: cfg.beta,
     };
     for step in 1..=cfg.steps {
-        let b = stack(
-            &ms.iter_mut()
-                .map(|m| m.replay.sample(batch_size, &mut m.batches, device))
-                .collect::<Vec<_>>(),
+        let b = sample_stacked(
+            ms.iter_mut().map(|m| (&m.replay, &mut m.batches)),
+            batch_size,
+            device,
         )?;
         surrogate.update(&b)?;
         let mut go = true;

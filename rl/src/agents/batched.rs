@@ -22,6 +22,8 @@
 //! The test in `tests.rs` checks that a member's loss curve and weights are bit-identical
 //! at K = 1 and among K = 3 on CPU.
 
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor, nn};
 
 use super::batched_adam::{Follow, FusedAdam};
@@ -30,7 +32,8 @@ use super::{
     UpdateMetrics,
 };
 use crate::nets::{BatchedMlp, Hidden};
-use crate::replay::Batch;
+use crate::replay::{Batch, Replay};
+use crate::seed::derive;
 use crate::{Result, RlError};
 
 /// K members' discrete critics (online and target) in one batched network, with one Adam.
@@ -401,6 +404,37 @@ pub fn stack(batches: &[Batch]) -> Result<Batch> {
         next_obs: cat(&|b| &b.next_obs),
         terminal: cat(&|b| &b.terminal),
     })
+}
+
+/// One mini-batch per member, each drawn from that member's own replay with its own stream
+/// (as its K = 1 run draws it), stacked by [`stack`].
+pub fn sample_stacked<'a>(
+    draws: impl IntoIterator<Item = (&'a Replay, &'a mut ChaCha8Rng)>,
+    batch: usize,
+    device: Device,
+) -> Result<Batch> {
+    let b: Vec<Batch> = draws
+        .into_iter()
+        .map(|(replay, rng)| replay.sample(batch, rng, device))
+        .collect();
+    stack(&b)
+}
+
+/// A sampler of stacked mini-batches whose member k draws from `replays[k]` with its own
+/// stream `derive(seeds[k], stream)` (the streams a batched BRAC's `prepare` reads, one
+/// per member, as the K = 1 run's `prepare` reads its own).
+pub fn stream_sampler<'a>(
+    replays: Vec<&'a Replay>,
+    seeds: &[u64],
+    stream: &str,
+    batch: usize,
+    device: Device,
+) -> impl FnMut() -> Result<Batch> + 'a {
+    let mut rngs: Vec<ChaCha8Rng> = seeds
+        .iter()
+        .map(|&s| ChaCha8Rng::seed_from_u64(derive(s, stream)))
+        .collect();
+    move || sample_stacked(replays.iter().copied().zip(rngs.iter_mut()), batch, device)
 }
 
 /// Per-member metrics of one batched step.

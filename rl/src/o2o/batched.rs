@@ -23,7 +23,9 @@ use super::files::RunDir;
 use super::schedule::{MetricSum, summarize};
 use super::{CurveRow, Phase, RunSummary};
 use crate::agents::UpdateMetrics;
-use crate::agents::batched::{BatchedCritic, CqlBatch, DoubleDqnBatch, stack};
+use crate::agents::batched::{
+    BatchedCritic, CqlBatch, DoubleDqnBatch, sample_stacked, stream_sampler,
+};
 use crate::agents::batched_brac::BracBatch;
 use crate::agents::batched_pbrl::PbrlBatch;
 use crate::env::{Env, EnvSpec};
@@ -144,20 +146,15 @@ pub fn run_batched(
                 .with_one_hot_inputs(one_hot);
             // π_b's behaviour cloning on each member's own "offline/prepare" stream, as the
             // K = 1 run's `prepare`.
-            let mut prep: Vec<ChaCha8Rng> = members
-                .iter()
-                .map(|m| ChaCha8Rng::seed_from_u64(derive(m.seed, "offline/prepare")))
-                .collect();
-            let bs = cfg.offline.brac.batch_size;
             if !loaded {
-                brac.prepare(&mut || {
-                    let b: Vec<_> = st
-                        .iter()
-                        .zip(prep.iter_mut())
-                        .map(|(s, r)| s.replay.sample(bs, r, device))
-                        .collect();
-                    stack(&b)
-                })?;
+                let seeds: Vec<u64> = members.iter().map(|m| m.seed).collect();
+                brac.prepare(&mut stream_sampler(
+                    st.iter().map(|s| &s.replay).collect(),
+                    &seeds,
+                    "offline/prepare",
+                    cfg.offline.brac.batch_size,
+                    device,
+                ))?;
             }
             Offline::Brac(Box::new(brac))
         }
@@ -208,11 +205,12 @@ pub fn run_batched(
         let mut sums: Vec<MetricSum> = st.iter().map(|_| MetricSum::default()).collect();
         for _ in 0..p.offline_steps_per_epoch {
             let bs = cfg.offline.batch_size();
-            let b: Vec<_> = st
-                .iter_mut()
-                .map(|s| s.replay.sample(bs, &mut s.batches, device))
-                .collect();
-            add(&mut sums, &offline.update(&stack(&b)?)?);
+            let b = sample_stacked(
+                st.iter_mut().map(|s| (&s.replay, &mut s.batches)),
+                bs,
+                device,
+            )?;
+            add(&mut sums, &offline.update(&b)?);
             grad_steps += 1;
         }
         done = epoch;
@@ -295,12 +293,12 @@ pub fn run_batched(
             }
             env_steps += 1;
             for _ in 0..cfg.online.gradient_steps_per_env_step {
-                let b: Vec<_> = st
-                    .iter()
-                    .zip(online_batches.iter_mut())
-                    .map(|(s, r)| s.replay.sample(cfg.online.batch_size, r, device))
-                    .collect();
-                add(&mut sums, &ddqn.update(&stack(&b)?)?);
+                let b = sample_stacked(
+                    st.iter().map(|s| &s.replay).zip(online_batches.iter_mut()),
+                    cfg.online.batch_size,
+                    device,
+                )?;
+                add(&mut sums, &ddqn.update(&b)?);
                 grad_steps += 1;
             }
         }
