@@ -101,13 +101,30 @@ impl FusedAdam {
         targets: &[&Tensor],
         follow: Follow,
     ) -> Result<()> {
+        self.step_with(params, grads, Some(targets), follow)
+    }
+
+    /// One Adam step of `params` on `grads` with no target network (an actor, a
+    /// temperature, a Lagrange multiplier).
+    pub fn step_alone(&mut self, params: &[&Tensor], grads: &[Tensor]) -> Result<()> {
+        self.step_with(params, grads, None, Follow::Keep)
+    }
+
+    fn step_with(
+        &mut self,
+        params: &[&Tensor],
+        grads: &[Tensor],
+        targets: Option<&[&Tensor]>,
+        follow: Follow,
+    ) -> Result<()> {
         let n = self.m.len();
-        if params.len() != n || grads.len() != n || targets.len() != n {
+        let targets_ok = targets.is_none_or(|t| t.len() == n);
+        if params.len() != n || grads.len() != n || !targets_ok {
             return Err(RlError::Config(format!(
                 "fused Adam over {n} tensors got {} parameters, {} gradients, {} targets",
                 params.len(),
                 grads.len(),
-                targets.len()
+                targets.map_or(0, <[&Tensor]>::len)
             )));
         }
         self.step += 1;
@@ -125,7 +142,7 @@ impl FusedAdam {
         };
         for i in 0..n {
             let g = grads[i].contiguous();
-            let (p, t, m, v) = (params[i], targets[i], &self.m[i], &self.v[i]);
+            let (p, t, m, v) = (params[i], targets.map(|t| t[i]), &self.m[i], &self.v[i]);
             if p.device() == Device::Cpu {
                 cpu_pass(p, &g, t, m, v, &c)?;
             } else {
@@ -148,9 +165,17 @@ struct Coeffs {
 }
 
 /// The element-wise update of one tensor, in one loop over its elements.
-fn cpu_pass(p: &Tensor, g: &Tensor, t: &Tensor, m: &Tensor, v: &Tensor, c: &Coeffs) -> Result<()> {
+fn cpu_pass(
+    p: &Tensor,
+    g: &Tensor,
+    t: Option<&Tensor>,
+    m: &Tensor,
+    v: &Tensor,
+    c: &Coeffs,
+) -> Result<()> {
     let n = p.numel();
-    let all = [p, g, t, m, v];
+    let mut all = vec![p, g, m, v];
+    all.extend(t);
     if all.iter().any(|x| {
         x.device() != Device::Cpu || x.kind() != Kind::Float || !x.is_contiguous() || x.numel() != n
     }) {
@@ -159,26 +184,28 @@ fn cpu_pass(p: &Tensor, g: &Tensor, t: &Tensor, m: &Tensor, v: &Tensor, c: &Coef
         ));
     }
     let ptrs: Vec<usize> = all.iter().map(|x| x.data_ptr() as usize).collect();
-    if (0..5).any(|i| (i + 1..5).any(|j| ptrs[i] == ptrs[j])) {
+    let k = ptrs.len();
+    if (0..k).any(|i| (i + 1..k).any(|j| ptrs[i] == ptrs[j])) {
         return Err(RlError::Config(
             "fused Adam's parameter, gradient, target and moments must not alias".into(),
         ));
     }
     // SAFETY: each pointer is the start of a live, contiguous f32 buffer of `n` elements
-    // (checked above; the tensors outlive this call), the five buffers are distinct
-    // allocations (distinct starts of tensors that are not views of one another: the
-    // parameters and targets are two VarStores' own variables, the moments are this
+    // (checked above; the tensors outlive this call), the four or five buffers are
+    // distinct allocations (distinct starts of tensors that are not views of one another:
+    // the parameters and targets are two VarStores' own variables, the moments are this
     // optimiser's own, the gradient is autograd's fresh output), and nothing else reads
     // or writes them during the loop (single-threaded, no autograd graph holds them).
-    let (p, g, t, m, v) = unsafe {
-        let f = |i: usize| std::slice::from_raw_parts_mut(ptrs[i] as *mut f32, n);
-        (f(0), &*f(1), f(2), f(3), f(4))
-    };
-    flushing_subnormals(|| match c.follow {
-        Follow::Polyak(tau) => adam_lanes(p, g, m, v, t, c, |ti, pi| *ti += tau * (pi - *ti)),
-        Follow::Copy => adam_lanes(p, g, m, v, t, c, |ti, pi| *ti = pi),
-        Follow::Keep => adam_lanes(p, g, m, v, t, c, |_, _| {}),
-    });
+    let f = |i: usize| unsafe { std::slice::from_raw_parts_mut(ptrs[i] as *mut f32, n) };
+    let (p, g, m, v) = (f(0), &*f(1), f(2), f(3));
+    match (k == 5).then(|| f(4)) {
+        Some(t) => flushing_subnormals(|| match c.follow {
+            Follow::Polyak(tau) => adam_lanes(p, g, m, v, t, c, |ti, pi| *ti += tau * (pi - *ti)),
+            Follow::Copy => adam_lanes(p, g, m, v, t, c, |ti, pi| *ti = pi),
+            Follow::Keep => adam_lanes(p, g, m, v, t, c, |_, _| {}),
+        }),
+        None => flushing_subnormals(|| adam_alone(p, g, m, v, c)),
+    }
     Ok(())
 }
 
@@ -238,8 +265,19 @@ fn adam_lanes(
     }
 }
 
+/// [`adam_lanes`] without a target.
+#[inline(never)]
+fn adam_alone(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: &Coeffs) {
+    for (((pi, &gi), mi), vi) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+        *mi = *mi * c.beta1 + c.one_minus_beta1 * gi;
+        *vi = *vi * c.beta2 + c.one_minus_beta2 * gi * gi;
+        let denom = vi.sqrt() / c.sqrt_bc2 + c.eps;
+        *pi -= c.step_size * (*mi / denom);
+    }
+}
+
 /// The same update as tensor ops (CUDA, MPS).
-fn tensor_pass(p: &Tensor, g: &Tensor, t: &Tensor, m: &Tensor, v: &Tensor, c: &Coeffs) {
+fn tensor_pass(p: &Tensor, g: &Tensor, t: Option<&Tensor>, m: &Tensor, v: &Tensor, c: &Coeffs) {
     tch::no_grad(|| {
         let mi = m * f64::from(c.beta1) + g * f64::from(c.one_minus_beta1);
         let vi = v * f64::from(c.beta2) + g * f64::from(c.one_minus_beta2) * g;
@@ -248,10 +286,10 @@ fn tensor_pass(p: &Tensor, g: &Tensor, t: &Tensor, m: &Tensor, v: &Tensor, c: &C
         set(m, &mi);
         set(v, &vi);
         set(p, &pi);
-        match c.follow {
-            Follow::Polyak(tau) => set(t, &(t + (&pi - t) * f64::from(tau))),
-            Follow::Copy => set(t, &pi),
-            Follow::Keep => {}
+        match (t, &c.follow) {
+            (Some(t), Follow::Polyak(tau)) => set(t, &(t + (&pi - t) * f64::from(*tau))),
+            (Some(t), Follow::Copy) => set(t, &pi),
+            _ => {}
         }
     });
 }

@@ -29,8 +29,8 @@ use crate::replay::Batch;
 use crate::{Result, RlError};
 
 /// Bounds of the actor's log standard deviation: d3rlpy's `NormalPolicy` (−20, 2).
-const LOG_STD_MIN: f64 = -20.0;
-const LOG_STD_MAX: f64 = 2.0;
+pub(crate) const LOG_STD_MIN: f64 = -20.0;
+pub(crate) const LOG_STD_MAX: f64 = 2.0;
 
 /// K Q-networks over `concat(s, a)`, each with one output.
 #[derive(Debug)]
@@ -138,12 +138,7 @@ impl Actor {
         let mu = mu.unsqueeze(1).expand([b, n, d], false);
         let log_std = log_std.unsqueeze(1).expand([b, n, d], false);
         let eps = Tensor::randn([b, n, d], (mu.kind(), mu.device()));
-        let u = &mu + &eps * log_std.exp();
-        let gauss = (eps.square() * -0.5 - &log_std - 0.5 * (2.0 * std::f64::consts::PI).ln())
-            .sum_dim_intlist([-1i64].as_slice(), false, mu.kind());
-        let correction = ((-&u * 2.0).softplus() + &u - std::f64::consts::LN_2) * 2.0;
-        let log_prob = gauss + correction.sum_dim_intlist([-1i64].as_slice(), false, mu.kind());
-        (u.tanh(), log_prob)
+        squashed(&mu, &log_std, &eps)
     }
 
     /// One sample per state: `([B, d], [B])`.
@@ -151,6 +146,19 @@ impl Actor {
         let (a, lp) = self.sample(obs, 1);
         (a.squeeze_dim(1), lp.squeeze_dim(1))
     }
+}
+
+/// The reparameterised tanh-Gaussian sample `tanh(μ + ε·σ)` and its log density over the
+/// last axis (the tanh correction `−Σ log(1 − tanh(u)²) = −Σ 2·(log 2 − u − softplus(−2u))`,
+/// the stable form), for standard-normal `eps` shaped like `mu` and `log_std`: the math of
+/// [`Actor::sample`], shared with the batched actor (`batched_continuous`).
+pub(crate) fn squashed(mu: &Tensor, log_std: &Tensor, eps: &Tensor) -> (Tensor, Tensor) {
+    let u = mu + eps * log_std.exp();
+    let gauss = (eps.square() * -0.5 - log_std - 0.5 * (2.0 * std::f64::consts::PI).ln())
+        .sum_dim_intlist([-1i64].as_slice(), false, mu.kind());
+    let correction = ((-&u * 2.0).softplus() + &u - std::f64::consts::LN_2) * 2.0;
+    let log_prob = gauss + correction.sum_dim_intlist([-1i64].as_slice(), false, mu.kind());
+    (u.tanh(), log_prob)
 }
 
 /// Shapes of the continuous agents' networks.
@@ -470,11 +478,7 @@ impl CqlSamples {
             let (a_n, lp_n) = actor.sample(next_obs, n);
             let (b, d) = (a_t.size()[0], a_t.size()[2]);
             let uniform = Tensor::rand([b, n, d], (a_t.kind(), a_t.device())) * 2.0 - 1.0;
-            let lp_u = Tensor::full(
-                [b, n],
-                -(d as f64) * std::f64::consts::LN_2,
-                (a_t.kind(), a_t.device()),
-            );
+            let lp_u = Tensor::full([b, n], uniform_log_density(d), (a_t.kind(), a_t.device()));
             CqlSamples {
                 actions: Tensor::cat(&[a_t, a_n, uniform], 1),
                 log_density: Tensor::cat(&[lp_t, lp_n, lp_u], 1),
@@ -490,6 +494,11 @@ impl CqlSamples {
         let kind = lse.kind();
         (lse - q.all(obs, action)).mean_dim(1, false, kind)
     }
+}
+
+/// log density of the uniform distribution on [−1, 1]^d, R_CQL's third proposal: −d·log 2.
+pub(crate) fn uniform_log_density(d: i64) -> f64 {
+    -(d as f64) * std::f64::consts::LN_2
 }
 
 /// The deterministic CQL target `r + γ(1 − d)·min_j Q̄_j(s′, tanh μ(s′))` `[B]`, no gradient.

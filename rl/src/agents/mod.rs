@@ -5,6 +5,7 @@
 pub mod batched;
 mod batched_adam;
 pub mod batched_brac;
+pub mod batched_continuous;
 pub mod batched_pbrl;
 mod brac;
 pub mod continuous;
