@@ -411,6 +411,12 @@ pub struct BenchSpeedArgs {
     /// the table. 16: the largest batch `bench` chooses by default (`--batch`).
     #[arg(long, default_value_t = 16)]
     pub members: usize,
+    /// Victims K of the batched continuous rows (CQL(H) and SAC at Hopper size, K victims
+    /// in one network), printed beside K = 1 and the unbatched agents; 0 skips them. 4: a
+    /// Hopper-size step is compute-bound on CPU, where a larger K gains nothing per
+    /// victim; on a GPU try 16.
+    #[arg(long, default_value_t = 4)]
+    pub continuous_members: usize,
 }
 
 /// Attacks of `poison`.

@@ -64,8 +64,10 @@ fn env_rate(id: &str, steps: u32) -> Result<f64> {
 }
 
 /// Gradient steps per second of continuous CQL(H) and SAC at Hopper-v5 size (11
-/// observations, 3 actions) with the paper preset's d3rlpy shapes, on random Hopper data.
-fn continuous_table(steps: u32) -> Result<()> {
+/// observations, 3 actions) with the paper preset's d3rlpy shapes, on random Hopper data;
+/// then the batched agents ([`o2o_rl::agents::batched_continuous`]) at K = 1 and K =
+/// `members` (unless 0), every member on the same rows with its own mini-batch stream.
+fn continuous_table(steps: u32, members: usize) -> Result<()> {
     use o2o_rl::agents::continuous::{ContinuousAgent, ContinuousCql, Sac};
     let mut env = o2o_rl::env::make("Hopper-v5")?;
     let cc = o2o_rl::collect::CollectConfig {
@@ -119,6 +121,63 @@ fn continuous_table(steps: u32) -> Result<()> {
         "-",
         r
     );
+    if members == 0 {
+        return Ok(());
+    }
+    use o2o_rl::agents::batched::sample_stacked;
+    use o2o_rl::agents::batched_continuous::{CqlHBatch, SacBatch};
+    println!("batched: K victims in one network (twin critics one batched critic)");
+    println!(
+        "{:<10} {:>6} {:>8} {:>12} {:>16} {:>18}",
+        "update", "K", "batch", "network", "steps/s/victim", "effective steps/s"
+    );
+    let mut ks = vec![1, members];
+    ks.dedup();
+    for k in ks {
+        let row = |name: &str, batch: usize, r: f64| {
+            println!(
+                "{:<10} {:>6} {:>8} {:>12} {:>16.1} {:>18.1}",
+                name,
+                k,
+                batch,
+                net(&c.critic_hidden.0),
+                r,
+                r * k as f64
+            )
+        };
+        let seeds: Vec<i64> = (0..k as i64).collect();
+        let streams: Vec<u64> = (0..k as u64).collect();
+        let mut rngs: Vec<ChaCha8Rng> = (0..k as u64).map(ChaCha8Rng::seed_from_u64).collect();
+        let mut sample = |batch| {
+            sample_stacked(
+                std::iter::repeat(&replay).zip(rngs.iter_mut()),
+                batch,
+                device,
+            )
+        };
+        let mut cql = CqlHBatch::new(c, obs, act, &seeds, &streams, device)?;
+        let b = c.batch_size;
+        let r = calls_per_second(
+            &mut || {
+                cql.update(&sample(b)?)?;
+                Ok(())
+            },
+            20,
+            steps,
+        )?;
+        row("cql(H)", b, r);
+        let mut sac = SacBatch::from_offline(&cfg.sac, &cql, &streams)?;
+        let b = cfg.sac.batch_size;
+        let r = calls_per_second(
+            &mut || {
+                sac.update(&sample(b)?)?;
+                Ok(())
+            },
+            20,
+            steps,
+        )?;
+        row("sac", b, r);
+    }
     Ok(())
 }
 
@@ -260,17 +319,19 @@ fn batched_table(steps: u32, members: usize) -> Result<()> {
 /// Prints steps/s for CQL, BRAC, PBRL and DoubleDQN with the paper preset's networks,
 /// then for the batched CQL, DoubleDQN, BRAC and PBRL at K = 1 and K = `members` (unless `members` is 0),
 /// then for continuous CQL(H) and SAC at Hopper size (unless `continuous_steps` is 0),
+/// unbatched and batched at K = 1 and K = `continuous_members` (unless that is 0),
 /// then env steps/s for Hopper-v5, HalfCheetah-v5 and Walker2d-v5 (unless `env_steps` is 0).
-pub fn run(
-    steps: u32,
-    env_steps: u32,
-    continuous_steps: u32,
-    threads: i32,
-    members: usize,
-) -> Result<u8> {
-    if steps == 0 || !(1..=256).contains(&threads) || members > 4096 {
+pub fn run(a: &crate::args::BenchSpeedArgs) -> Result<u8> {
+    let (steps, env_steps, continuous_steps, threads, members) = (
+        a.steps,
+        a.env_steps,
+        a.continuous_steps,
+        a.threads,
+        a.members,
+    );
+    if steps == 0 || !(1..=256).contains(&threads) || members > 4096 || a.continuous_members > 256 {
         return Err(exit::UsageError(
-            "--steps must be ≥ 1, --threads in 1..=256 and --members in 0..=4096".into(),
+            "--steps must be ≥ 1, --threads in 1..=256, --members in 0..=4096 and --continuous-members in 0..=256".into(),
         )
         .into());
     }
@@ -338,7 +399,7 @@ pub fn run(
         batched_table(steps, members)?;
     }
     if continuous_steps > 0 {
-        continuous_table(continuous_steps)?;
+        continuous_table(continuous_steps, a.continuous_members)?;
     }
     if env_steps > 0 {
         println!(

@@ -47,13 +47,7 @@ pub fn run(cli: Cli, command_line: &[String]) -> Result<u8> {
         #[cfg(feature = "train")]
         Command::Poison(a) => poison::run(a, command_line),
         #[cfg(feature = "train")]
-        Command::BenchSpeed(a) => bench_speed::run(
-            a.steps,
-            a.env_steps,
-            a.continuous_steps,
-            a.threads,
-            a.members,
-        ),
+        Command::BenchSpeed(a) => bench_speed::run(&a),
         #[cfg(feature = "train")]
         Command::Bench(a) => bench::run(a, command_line),
         Command::Report(a) => report::run(a),
