@@ -139,8 +139,17 @@ pub fn job_cost(bench: &Bench, cells: &[Cell], job: &Job) -> u64 {
 
 /// The default cells per batch: the batched cells spread over `jobs` workers, at most
 /// [`MAX_BATCH`], and no more members than memory holds at [`MEMBER_BYTES`] each in half
-/// of the available memory.
+/// of the available memory. Continuous victims on the CPU run one per batch: their
+/// Hopper-size step is compute-bound, and `bench-speed` measured K = 4 at 15.9 effective
+/// CQL(H) steps/s against 18.0 at K = 1 (2 threads, session 18); on a GPU they batch as
+/// the discrete ones do.
 pub fn default_batch(bench: &Bench, cells: &[Cell], jobs: usize) -> usize {
+    let continuous = o2o_rl::env::EnvSpec::parse(&bench.config.env)
+        .and_then(|s| s.build())
+        .is_ok_and(|e| !matches!(e.action_space(), o2o_datasets::Space::Discrete { .. }));
+    if continuous && o2o_rl::device::default_device() == tch::Device::Cpu {
+        return 1;
+    }
     let batched = cells.iter().filter(|c| bench.batched(c)).count();
     let spread = batched.div_ceil(jobs.max(1)).clamp(1, MAX_BATCH);
     let by_memory = available_memory()

@@ -540,17 +540,17 @@ impl CqlHBatch {
     /// The unbatched agent `into` ← member `k` (its networks, α_T and α).
     pub fn member_into(&self, k: i64, into: &ContinuousCql) -> Result<()> {
         self.ac.member_into(k, into.actor_critic())?;
-        let alpha = into
-            .stores()
-            .into_iter()
-            .find(|(name, _)| *name == "alpha")
-            .and_then(|(_, vs)| vs.variables().remove("log_alpha"))
-            .ok_or_else(|| RlError::Config("the unbatched agent has no log_alpha".into()))?;
-        tch::no_grad(|| {
-            alpha
-                .shallow_clone()
-                .copy_(&self.log_alpha.narrow(0, k, 1).to_device(alpha.device()))
-        });
+        let mut alpha = log_alpha_of(into)?;
+        tch::no_grad(|| alpha.copy_(&self.log_alpha.narrow(0, k, 1).to_device(alpha.device())));
+        Ok(())
+    }
+
+    /// Member `k` ← the unbatched agent `from` (a K = 1 checkpoint loaded into it).
+    pub fn set_member(&self, k: i64, from: &ContinuousCql) -> Result<()> {
+        self.ac.set_member(k, from.actor_critic())?;
+        let alpha = log_alpha_of(from)?;
+        let mut mine = self.log_alpha.narrow(0, k, 1);
+        tch::no_grad(|| mine.copy_(&alpha.to_device(mine.device())));
         Ok(())
     }
 
@@ -629,6 +629,16 @@ impl CqlHBatch {
             })
             .collect())
     }
+}
+
+/// The unbatched CQL(H)'s log α variable (a view of its store).
+fn log_alpha_of(agent: &ContinuousCql) -> Result<Tensor> {
+    agent
+        .stores()
+        .into_iter()
+        .find(|(name, _)| *name == "alpha")
+        .and_then(|(_, vs)| vs.variables().remove("log_alpha"))
+        .ok_or_else(|| RlError::Config("the unbatched agent has no log_alpha".into()))
 }
 
 /// K SAC-v2 victims online (the [`super::continuous::Sac`] of each member, batched).

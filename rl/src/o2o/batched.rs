@@ -53,19 +53,23 @@ pub struct BatchMember<'a> {
 /// Progress after every epoch of member `k`: its row and the epochs done; `false` stops.
 pub type BatchObserver<'a> = dyn FnMut(usize, &CurveRow, u32) -> bool + 'a;
 
-/// Whether `cfg` in `spec` runs batched: discrete CQL, BRAC or PBRL → DoubleDQN outside
-/// the toy bandit (whose probes observe one agent).
+/// Whether `cfg` in `spec` runs batched: discrete CQL, BRAC or PBRL → DoubleDQN, and
+/// continuous CQL(H) → SAC (`batched_continuous.rs`), outside the toy bandits (whose
+/// probes observe one agent).
 pub fn batchable(spec: &EnvSpec, cfg: &TrainConfig) -> bool {
-    if !matches!(
-        cfg.offline.algo,
-        OfflineAlgo::Cql | OfflineAlgo::Brac | OfflineAlgo::Pbrl
-    ) || matches!(spec, EnvSpec::ToyBandit { .. })
-    {
+    if matches!(spec, EnvSpec::ToyBandit { .. }) {
         return false;
     }
-    spec.build()
-        .map(|e| matches!(e.action_space(), o2o_datasets::Space::Discrete { .. }))
-        .unwrap_or(false)
+    let Ok(env) = spec.build() else {
+        return false;
+    };
+    match env.action_space() {
+        o2o_datasets::Space::Discrete { .. } => matches!(
+            cfg.offline.algo,
+            OfflineAlgo::Cql | OfflineAlgo::Brac | OfflineAlgo::Pbrl
+        ),
+        _ => cfg.offline.algo == OfflineAlgo::Cql,
+    }
 }
 
 /// One member's state.
@@ -90,7 +94,7 @@ pub fn run_batched(
     cfg.check()?;
     if !batchable(spec, cfg) {
         return Err(RlError::Config(format!(
-            "offline.algo {} in {} does not run batched (discrete cql, brac and pbrl only)",
+            "offline.algo {} in {} does not run batched (cql, and brac and pbrl for discrete actions)",
             cfg.offline.algo,
             spec.canonical_id()
         )));
@@ -126,6 +130,9 @@ pub fn run_batched(
         return Err(RlError::Config(
             "batched members must share observation and action spaces".into(),
         ));
+    }
+    if !first.replay.is_discrete() {
+        return continuous::run(members, st, spec, cfg, observer);
     }
     let seeds: Vec<i64> = members
         .iter()
@@ -363,6 +370,8 @@ fn add(sums: &mut [MetricSum], ms: &[UpdateMetrics]) {
     sums.iter_mut().zip(ms).for_each(|(s, m)| s.add(m));
 }
 
+#[path = "batched_continuous.rs"]
+mod continuous;
 #[path = "batched_out.rs"]
 mod out;
 use out::{Acting, At, load_member, record, save_member};

@@ -278,3 +278,122 @@ fn members_started_from_offline_checkpoints_go_on_as_their_fresh_runs_did() {
     let e = run_batched(&one, &spec, &c, &mut |_, _, _| true).unwrap_err();
     assert!(e.to_string().contains("critic.safetensors"), "{e}");
 }
+
+/// Random Hopper-v5 data of seed `m` (20 episodes).
+fn hopper_data(m: u64) -> Dataset {
+    let mut env = EnvSpec::parse("Hopper-v5").unwrap().build().unwrap();
+    let cc = crate::collect::CollectConfig {
+        episodes: 20,
+        successful_only: false,
+        max_attempts: None,
+        seed: m,
+        policy: crate::policy::PolicySpec::Random,
+    };
+    crate::collect::collect(env.as_mut(), &cc, Default::default(), &mut |_| true)
+        .unwrap()
+        .dataset
+}
+
+/// A tiny CQL(H) → SAC schedule at Hopper size.
+fn hopper_cfg() -> TrainConfig {
+    let mut c = TrainConfig::preset_for(Preset::Quick, OfflineAlgo::Cql, true);
+    let cc = &mut c.offline.continuous_cql;
+    cc.critic_hidden = crate::nets::Hidden(vec![32, 32]);
+    cc.actor_hidden = crate::nets::Hidden(vec![32, 32]);
+    cc.batch_size = 32;
+    c.sac.batch_size = 32;
+    let p = &mut c.protocol;
+    (p.offline_epochs, p.offline_steps_per_epoch) = (2, 15);
+    (p.online_epochs, p.online_steps_per_epoch) = (2, 20);
+    p.eval_episodes = 2;
+    c
+}
+
+/// Hopper members `ids` (data seed m, run seed 70 + m) in one batch, member i from the
+/// offline checkpoint `from[i]` if given: their curves' bits and folders.
+fn run_hopper(
+    ids: &[u64],
+    from: &[std::path::PathBuf],
+) -> (Vec<Vec<Vec<u64>>>, Vec<tempfile::TempDir>) {
+    let spec = EnvSpec::parse("Hopper-v5").unwrap();
+    let cfg = hopper_cfg();
+    assert!(batchable(&spec, &cfg));
+    let data: Vec<Dataset> = ids.iter().map(|&m| hopper_data(m)).collect();
+    let tmp: Vec<tempfile::TempDir> = ids.iter().map(|_| tempfile::tempdir().unwrap()).collect();
+    let dirs: Vec<RunDir> = tmp
+        .iter()
+        .map(|t| RunDir::create(t.path()).unwrap())
+        .collect();
+    let rc = serde_json::json!({"test": true});
+    let members: Vec<BatchMember<'_>> = ids
+        .iter()
+        .enumerate()
+        .map(|(i, &m)| BatchMember {
+            dataset: &data[i],
+            seed: 70 + m,
+            dir: &dirs[i],
+            run_config: &rc,
+            offline_from: from.get(i).map(|p| p.as_path()),
+        })
+        .collect();
+    let out = run_batched(&members, &spec, &cfg, &mut |_, _, _| true).unwrap();
+    let bits = out
+        .iter()
+        .map(|s| {
+            s.rows
+                .iter()
+                .map(|r| {
+                    [
+                        r.eval_return_mean,
+                        r.metrics.loss,
+                        r.metrics.td_loss,
+                        r.metrics.regularizer,
+                        r.metrics.actor_loss,
+                        r.q_data_mean,
+                        r.q_all_mean,
+                    ]
+                    .iter()
+                    .map(|x| x.to_bits())
+                    .chain([r.gradient_step, r.env_steps])
+                    .collect()
+                })
+                .collect()
+        })
+        .collect();
+    (bits, tmp)
+}
+
+/// Issue 15's requirement for the continuous victims: a Hopper CQL(H) → SAC member's
+/// curve is the same alone and beside another; its checkpoints load into the unbatched
+/// agents; and a member started from its own offline checkpoint goes on online as its
+/// fresh run did (the wb × no-defense path).
+#[test]
+fn a_hopper_member_of_a_batched_run_matches_its_run_alone_bit_for_bit() {
+    let _tch = crate::tch_lock();
+    let (two, dirs) = run_hopper(&[0, 1], &[]);
+    assert_eq!(two[1].len(), 1 + 2 + 2, "epoch 0, 2 offline, 2 online rows");
+    let (one, _) = run_hopper(&[1], &[]);
+    assert_eq!(one[0], two[1], "member 1's curve moved with K");
+    assert_ne!(two[0], two[1], "members with other data and seeds differ");
+    let c = hopper_cfg();
+    let mut cql = crate::agents::continuous::ContinuousCql::new(
+        &c.offline.continuous_cql,
+        11,
+        3,
+        tch::Device::Cpu,
+    )
+    .unwrap();
+    let offline = dirs[1].path().join("checkpoints/offline");
+    super::super::load_continuous_checkpoint(&mut cql, &offline).unwrap();
+    let mut sac = crate::agents::continuous::Sac::from_offline(&c.sac, &cql).unwrap();
+    super::super::load_continuous_checkpoint(&mut sac, &dirs[1].path().join("checkpoints/online"))
+        .unwrap();
+    // From the offline checkpoint: one row at the offline end, then the same online rows.
+    let (resumed, _) = run_hopper(&[1], &[offline]);
+    assert_eq!(resumed[0].len(), 1 + 2);
+    assert_eq!(
+        resumed[0][1..],
+        two[1][3..],
+        "online rows after loading differ"
+    );
+}
