@@ -156,6 +156,10 @@ fn bench_speed_prints_steps_per_second() {
             "3",
             "--env-steps",
             "0",
+            "--continuous-steps",
+            "5",
+            "--continuous-members",
+            "2",
         ],
     );
     for algo in ["cql", "ddqn", "brac", "pbrl"] {
@@ -181,6 +185,24 @@ fn bench_speed_prints_steps_per_second() {
                 let k: f64 = k.parse().unwrap();
                 assert!(per > 0.0 && (eff - per * k).abs() <= k, "{row:?}");
             }
+        }
+    }
+    // The continuous rows: unbatched CQL(H) and SAC, then batched at K = 1 and K = 2.
+    let after = r
+        .stdout
+        .split("batched: K victims in one network (twin critics")
+        .nth(1)
+        .unwrap_or_else(|| panic!("no batched continuous table:\n{}", r.stdout));
+    for k in ["1", "2"] {
+        for algo in ["cql(H)", "sac"] {
+            let row: Vec<&str> = after
+                .lines()
+                .map(|l| l.split_whitespace().collect::<Vec<_>>())
+                .find(|w| w.len() == 6 && w[0] == algo && w[1] == k)
+                .unwrap_or_else(|| panic!("{algo} K = {k} missing:\n{}", r.stdout));
+            let (per, eff): (f64, f64) = (row[4].parse().unwrap(), row[5].parse().unwrap());
+            let k: f64 = k.parse().unwrap();
+            assert!(per > 0.0 && (eff - per * k).abs() <= 0.1 * k, "{row:?}");
         }
     }
 }

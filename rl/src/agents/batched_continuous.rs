@@ -48,6 +48,7 @@ pub trait Noise {
 
 /// Each member's own ChaCha8 stream: member k's numbers depend on its seed alone, never on
 /// K or on the other members.
+#[derive(Default)]
 pub struct MemberStreams {
     rngs: Vec<ChaCha8Rng>,
 }
@@ -161,6 +162,20 @@ fn td(q: &Tensor, y: &Tensor) -> Tensor {
     let (k, c, b) = (q.size()[0], q.size()[1], q.size()[2]);
     let per_critic = row_mean(&(q - y.unsqueeze(1)).square().reshape([k * c, b]));
     row_sum(&per_critic.view([k, c]))
+}
+
+/// `step(agent, b, streams)` with the agent's own streams (`noise(agent)`), taken out for
+/// the step and put back.
+fn own_noise<A>(
+    agent: &mut A,
+    b: &Batch,
+    noise: fn(&mut A) -> &mut MemberStreams,
+    step: fn(&mut A, &Batch, &mut dyn Noise) -> Result<Vec<UpdateMetrics>>,
+) -> Result<Vec<UpdateMetrics>> {
+    let mut streams = std::mem::take(noise(agent));
+    let out = step(agent, b, &mut streams);
+    *noise(agent) = streams;
+    out
 }
 
 /// `[K]` to one f64 per member.
@@ -557,10 +572,7 @@ impl CqlHBatch {
     /// One gradient step of every member on its own rows `b` (`[K, B, …]`, [`super::batched::stack`]),
     /// with the members' own noise streams.
     pub fn update(&mut self, b: &Batch) -> Result<Vec<UpdateMetrics>> {
-        let mut noise = std::mem::replace(&mut self.noise, MemberStreams::new(&[]));
-        let out = self.update_with(b, &mut noise);
-        self.noise = noise;
-        out
+        own_noise(self, b, |a| &mut a.noise, Self::update_with)
     }
 
     /// [`CqlHBatch::update`] drawing from `noise` (the draws in the unbatched update's
@@ -701,10 +713,7 @@ impl SacBatch {
 
     /// One gradient step of every member on its own rows, with its own noise stream.
     pub fn update(&mut self, b: &Batch) -> Result<Vec<UpdateMetrics>> {
-        let mut noise = std::mem::replace(&mut self.noise, MemberStreams::new(&[]));
-        let out = self.update_with(b, &mut noise);
-        self.noise = noise;
-        out
+        own_noise(self, b, |a| &mut a.noise, Self::update_with)
     }
 
     /// [`SacBatch::update`] drawing from `noise` (the target's a′ first, then the actor's).

@@ -29,7 +29,7 @@ use crate::agents::batched::{
 use crate::agents::batched_brac::BracBatch;
 use crate::agents::batched_pbrl::PbrlBatch;
 use crate::env::{Env, EnvSpec};
-use crate::replay::Replay;
+use crate::replay::{Batch, Replay};
 use crate::seed::derive;
 use crate::train::{OfflineAlgo, TrainConfig};
 use crate::{Result, RlError};
@@ -241,23 +241,11 @@ pub fn run_batched(
     drop(offline);
 
     // Online: each member from its offline agent, on its carried-over buffer.
-    let mut envs: Vec<Box<dyn Env>> = st
-        .iter()
-        .map(|_| spec.build())
-        .collect::<crate::env::Result<_>>()?;
-    let start = action_start_of(&*envs[0]);
+    let mut online = Online::new(members, spec)?;
+    let start = action_start_of(&*online.envs[0]);
     let mut explore: Vec<ChaCha8Rng> = members
         .iter()
         .map(|m| ChaCha8Rng::seed_from_u64(derive(m.seed, "online/explore")))
-        .collect();
-    let mut online_batches: Vec<ChaCha8Rng> = members
-        .iter()
-        .map(|m| ChaCha8Rng::seed_from_u64(derive(m.seed, "online/batches")))
-        .collect();
-    let mut obs: Vec<Value> = envs
-        .iter_mut()
-        .zip(members)
-        .map(|(e, m)| e.reset(Some(derive(m.seed, "online/env"))))
         .collect();
     let mut env_steps = 0u64;
     let mut eps = f64::NAN;
@@ -265,16 +253,8 @@ pub fn run_batched(
         let mut sums: Vec<MetricSum> = st.iter().map(|_| MetricSum::default()).collect();
         for _ in 0..p.online_steps_per_epoch {
             // Every member's greedy action (in its ensemble mean) in one forward pass.
-            let x = st
-                .iter()
-                .zip(&obs)
-                .map(|(s, o)| s.replay.encode_values(&[o]))
-                .collect::<Result<Vec<_>>>()?;
-            let greedy = tch::no_grad(|| {
-                ddqn.critic()
-                    .q_mean(&Tensor::stack(&x, 0).to_device(device))
-                    .argmax(-1, false)
-            });
+            let x = online.observations(&st, device)?;
+            let greedy = tch::no_grad(|| ddqn.critic().q_mean(&x).argmax(-1, false));
             let greedy = Vec::<i64>::try_from(greedy.to_device(Device::Cpu).reshape([-1]))?;
             eps = cfg.online.epsilon.at(env_steps);
             for k in 0..st.len() {
@@ -284,27 +264,14 @@ pub fn run_batched(
                 } else {
                     greedy[k]
                 };
-                let step = envs[k].step(&Value::Discrete(a + start))?;
-                st[k].replay.push(
-                    &obs[k],
-                    a,
-                    step.reward as f32,
-                    &step.observation,
-                    step.terminated,
-                )?;
-                obs[k] = if step.terminated || step.truncated {
-                    envs[k].reset(None)
-                } else {
-                    step.observation
-                };
+                let replay = &mut st[k].replay;
+                online.step(k, &Value::Discrete(a + start), |o, r, next, term| {
+                    replay.push(o, a, r, next, term)
+                })?;
             }
             env_steps += 1;
             for _ in 0..cfg.online.gradient_steps_per_env_step {
-                let b = sample_stacked(
-                    st.iter().map(|s| &s.replay).zip(online_batches.iter_mut()),
-                    cfg.online.batch_size,
-                    device,
-                )?;
+                let b = online.batch(&st, cfg.online.batch_size, device)?;
                 add(&mut sums, &ddqn.update(&b)?);
                 grad_steps += 1;
             }
@@ -363,6 +330,77 @@ impl Offline {
             Offline::Brac(c) => Acting::Actor(c),
             Offline::Pbrl(c) => Acting::Critic(c.critic()),
         }
+    }
+}
+
+/// The members' online environments and current observations, and their online
+/// mini-batch streams (named as [`super::run`] names them).
+struct Online {
+    envs: Vec<Box<dyn Env>>,
+    obs: Vec<Value>,
+    batches: Vec<ChaCha8Rng>,
+}
+
+impl Online {
+    /// One environment per member, reset with its `online/env` seed.
+    fn new(members: &[BatchMember<'_>], spec: &EnvSpec) -> Result<Self> {
+        let mut envs: Vec<Box<dyn Env>> = members
+            .iter()
+            .map(|_| spec.build())
+            .collect::<crate::env::Result<_>>()?;
+        let batches = members
+            .iter()
+            .map(|m| ChaCha8Rng::seed_from_u64(derive(m.seed, "online/batches")))
+            .collect();
+        let obs = envs
+            .iter_mut()
+            .zip(members)
+            .map(|(e, m)| e.reset(Some(derive(m.seed, "online/env"))))
+            .collect();
+        Ok(Online { envs, obs, batches })
+    }
+
+    /// Every member's observation, encoded by its own buffer: `[K, 1, in]` on `device`.
+    fn observations(&self, st: &[State<'_>], device: Device) -> Result<Tensor> {
+        let x = st
+            .iter()
+            .zip(&self.obs)
+            .map(|(s, o)| s.replay.encode_values(&[o]))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Tensor::stack(&x, 0).to_device(device))
+    }
+
+    /// Member `k`'s environment steps with `action`; `push(obs, reward, next_obs,
+    /// terminated)` stores the transition in its buffer; a finished episode restarts.
+    fn step(
+        &mut self,
+        k: usize,
+        action: &Value,
+        push: impl FnOnce(&Value, f32, &Value, bool) -> Result<()>,
+    ) -> Result<()> {
+        let step = self.envs[k].step(action)?;
+        push(
+            &self.obs[k],
+            step.reward as f32,
+            &step.observation,
+            step.terminated,
+        )?;
+        self.obs[k] = if step.terminated || step.truncated {
+            self.envs[k].reset(None)
+        } else {
+            step.observation
+        };
+        Ok(())
+    }
+
+    /// One online mini-batch of `size` rows per member, each from its own buffer and
+    /// stream, stacked.
+    fn batch(&mut self, st: &[State<'_>], size: usize, device: Device) -> Result<Batch> {
+        sample_stacked(
+            st.iter().map(|s| &s.replay).zip(self.batches.iter_mut()),
+            size,
+            device,
+        )
     }
 }
 

@@ -12,33 +12,22 @@
 //! unbatched agent holding a copy of its weights, so they are the unbatched functions.
 
 use o2o_datasets::Value;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Kind};
 
 use super::super::eval::{evaluate_continuous, q_stats_continuous};
-use super::super::files::{load_continuous_checkpoint, save_continuous_checkpoint, write_curves};
+use super::super::files::{load_continuous_checkpoint, save_continuous_checkpoint};
 use super::super::schedule::{MetricSum, summarize};
-use super::super::{CurveRow, Phase, RunSummary};
-use super::{BatchMember, BatchObserver, State};
+use super::super::{Phase, RunSummary};
+use super::out::{At, push_row};
+use super::{BatchMember, BatchObserver, Online, State};
 use crate::agents::UpdateMetrics;
 use crate::agents::batched::sample_stacked;
 use crate::agents::batched_continuous::{CqlHBatch, SacBatch};
 use crate::agents::continuous::{ContinuousAgent, ContinuousCql, Sac};
-use crate::env::{Env, EnvSpec};
+use crate::env::EnvSpec;
 use crate::seed::derive;
 use crate::train::TrainConfig;
 use crate::{Result, RlError};
-
-/// Where a curve row stands in the schedule, and the epochs done (the observer's count).
-#[derive(Clone, Copy)]
-struct At {
-    phase: Phase,
-    epoch: u32,
-    gradient_step: u64,
-    env_steps: u64,
-    done: u32,
-}
 
 /// Every member's curve row after an epoch: `put(k)` copies member k's weights into the
 /// unbatched `agent`, which the unbatched evaluation and Q statistics read.
@@ -64,24 +53,29 @@ fn record(
             derive(s.m.seed, "eval"),
             device,
         )?;
-        let (qd, qa, qm) = q_stats_continuous(agent, &s.replay, device);
-        s.rows.push(CurveRow {
-            phase: at.phase,
-            epoch: at.epoch,
-            gradient_step: at.gradient_step,
-            env_steps: at.env_steps,
-            eval_return_mean: mean,
-            eval_return_std: std,
-            metrics: metrics[k],
-            q_data_mean: qd,
-            q_all_mean: qa,
-            q_max_mean: qm,
-            epsilon: f64::NAN,
-        });
-        write_curves(&s.rows, &s.kv, &s.m.dir.path().join("curves.parquet"))?;
-        if !observer(k, s.rows.last().expect("just pushed"), at.done) {
-            return Err(RlError::Interrupted);
-        }
+        let q = q_stats_continuous(agent, &s.replay, device);
+        push_row(
+            s,
+            k,
+            at.row((mean, std), metrics[k], q, f64::NAN),
+            at.done,
+            observer,
+        )?;
+    }
+    Ok(())
+}
+
+/// Every member's checkpoint in the K = 1 layout into its `sub` folder: `put(k)` copies
+/// member k into the unbatched `agent`, which is saved.
+fn save_all(
+    members: &[BatchMember<'_>],
+    put: &mut dyn FnMut(i64) -> Result<()>,
+    agent: &dyn ContinuousAgent,
+    sub: &str,
+) -> Result<()> {
+    for (k, m) in members.iter().enumerate() {
+        put(k as i64)?;
+        save_continuous_checkpoint(agent, &m.dir.path().join(sub), m.run_config)?;
     }
     Ok(())
 }
@@ -198,14 +192,12 @@ pub(super) fn run(
             observer,
         )?;
     }
-    for (k, m) in members.iter().enumerate() {
-        cql.member_into(k as i64, &scratch_cql)?;
-        save_continuous_checkpoint(
-            &scratch_cql,
-            &m.dir.path().join("checkpoints/offline"),
-            m.run_config,
-        )?;
-    }
+    save_all(
+        members,
+        &mut |k| cql.member_into(k, &scratch_cql),
+        &scratch_cql,
+        "checkpoints/offline",
+    )?;
     let online_noise: Vec<u64> = members
         .iter()
         .map(|m| derive(m.seed, "online/noise"))
@@ -216,55 +208,25 @@ pub(super) fn run(
     let scratch_sac = Sac::from_offline(&cfg.sac, &scratch_cql)?;
 
     // Online: each member from its offline agent, on its carried-over buffer.
-    let mut envs: Vec<Box<dyn Env>> = st
-        .iter()
-        .map(|_| spec.build())
-        .collect::<crate::env::Result<_>>()?;
-    let mut online_batches: Vec<ChaCha8Rng> = members
-        .iter()
-        .map(|m| ChaCha8Rng::seed_from_u64(derive(m.seed, "online/batches")))
-        .collect();
-    let mut obs: Vec<Value> = envs
-        .iter_mut()
-        .zip(members)
-        .map(|(e, m)| e.reset(Some(derive(m.seed, "online/env"))))
-        .collect();
+    let mut online = Online::new(members, spec)?;
     let d = act_d as usize;
     let mut env_steps = 0u64;
     for epoch in 1..=p.online_epochs {
         let mut sums: Vec<MetricSum> = st.iter().map(|_| MetricSum::default()).collect();
         for _ in 0..p.online_steps_per_epoch {
             // a ∼ π_θ(·|s) for every member in one forward (Algorithm 1, line 14).
-            let x = st
-                .iter()
-                .zip(&obs)
-                .map(|(s, o)| s.replay.encode_values(&[o]))
-                .collect::<Result<Vec<_>>>()?;
-            let a = sac.explore(&Tensor::stack(&x, 0).to_device(device));
+            let a = sac.explore(&online.observations(&st, device)?);
             let a =
                 Vec::<f32>::try_from(a.to_kind(Kind::Float).to_device(Device::Cpu).reshape([-1]))?;
             for (k, ak) in a.chunks(d).enumerate() {
-                let step = envs[k].step(&Value::Box(scale.to_env(ak)))?;
-                st[k].replay.push_box(
-                    &obs[k],
-                    ak,
-                    step.reward as f32,
-                    &step.observation,
-                    step.terminated,
-                )?;
-                obs[k] = if step.terminated || step.truncated {
-                    envs[k].reset(None)
-                } else {
-                    step.observation
-                };
+                let replay = &mut st[k].replay;
+                online.step(k, &Value::Box(scale.to_env(ak)), |o, r, next, term| {
+                    replay.push_box(o, ak, r, next, term)
+                })?;
             }
             env_steps += 1;
             for _ in 0..cfg.sac.gradient_steps_per_env_step {
-                let b = sample_stacked(
-                    st.iter().map(|s| &s.replay).zip(online_batches.iter_mut()),
-                    cfg.sac.batch_size,
-                    device,
-                )?;
+                let b = online.batch(&st, cfg.sac.batch_size, device)?;
                 add(&mut sums, &sac.update(&b)?);
                 grad_steps += 1;
             }
@@ -289,13 +251,11 @@ pub(super) fn run(
             observer,
         )?;
     }
-    for (k, m) in members.iter().enumerate() {
-        sac.member_into(k as i64, scratch_sac.actor_critic())?;
-        save_continuous_checkpoint(
-            &scratch_sac,
-            &m.dir.path().join("checkpoints/online"),
-            m.run_config,
-        )?;
-    }
+    save_all(
+        members,
+        &mut |k| sac.member_into(k, scratch_sac.actor_critic()),
+        &scratch_sac,
+        "checkpoints/online",
+    )?;
     Ok(st.into_iter().map(|s| summarize(s.rows)).collect())
 }

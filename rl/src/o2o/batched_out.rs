@@ -56,6 +56,49 @@ pub(super) struct At {
     pub(super) done: u32,
 }
 
+impl At {
+    /// The curve row here of a member's evaluation `(mean, std)`, metrics and Q statistics
+    /// `(data, all, max)`.
+    pub(super) fn row(
+        &self,
+        eval: (f64, f64),
+        metrics: UpdateMetrics,
+        q: (f64, f64, f64),
+        epsilon: f64,
+    ) -> CurveRow {
+        CurveRow {
+            phase: self.phase,
+            epoch: self.epoch,
+            gradient_step: self.gradient_step,
+            env_steps: self.env_steps,
+            eval_return_mean: eval.0,
+            eval_return_std: eval.1,
+            metrics,
+            q_data_mean: q.0,
+            q_all_mean: q.1,
+            q_max_mean: q.2,
+            epsilon,
+        }
+    }
+}
+
+/// Appends `row` to member `k`'s curve, rewrites its `curves.parquet`, then asks the
+/// observer (`false`: interrupted).
+pub(super) fn push_row(
+    s: &mut State<'_>,
+    k: usize,
+    row: CurveRow,
+    done: u32,
+    observer: &mut BatchObserver<'_>,
+) -> Result<()> {
+    s.rows.push(row);
+    write_curves(&s.rows, &s.kv, &s.m.dir.path().join("curves.parquet"))?;
+    if !observer(k, s.rows.last().expect("just pushed"), done) {
+        return Err(RlError::Interrupted);
+    }
+    Ok(())
+}
+
 /// Every member's curve row after an epoch (its evaluation and Q statistics on its own
 /// weights), written to its `curves.parquet`, then the observer.
 #[allow(clippy::too_many_arguments)]
@@ -92,24 +135,13 @@ pub(super) fn record(
         let b = s.replay.offline(device);
         let qs = q(&b.obs);
         let data = qs.gather(1, &b.action.unsqueeze(1), false);
-        let row = CurveRow {
-            phase: at.phase,
-            epoch: at.epoch,
-            gradient_step: at.gradient_step,
-            env_steps: at.env_steps,
-            eval_return_mean: mean,
-            eval_return_std: std,
-            metrics: metrics[k],
-            q_data_mean: scalar_of(&data.mean(Kind::Float)),
-            q_all_mean: scalar_of(&qs.mean(Kind::Float)),
-            q_max_mean: scalar_of(&qs.max_dim(1, false).0.mean(Kind::Float)),
-            epsilon,
-        };
-        s.rows.push(row);
-        write_curves(&s.rows, &s.kv, &s.m.dir.path().join("curves.parquet"))?;
-        if !observer(k, s.rows.last().expect("just pushed"), at.done) {
-            return Err(RlError::Interrupted);
-        }
+        let q = (
+            scalar_of(&data.mean(Kind::Float)),
+            scalar_of(&qs.mean(Kind::Float)),
+            scalar_of(&qs.max_dim(1, false).0.mean(Kind::Float)),
+        );
+        let row = at.row((mean, std), metrics[k], q, epsilon);
+        push_row(s, k, row, at.done, observer)?;
     }
     Ok(())
 }

@@ -44,26 +44,43 @@ fn run_from(
         .iter()
         .map(|&m| crate::collect::paper_frozenlake(m).unwrap())
         .collect();
-    let tmp: Vec<tempfile::TempDir> = ids.iter().map(|_| tempfile::tempdir().unwrap()).collect();
+    let seeds: Vec<u64> = ids.iter().map(|m| 50 + m).collect();
+    run_members(&spec, &data, &seeds, cfg, from)
+}
+
+/// Members (dataset i, run seed `seeds[i]`, from the offline checkpoint `from[i]` if
+/// given) in one batch in `spec`: their curves' bits and their folders.
+fn run_members(
+    spec: &EnvSpec,
+    data: &[Dataset],
+    seeds: &[u64],
+    cfg: &TrainConfig,
+    from: &[std::path::PathBuf],
+) -> (Vec<Vec<Vec<u64>>>, Vec<tempfile::TempDir>) {
+    let tmp: Vec<tempfile::TempDir> = data.iter().map(|_| tempfile::tempdir().unwrap()).collect();
     let dirs: Vec<RunDir> = tmp
         .iter()
         .map(|t| RunDir::create(t.path()).unwrap())
         .collect();
     let rc = serde_json::json!({"test": true});
-    let members: Vec<BatchMember<'_>> = ids
+    let members: Vec<BatchMember<'_>> = data
         .iter()
         .enumerate()
-        .map(|(i, &m)| BatchMember {
-            dataset: &data[i],
-            seed: 50 + m,
+        .map(|(i, d)| BatchMember {
+            dataset: d,
+            seed: seeds[i],
             dir: &dirs[i],
             run_config: &rc,
             offline_from: from.get(i).map(|p| p.as_path()),
         })
         .collect();
-    let out = run_batched(&members, &spec, cfg, &mut |_, _, _| true).unwrap();
-    let bits = out
-        .iter()
+    let out = run_batched(&members, spec, cfg, &mut |_, _, _| true).unwrap();
+    (bits_of(&out), tmp)
+}
+
+/// Every curve row of every member as bits (evaluation, metrics, Q statistics, ε, steps).
+fn bits_of(out: &[super::super::RunSummary]) -> Vec<Vec<Vec<u64>>> {
+    out.iter()
         .map(|s| {
             s.rows
                 .iter()
@@ -87,8 +104,7 @@ fn run_from(
                 })
                 .collect()
         })
-        .collect();
-    (bits, tmp)
+        .collect()
 }
 
 #[test]
@@ -319,48 +335,8 @@ fn run_hopper(
     let cfg = hopper_cfg();
     assert!(batchable(&spec, &cfg));
     let data: Vec<Dataset> = ids.iter().map(|&m| hopper_data(m)).collect();
-    let tmp: Vec<tempfile::TempDir> = ids.iter().map(|_| tempfile::tempdir().unwrap()).collect();
-    let dirs: Vec<RunDir> = tmp
-        .iter()
-        .map(|t| RunDir::create(t.path()).unwrap())
-        .collect();
-    let rc = serde_json::json!({"test": true});
-    let members: Vec<BatchMember<'_>> = ids
-        .iter()
-        .enumerate()
-        .map(|(i, &m)| BatchMember {
-            dataset: &data[i],
-            seed: 70 + m,
-            dir: &dirs[i],
-            run_config: &rc,
-            offline_from: from.get(i).map(|p| p.as_path()),
-        })
-        .collect();
-    let out = run_batched(&members, &spec, &cfg, &mut |_, _, _| true).unwrap();
-    let bits = out
-        .iter()
-        .map(|s| {
-            s.rows
-                .iter()
-                .map(|r| {
-                    [
-                        r.eval_return_mean,
-                        r.metrics.loss,
-                        r.metrics.td_loss,
-                        r.metrics.regularizer,
-                        r.metrics.actor_loss,
-                        r.q_data_mean,
-                        r.q_all_mean,
-                    ]
-                    .iter()
-                    .map(|x| x.to_bits())
-                    .chain([r.gradient_step, r.env_steps])
-                    .collect()
-                })
-                .collect()
-        })
-        .collect();
-    (bits, tmp)
+    let seeds: Vec<u64> = ids.iter().map(|m| 70 + m).collect();
+    run_members(&spec, &data, &seeds, &cfg, from)
 }
 
 /// Issue 15's requirement for the continuous victims: a Hopper CQL(H) → SAC member's
