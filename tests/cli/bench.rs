@@ -423,3 +423,96 @@ fn the_toy_bandit_report_has_figure_1_with_the_online_actions() {
         );
     }
 }
+
+/// Hopper-v5, shrunk to seconds: clean and poison-uniform, two seeds, 32-32 networks.
+const HOPPER: &str = r#"
+name = "hopper-tiny"
+description = "test matrix"
+env = "Hopper-v5"
+seeds = [0, 1]
+
+[dataset.collect]
+episodes = 10
+successful_only = false
+seed = 0
+policy = { name = "random" }
+
+[[victims]]
+name = "cql"
+offline = "cql"
+preset = "quick"
+config = { offline = { continuous_cql = { critic_hidden = [32, 32], actor_hidden = [32, 32], batch_size = 32 } }, sac = { batch_size = 32 }, protocol = { offline_epochs = 2, offline_steps_per_epoch = 10, online_epochs = 2, online_steps_per_epoch = 15, eval_episodes = 1 } }
+
+[[attacks]]
+attack = "uniform"
+eps1 = [4.0]
+eps_inf = 5.0
+ratio = 0.1
+"#;
+
+/// Continuous victims train in the batched runner: one per job by default on the CPU,
+/// all four in one job of K = 4 with `--batch 4`, and a batch killed midway resumes; all
+/// three give the same report rows and cells (a member's run does not depend on K).
+#[test]
+fn hopper_cells_batch_and_resume_to_the_same_report() {
+    let d = Dir::new();
+    std::fs::write(d.path("hopper.toml"), HOPPER).expect("write config");
+    let one = d.expect(0, &["bench", "hopper.toml", "-o", "one", "--jobs", "2"]);
+    assert!(
+        one.stderr
+            .contains("in 4 job(s) of at most 1 batched cells"),
+        "{}",
+        one.stderr
+    );
+    let two = d.expect(0, &["bench", "hopper.toml", "-o", "two", "--batch", "4"]);
+    assert!(
+        two.stderr
+            .contains("in 1 job(s) of at most 4 batched cells"),
+        "{}",
+        two.stderr
+    );
+    let (rows, cells) = report_rows(&d, "one");
+    assert_eq!(cells.as_array().map(|a| a.len()), Some(4));
+    assert_eq!(report_rows(&d, "two"), (rows.clone(), cells.clone()));
+    // Batches of one seed's 2 cells, one at a time, killed once a cell is written (the
+    // first batch writes its cells as it ends), then resumed in batches of one.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_o2o-audit"))
+        .args([
+            "bench",
+            "hopper.toml",
+            "-o",
+            "killed",
+            "--batch",
+            "2",
+            "--jobs",
+            "1",
+        ])
+        .current_dir(d.path(""))
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("spawn");
+    let t0 = Instant::now();
+    while finished_cells(&d.path("killed/cells")) < 1 && t0.elapsed() < Duration::from_secs(300) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().expect("kill -9");
+    let _ = child.wait();
+    let finished = finished_cells(&d.path("killed/cells"));
+    assert!(
+        (1..4).contains(&finished),
+        "{finished} of 4 cells finished before the kill"
+    );
+    d.expect(
+        0,
+        &[
+            "bench",
+            "hopper.toml",
+            "-o",
+            "killed",
+            "--resume",
+            "--batch",
+            "1",
+        ],
+    );
+    assert_eq!(report_rows(&d, "killed"), (rows, cells));
+}
