@@ -75,10 +75,11 @@ pub struct BenchArgs {
     /// Continue a results folder: finished cells are skipped, the rest run.
     #[arg(long)]
     pub resume: bool,
-    /// Cells per batched job: cells of one discrete CQL, BRAC or PBRL victim train as the
-    /// K members of one batched network (K ≤ this; cells with the same defended data, victim and seed
-    /// share a member) [default: the batched cells over --jobs, at most 16 and what half
-    /// the available memory holds at 256 MiB a member].
+    /// Cells per batched job: cells of one discrete CQL, BRAC or PBRL victim, or of one
+    /// continuous CQL(H) victim, train as the K members of one batched network (K ≤ this;
+    /// cells with the same defended data, victim and seed share a member) [default: the
+    /// batched cells over --jobs, at most 16 and what half the available memory holds at
+    /// 256 MiB a member; 1 for continuous victims on the CPU].
     #[arg(long, value_name = "K")]
     pub batch: Option<usize>,
     /// Run only units I, I+N, I+2N, … (0 ≤ I < N) of the matrix (a unit: a batched
