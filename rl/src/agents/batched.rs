@@ -437,13 +437,16 @@ pub fn stream_sampler<'a>(
     move || sample_stacked(replays.iter().copied().zip(rngs.iter_mut()), batch, device)
 }
 
+/// A `[K]` tensor as one f64 per member (read on the CPU, outside the graph).
+pub(super) fn per_member(t: &Tensor) -> Result<Vec<f64>> {
+    Ok(Vec::<f64>::try_from(
+        t.detach().to_kind(Kind::Double).to_device(Device::Cpu),
+    )?)
+}
+
 /// Per-member metrics of one batched step.
 pub(super) fn metrics(loss: &CriticLoss) -> Result<Vec<UpdateMetrics>> {
-    let v = |t: &Tensor| -> Result<Vec<f64>> {
-        Ok(Vec::<f64>::try_from(
-            t.to_kind(Kind::Double).to_device(Device::Cpu),
-        )?)
-    };
+    let v = per_member;
     let total = v(&loss.total)?;
     let td = v(&loss.td)?;
     let reg = match &loss.regularizer {

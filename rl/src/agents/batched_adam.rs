@@ -257,10 +257,7 @@ fn adam_lanes(
         .zip(v.iter_mut())
         .zip(t.iter_mut());
     for ((((pi, &gi), mi), vi), ti) in it {
-        *mi = *mi * c.beta1 + c.one_minus_beta1 * gi;
-        *vi = *vi * c.beta2 + c.one_minus_beta2 * gi * gi;
-        let denom = vi.sqrt() / c.sqrt_bc2 + c.eps;
-        *pi -= c.step_size * (*mi / denom);
+        adam_element(pi, gi, mi, vi, c);
         follow(ti, *pi);
     }
 }
@@ -269,11 +266,17 @@ fn adam_lanes(
 #[inline(never)]
 fn adam_alone(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: &Coeffs) {
     for (((pi, &gi), mi), vi) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-        *mi = *mi * c.beta1 + c.one_minus_beta1 * gi;
-        *vi = *vi * c.beta2 + c.one_minus_beta2 * gi * gi;
-        let denom = vi.sqrt() / c.sqrt_bc2 + c.eps;
-        *pi -= c.step_size * (*mi / denom);
+        adam_element(pi, gi, mi, vi, c);
     }
+}
+
+/// Adam's update of one element (the module docs' three lines), shared by both loops.
+#[inline(always)]
+fn adam_element(pi: &mut f32, gi: f32, mi: &mut f32, vi: &mut f32, c: &Coeffs) {
+    *mi = *mi * c.beta1 + c.one_minus_beta1 * gi;
+    *vi = *vi * c.beta2 + c.one_minus_beta2 * gi * gi;
+    let denom = vi.sqrt() / c.sqrt_bc2 + c.eps;
+    *pi -= c.step_size * (*mi / denom);
 }
 
 /// The same update as tensor ops (CUDA, MPS).

@@ -28,6 +28,7 @@ use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor, nn};
 
 use super::UpdateMetrics;
+use super::batched::per_member;
 use super::batched_adam::{Follow, FusedAdam};
 use super::continuous::{
     ActorCritic, ContinuousAgent, ContinuousCql, ContinuousCqlConfig, ContinuousShape, LOG_STD_MAX,
@@ -176,13 +177,6 @@ fn own_noise<A>(
     let out = step(agent, b, &mut streams);
     *noise(agent) = streams;
     out
-}
-
-/// `[K]` to one f64 per member.
-fn per_member(t: &Tensor) -> Result<Vec<f64>> {
-    Ok(Vec::<f64>::try_from(
-        t.detach().to_kind(Kind::Double).to_device(Device::Cpu),
-    )?)
 }
 
 /// K members' actors, twin critics, targets and temperatures, with their optimisers (the

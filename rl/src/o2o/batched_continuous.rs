@@ -119,7 +119,7 @@ pub(super) fn run(
     let mut cql = CqlHBatch::new(c, obs_w, act_d, &torch, &noise, device)?;
     // One unbatched agent of each kind holds a member's weights for its evaluation, its
     // Q statistics and its checkpoints (and a loaded checkpoint on its way in).
-    let scratch_cql = ContinuousCql::new(c, obs_w, act_d, device)?;
+    let mut scratch_cql = ContinuousCql::new(c, obs_w, act_d, device)?;
     let mut grad_steps = 0u64;
     let mut done = 0u32;
     let nans = vec![MetricSum::default().mean(); members.len()];
@@ -131,11 +131,10 @@ pub(super) fn run(
         done: 0,
     };
     if loaded {
-        let mut into = ContinuousCql::new(c, obs_w, act_d, device)?;
         for (k, m) in members.iter().enumerate() {
             if let Some(dir) = m.offline_from {
-                load_continuous_checkpoint(&mut into, dir)?;
-                cql.set_member(k as i64, &into)?;
+                load_continuous_checkpoint(&mut scratch_cql, dir)?;
+                cql.set_member(k as i64, &scratch_cql)?;
             }
         }
         done = p.offline_epochs;
