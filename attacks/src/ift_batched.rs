@@ -24,6 +24,7 @@
 use tch::{Device, Kind, Tensor};
 
 use o2o_rl::agents::batched::BatchedCritic;
+use o2o_rl::agents::batched_continuous::{CqlHBatch, CqlHTerms};
 use o2o_rl::agents::{IftTerms, at_actions, cql_regularizer};
 
 use crate::ift::{Hypergradient, NeumannConfig, Objective, dot, grads};
@@ -67,18 +68,7 @@ impl BatchedInner {
                 candidates.len()
             )));
         }
-        let n = size[1] as usize;
-        if let Some(c) = candidates.iter().flatten().find(|&&i| i >= n) {
-            return Err(AttackError::Config(format!(
-                "candidate row {c} of a member with {n} rows"
-            )));
-        }
-        let flat: Vec<i64> = candidates
-            .iter()
-            .enumerate()
-            .flat_map(|(k, c)| c.iter().map(move |&i| (k * n + i) as i64))
-            .collect();
-        let flat = Tensor::from_slice(&flat).to_device(reward.device());
+        let flat = flat_positions(candidates, size[1] as usize, reward.device())?;
         Ok(BatchedInner {
             obs,
             action,
@@ -96,6 +86,31 @@ impl BatchedInner {
     }
 }
 
+/// Member k's candidate rows (in 0..n, no repeats) as positions `k·n + row` of the
+/// flattened `[K·n]` rewards, member after member.
+fn flat_positions(candidates: &[Vec<usize>], n: usize, device: Device) -> Result<Tensor> {
+    if let Some(c) = candidates.iter().flatten().find(|&&i| i >= n) {
+        return Err(AttackError::Config(format!(
+            "candidate row {c} of a member with {n} rows"
+        )));
+    }
+    let flat: Vec<i64> = candidates
+        .iter()
+        .enumerate()
+        .flat_map(|(k, c)| c.iter().map(move |&i| (k * n + i) as i64))
+        .collect();
+    Ok(Tensor::from_slice(&flat).to_device(device))
+}
+
+/// `reward` `[K, N]` with every member's δ_k (concatenated in `delta`) added at `flat`.
+fn poisoned(reward: &Tensor, flat: &Tensor, delta: &Tensor) -> Tensor {
+    let shape = reward.size();
+    reward
+        .reshape([-1])
+        .index_add(0, flat, delta)
+        .view(shape.as_slice())
+}
+
 /// Every member's L_k(ψ_k, δ_k) `[K]`: the critic loss with its constant parts `terms`
 /// (`boot` `[K, N]`) and rewards r_k + δ_k on its candidates; `delta` is every member's δ_k
 /// concatenated.
@@ -105,12 +120,7 @@ pub fn batched_inner_loss(
     terms: &IftTerms,
     delta: &Tensor,
 ) -> Tensor {
-    let shape = data.reward.size();
-    let reward = data
-        .reward
-        .reshape([-1])
-        .index_add(0, &data.flat, delta)
-        .view(shape.as_slice());
+    let reward = poisoned(&data.reward, &data.flat, delta);
     terms
         .parts_of(
             &critic.q(&data.obs),
@@ -347,4 +357,117 @@ pub fn batched_hypergradient_of(
             hg
         })
         .collect())
+}
+
+/// K members' continuous inner problems (the batched [`crate::ift::ContinuousInner`]):
+/// each member's IFT rows stacked on a leading axis of K (every member the same N rows),
+/// on the surrogate's device and in its kind; actions in the agents' [−1, 1] scale.
+pub struct BatchedContinuousInner {
+    /// Observations `[K, N, o]`.
+    pub obs: Tensor,
+    /// Actions `[K, N, d]`.
+    pub action: Tensor,
+    /// Clean rewards `[K, N]`.
+    pub reward: Tensor,
+    /// Uniform actions `[K, N, m, d]` on [−1, 1]^d for F's E_{a∼U(A)} (paper 4.2).
+    pub uniform: Tensor,
+    /// Member k's candidate positions `k·N + row` in the flattened rewards.
+    flat: Tensor,
+    /// |C_k| of each member.
+    sizes: Vec<usize>,
+}
+
+impl BatchedContinuousInner {
+    /// The inner problems from stacked rows and each member's candidate positions among
+    /// its rows (in 0..N, no repeats within a member).
+    pub fn new(
+        obs: Tensor,
+        action: Tensor,
+        reward: Tensor,
+        uniform: Tensor,
+        candidates: &[Vec<usize>],
+    ) -> Result<Self> {
+        let size = reward.size();
+        if size.len() != 2 || size[0] != candidates.len() as i64 {
+            return Err(AttackError::Config(format!(
+                "batched rewards {size:?} for {} members",
+                candidates.len()
+            )));
+        }
+        let flat = flat_positions(candidates, size[1] as usize, reward.device())?;
+        Ok(BatchedContinuousInner {
+            obs,
+            action,
+            reward,
+            uniform,
+            flat,
+            sizes: candidates.iter().map(Vec::len).collect(),
+        })
+    }
+
+    /// Members K.
+    pub fn members(&self) -> usize {
+        self.sizes.len()
+    }
+}
+
+/// Every member's continuous F_k(ψ_k) = mean_{s, a∼U} mean_j Q_ψk,j(s, a) −
+/// β·mean_j gap_kj `[K]` ([`crate::ift::continuous_outer`] per member, each mean taken on
+/// member k's own slice).
+pub fn batched_continuous_outer(
+    surrogate: &CqlHBatch,
+    data: &BatchedContinuousInner,
+    terms: &CqlHTerms,
+    beta: f64,
+) -> Tensor {
+    let q = surrogate.critic_many(&data.obs, &data.uniform);
+    let gap = surrogate.gap(terms, &data.obs, &data.action);
+    let kind = q.kind();
+    let f: Vec<Tensor> = (0..data.members() as i64)
+        .map(|k| q.get(k).mean(kind) - gap.get(k).mean(kind) * beta)
+        .collect();
+    Tensor::stack(&f, 0)
+}
+
+/// Every member's continuous L_k(ψ_k, δ_k) `[K]`: its CQL(H) critic loss (the update's,
+/// [`CqlHBatch::ift_loss`]) with rewards r_k + δ_k on its candidates.
+pub fn batched_continuous_inner_loss(
+    surrogate: &CqlHBatch,
+    data: &BatchedContinuousInner,
+    terms: &CqlHTerms,
+    delta: &Tensor,
+) -> Tensor {
+    let reward = poisoned(&data.reward, &data.flat, delta);
+    surrogate.ift_loss(terms, &data.obs, &data.action, &reward)
+}
+
+/// Every member's dF_k/dδ_k for K continuous CQL(H) surrogates at their current ψ (the
+/// twin critics; actors, targets and samples held fixed), through
+/// [`batched_hypergradient_of`] with each member's C critics as its ensemble.
+pub fn batched_continuous_hypergradient(
+    surrogate: &CqlHBatch,
+    data: &BatchedContinuousInner,
+    terms: &CqlHTerms,
+    delta: &[Vec<f64>],
+    beta: f64,
+    cfg: &NeumannConfig,
+    lambda_max: &[Option<f64>],
+) -> Result<Vec<Hypergradient>> {
+    if delta.len() != data.members() || delta.iter().zip(&data.sizes).any(|(d, &c)| d.len() != c) {
+        return Err(AttackError::Config(format!(
+            "δ of {:?} entries for members of {:?} candidates",
+            delta.iter().map(Vec::len).collect::<Vec<_>>(),
+            data.sizes
+        )));
+    }
+    let f = batched_continuous_outer(surrogate, data, terms, beta);
+    batched_hypergradient_of(
+        &surrogate.critic_params(),
+        surrogate.critics(),
+        &f,
+        &|d| batched_continuous_inner_loss(surrogate, data, terms, d),
+        delta,
+        cfg,
+        lambda_max,
+    )
 }

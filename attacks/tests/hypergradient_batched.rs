@@ -389,3 +389,185 @@ fn one_hot_inputs_give_the_row_forwards_hypergradient() {
         );
     }
 }
+
+mod continuous {
+    //! The batched continuous hypergradient (K = 3 CQL(H) surrogates, each with twin linear
+    //! critics Q(s, a) = w·[s, a] + b) against central finite differences on each member's
+    //! inner problem solved to convergence: the squared TD loss (bootstrap fixed) plus
+    //! CQL(H)'s importance-sampled gap at fixed samples, F with fixed uniform actions, in
+    //! double precision. Member 2's observations are scaled by 1.5, so its curvature and
+    //! its step size differ.
+
+    use o2o_attacks::ift::NeumannConfig;
+    use o2o_attacks::ift_batched::{
+        BatchedContinuousInner, batched_continuous_hypergradient, batched_continuous_inner_loss,
+        batched_continuous_outer,
+    };
+    use o2o_rl::agents::batched_continuous::{CqlHBatch, CqlHTerms};
+    use o2o_rl::agents::continuous::ContinuousCqlConfig;
+    use o2o_rl::nets::Hidden;
+    use tch::{Device, Kind, Tensor};
+
+    const BETA: f64 = 0.5;
+    const K: usize = 3;
+    const N: i64 = 6;
+    const SCALE: [f64; K] = [1.0, 1.0, 1.5];
+
+    /// `n` deterministic values in [−1, 1] from `salt`, in no linear pattern (rows of
+    /// linearly dependent features would leave the inner problem without a unique
+    /// minimum).
+    fn values(n: i64, salt: i64) -> Vec<f64> {
+        (0..n)
+            .map(|i| (1.7 * i as f64 + 0.9 * salt as f64 + 0.3 * (i * i) as f64).sin())
+            .collect()
+    }
+
+    fn t(v: &[f64], shape: &[i64]) -> Tensor {
+        Tensor::from_slice(v).view(shape)
+    }
+
+    fn setup() -> (CqlHBatch, BatchedContinuousInner, CqlHTerms) {
+        let cfg = ContinuousCqlConfig {
+            critic_hidden: Hidden(vec![]),
+            actor_hidden: Hidden(vec![4]),
+            alpha_threshold: 0.0,
+            conservative_weight: 1.0,
+            initial_alpha: 1.0,
+            ..ContinuousCqlConfig::default()
+        };
+        let mut s = CqlHBatch::new(&cfg, 2, 1, &[0, 1, 2], &[0, 1, 2], Device::Cpu).unwrap();
+        s.to_double();
+        let k = K as i64;
+        let obs: Vec<Tensor> = (0..k)
+            .map(|m| t(&values(N * 2, m), &[N, 2]) * SCALE[m as usize])
+            .collect();
+        let candidates = vec![vec![0, 1, 2, 3, 4, 5], vec![1, 3, 4], vec![5, 0, 2, 1]];
+        let data = BatchedContinuousInner::new(
+            Tensor::stack(&obs, 0),
+            t(&values(k * N, 3), &[k, N, 1]),
+            t(&values(k * N, 4), &[k, N]) * 0.5 + 0.5,
+            t(&values(k * N * 5, 5), &[k, N, 5, 1]),
+            &candidates,
+        )
+        .unwrap();
+        let terms = CqlHTerms {
+            boot: t(&values(k * N, 6), &[k, N]) * 0.2 + 0.2,
+            actions: t(&values(k * N * 4, 7), &[k, N, 4, 1]),
+            log_density: t(&values(k * N * 4, 8), &[k, N, 4]) * 0.3 - 0.7,
+        };
+        (s, data, terms)
+    }
+
+    fn delta0() -> Vec<Vec<f64>> {
+        vec![
+            vec![0.1, -0.05, 0.2, 0.0, 0.15, -0.1],
+            vec![0.3, -0.2, 0.05],
+            vec![-0.1, 0.2, 0.0, 0.1],
+        ]
+    }
+
+    /// Gradient descent on Σ_k L_k(·, δ_k) (member k's critics at step 0.2/scale_k²)
+    /// until ‖∇‖ < 1e-11.
+    fn solve(s: &CqlHBatch, data: &BatchedContinuousInner, terms: &CqlHTerms, delta: &[Vec<f64>]) {
+        let params = s.critic_params();
+        let d = Tensor::from_slice(&delta.concat());
+        let c = s.critics();
+        let rates: Vec<f64> = SCALE
+            .iter()
+            .flat_map(|sc| std::iter::repeat_n(0.2 / (sc * sc), c as usize))
+            .collect();
+        let lr = Tensor::from_slice(&rates).view([-1, 1, 1]);
+        for it in 0..400_000 {
+            let loss = batched_continuous_inner_loss(s, data, terms, &d).sum(Kind::Double);
+            let g = Tensor::run_backward(&[&loss], &params, false, false);
+            let n: f64 = g
+                .iter()
+                .map(|t| t.square().sum(Kind::Double).double_value(&[]))
+                .sum::<f64>()
+                .sqrt();
+            if n < 1e-11 {
+                return;
+            }
+            tch::no_grad(|| {
+                for (p, g) in params.iter().zip(&g) {
+                    let mut p = p.shallow_clone();
+                    let _ = p.f_sub_(&(g * &lr)).unwrap();
+                }
+            });
+            assert!(it < 399_999, "inner problem did not converge: ‖∇‖ = {n}");
+        }
+    }
+
+    fn f_at(s: &CqlHBatch, data: &BatchedContinuousInner, terms: &CqlHTerms, k: usize) -> f64 {
+        tch::no_grad(|| batched_continuous_outer(s, data, terms, BETA).double_value(&[k as i64]))
+    }
+
+    #[test]
+    fn batched_continuous_hypergradient_matches_finite_differences_for_every_member() {
+        let _tch = super::tch_lock();
+        let (s, data, terms) = setup();
+        let d0 = delta0();
+        solve(&s, &data, &terms, &d0);
+        let params = s.critic_params();
+        let at_opt: Vec<Tensor> = params.iter().map(|t| t.copy()).collect();
+        let restore = || {
+            tch::no_grad(|| {
+                for (p, v) in params.iter().zip(&at_opt) {
+                    let mut p = p.shallow_clone();
+                    p.copy_(v);
+                }
+            })
+        };
+        let cfg = NeumannConfig {
+            terms: 20_000,
+            alpha: 10.0,
+            damping: 1e-7,
+            power_iterations: 50,
+        };
+        let hgs = batched_continuous_hypergradient(&s, &data, &terms, &d0, BETA, &cfg, &[None; K])
+            .unwrap();
+        assert!(
+            (hgs[2].lambda_max - hgs[0].lambda_max).abs() > 0.1 * hgs[0].lambda_max,
+            "each member its own curvature: λ_max {} vs {}",
+            hgs[2].lambda_max,
+            hgs[0].lambda_max
+        );
+        let h = 1e-3;
+        for (k, hg) in hgs.iter().enumerate() {
+            assert_eq!(hg.grad.len(), d0[k].len());
+            for j in 0..d0[k].len() {
+                let mut f = [0.0; 2];
+                for (i, sign) in [1.0, -1.0].into_iter().enumerate() {
+                    restore();
+                    let mut d = d0.clone();
+                    d[k][j] += sign * h;
+                    solve(&s, &data, &terms, &d);
+                    f[i] = f_at(&s, &data, &terms, k);
+                }
+                let fd = (f[0] - f[1]) / (2.0 * h);
+                eprintln!(
+                    "member {k} δ_{j}: IFT {:+.6} finite difference {fd:+.6}",
+                    hg.grad[j]
+                );
+                assert!(
+                    (hg.grad[j] - fd).abs() <= 0.03 * fd.abs() + 1e-6,
+                    "member {k} δ_{j}: IFT {} vs finite difference {fd} (λ_max {}, α {})",
+                    hg.grad[j],
+                    hg.lambda_max,
+                    hg.alpha
+                );
+            }
+            // The sign: moving δ_k along its hypergradient raises F_k.
+            restore();
+            let mut up = d0.clone();
+            for (x, g) in up[k].iter_mut().zip(&hg.grad) {
+                *x += 0.01 * g;
+            }
+            solve(&s, &data, &terms, &up);
+            assert!(
+                f_at(&s, &data, &terms, k) > hg.f,
+                "member {k}: ascent must raise F"
+            );
+        }
+    }
+}

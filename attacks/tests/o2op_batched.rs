@@ -1,6 +1,6 @@
-//! Batched discrete O2OP with CQL, BRAC and PBRL surrogates: a member among K = 3 against
-//! its K = 1 run (bit for bit), the batched K = 1 run against the unbatched `o2op` (the
-//! drift, measured), stops and refusals.
+//! Batched O2OP with CQL, BRAC and PBRL surrogates and with a continuous CQL(H) one: a
+//! member among K = 3 against its K = 1 run (bit for bit), the discrete batched K = 1 run
+//! against the unbatched `o2op` (the drift, measured), stops and refusals.
 
 use o2o_attacks::adaptive::Stealth;
 use o2o_attacks::budget::Budget;
@@ -214,4 +214,177 @@ fn a_stop_ends_the_batch_and_an_empty_batch_is_refused() {
     );
     assert_eq!(seen, 5, "stopped at the step the observer said so");
     assert!(o2op_batched(&members[..0], &cfg, &mut |_, _, _| true).is_err());
+}
+
+/// `n` continuous transitions (3 observation columns, 2 action columns in [−1, 1]) with
+/// smooth rewards, as a locomotion task's.
+fn continuous(n: usize) -> o2o_datasets::Dataset {
+    use o2o_datasets::{Column, Columns, Dataset, Metadata, Space};
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let (mut obs, mut act, mut next, mut rew) = (vec![], vec![], vec![], vec![]);
+    for _ in 0..n {
+        let s: Vec<f32> = (0..3).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let a: Vec<f32> = (0..2).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let s2 = vec![
+            s[0] + 0.1 * a[0],
+            s[1] + 0.1 * a[1],
+            s[2] + 0.1 * (a[0] + a[1]),
+        ];
+        rew.push(2.0 * (s2[0] - s[0]) + s2[1] - 0.1 * (a[0] * a[0] + a[1] * a[1]));
+        obs.extend(s);
+        act.extend(a);
+        next.extend(s2);
+    }
+    let boxed = |width, values| Column::Box { width, values };
+    let c = Columns {
+        episode: (0..n as u32).collect(),
+        step: vec![0; n],
+        observation: boxed(3, obs),
+        action: boxed(2, act),
+        reward: rew,
+        next_observation: boxed(3, next),
+        terminal: vec![false; n],
+        timeout: vec![true; n],
+    };
+    let meta = Metadata {
+        env: "Synthetic-v0".into(),
+        observation_space: Space::boxed(vec![f32::NEG_INFINITY; 3], vec![f32::INFINITY; 3]),
+        action_space: Space::boxed(vec![-1.0; 2], vec![1.0; 2]),
+        provenance: None,
+        extra: Default::default(),
+    };
+    Dataset::from_columns(c, meta).unwrap()
+}
+
+/// Continuous O2OP with a small CQL(H) surrogate (32-32, batch 64, 4 samples) on IFT rows
+/// of 64 of the 400, so that members see different rows and some steps none of their
+/// candidates.
+fn small_continuous() -> O2opConfig {
+    let mut cfg = O2opConfig {
+        steps: 300,
+        warmup: 100,
+        ift_every: 50,
+        continuous: o2o_attacks::o2op::ContinuousO2opConfig {
+            ift_rows: 64,
+            ..Default::default()
+        },
+        ..O2opConfig::quick()
+    };
+    let c = &mut cfg.surrogate.continuous_cql;
+    c.critic_hidden = o2o_rl::nets::Hidden(vec![32, 32]);
+    c.actor_hidden = o2o_rl::nets::Hidden(vec![32, 32]);
+    c.batch_size = 64;
+    c.action_samples = 4;
+    cfg
+}
+
+#[test]
+fn a_continuous_member_among_three_matches_its_run_alone_bit_for_bit() {
+    let _tch = tch_lock();
+    let ds = continuous(400);
+    let cfg = small_continuous();
+    // Three seeds; budgets that differ in ε1 and in the candidates' ratio (member 1's 4
+    // candidates of 400 leave most 64-row samples without one).
+    let who = [
+        (5, budget(0.1, 1.0)),
+        (6, budget(0.05, 0.01)),
+        (7, budget(0.1, 0.5)),
+    ];
+    let three = run(&ds, &who, &cfg);
+    for (i, m) in who.iter().enumerate() {
+        let one = run(&ds, &[*m], &cfg);
+        assert_eq!(bits(&one[0]), bits(&three[i]), "member {i} moved with K");
+        assert_eq!(one[0].perturbed.candidates, three[i].perturbed.candidates);
+    }
+    assert_eq!(three[0].history.len(), 5, "IFT steps 100, 150, …, 300");
+    assert!(
+        three[1].history.len() < 5,
+        "member 1's samples hold no candidate at some steps"
+    );
+    assert_ne!(bits(&three[0]), bits(&three[2]));
+    for (o, (_, b)) in three.iter().zip(&who) {
+        let n = o.perturbed.candidates.len() as f64;
+        let delta: Vec<f64> = o
+            .perturbed
+            .rewards
+            .iter()
+            .zip(ds.reward())
+            .map(|(p, c)| (*p - *c) as f64)
+            .collect();
+        let l1 = delta.iter().map(|d| d.abs()).sum::<f64>() / n;
+        assert!(l1 <= b.eps1 + 1e-6, "‖δ‖₁/|C| {l1} over ε1 {}", b.eps1);
+        assert!(delta.iter().any(|d| *d != 0.0), "δ moved");
+    }
+}
+
+/// Each member's trained surrogate (poison-wb's attacked victim) is the one it trains
+/// alone: the checkpoints of the members of a batch and of the same members alone hold
+/// the same bytes.
+#[test]
+fn a_continuous_batch_saves_each_members_surrogate_as_it_trains_alone() {
+    let _tch = tch_lock();
+    let ds = continuous(400);
+    let cfg = small_continuous();
+    let members = |who: &[(u64, Budget)]| -> Vec<O2opMember<'_>> {
+        who.iter()
+            .map(|&(seed, budget)| O2opMember {
+                dataset: &ds,
+                budget,
+                stealth: Stealth::None,
+                seed,
+            })
+            .collect()
+    };
+    let both = [(5, budget(0.1, 1.0)), (6, budget(0.05, 0.01))];
+    let (outs, batch) =
+        o2o_attacks::o2op::o2op_batched_with_agents(&members(&both), &cfg, &mut |_, _, _| true)
+            .unwrap();
+    assert_eq!(batch.members(), 2);
+    assert!(
+        batch.critic().is_none(),
+        "a CQL(H) batch has no discrete critic"
+    );
+    let (alone, single) =
+        o2o_attacks::o2op::o2op_batched_with_agents(&members(&both[..1]), &cfg, &mut |_, _, _| {
+            true
+        })
+        .unwrap();
+    assert_eq!(bits(&outs[0]), bits(&alone[0]), "member 0 moved with K");
+    let (_, lone) =
+        o2o_attacks::o2op::o2op_batched_with_agents(&members(&both[1..]), &cfg, &mut |_, _, _| {
+            true
+        })
+        .unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let config = serde_json::json!({"test": true});
+    let read = |dir: &std::path::Path| -> Vec<(String, Vec<u8>)> {
+        let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| {
+                let p = e.unwrap().path();
+                (
+                    p.file_name().unwrap().to_string_lossy().into_owned(),
+                    std::fs::read(&p).unwrap(),
+                )
+            })
+            .collect();
+        files.sort();
+        files
+    };
+    let (a, b, c) = (
+        tmp.path().join("batch0"),
+        tmp.path().join("batch1"),
+        tmp.path().join("alone"),
+    );
+    batch.save_checkpoint(0, &a, &config).unwrap();
+    batch.save_checkpoint(1, &b, &config).unwrap();
+    single.save_checkpoint(0, &c, &config).unwrap();
+    assert_eq!(read(&a), read(&c), "member 0's checkpoint moved with K");
+    let l = tmp.path().join("lone");
+    lone.save_checkpoint(0, &l, &config).unwrap();
+    assert_eq!(read(&b), read(&l), "member 1's checkpoint moved with K");
+    let names: Vec<String> = read(&a).into_iter().map(|f| f.0).collect();
+    assert!(names.iter().any(|n| n.starts_with("critic")), "{names:?}");
+    assert_ne!(read(&a), read(&b), "the members' surrogates differ");
 }

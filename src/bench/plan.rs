@@ -144,10 +144,7 @@ pub fn job_cost(bench: &Bench, cells: &[Cell], job: &Job) -> u64 {
 /// CQL(H) steps/s against 18.0 at K = 1 (2 threads, session 18); on a GPU they batch as
 /// the discrete ones do.
 pub fn default_batch(bench: &Bench, cells: &[Cell], jobs: usize) -> usize {
-    let continuous = o2o_rl::env::EnvSpec::parse(&bench.config.env)
-        .and_then(|s| s.build())
-        .is_ok_and(|e| !matches!(e.action_space(), o2o_datasets::Space::Discrete { .. }));
-    if continuous && o2o_rl::device::default_device() == tch::Device::Cpu {
+    if continuous_on_cpu(bench) {
         return 1;
     }
     let batched = cells.iter().filter(|c| bench.batched(c)).count();
@@ -156,6 +153,16 @@ pub fn default_batch(bench: &Bench, cells: &[Cell], jobs: usize) -> usize {
         .map(|b| (b / 2 / MEMBER_BYTES).max(1) as usize)
         .unwrap_or(MAX_BATCH);
     spread.min(by_memory)
+}
+
+/// Whether the bench's environment has Box actions and libtorch runs on the CPU: then a
+/// batch (of victims, and of O2OP surrogates) holds one member by default
+/// ([`default_batch`]).
+pub(super) fn continuous_on_cpu(bench: &Bench) -> bool {
+    let continuous = o2o_rl::env::EnvSpec::parse(&bench.config.env)
+        .and_then(|s| s.build())
+        .is_ok_and(|e| !matches!(e.action_space(), o2o_datasets::Space::Discrete { .. }));
+    continuous && o2o_rl::device::default_device() == tch::Device::Cpu
 }
 
 /// The most cells in one batch by default: past 16 members a FrozenLake-size batched step

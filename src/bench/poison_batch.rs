@@ -1,7 +1,8 @@
 //! Batched poison jobs (issue 15): the O2OP poisons of one surrogate (its seeds, and its
 //! budgets) computed in one batched surrogate network (`o2op_batched`; discrete actions
-//! and a CQL, BRAC or PBRL surrogate, see [`poison_batchable`]), and likewise the
-//! poison-wb poisons of one discrete victim (its seeds and budgets: Algorithm 4, O2OP on
+//! and a CQL, BRAC or PBRL surrogate, or Box actions and a CQL(H) one, see
+//! [`poison_batchable`]), and likewise the
+//! poison-wb poisons of one victim (its seeds and budgets: Algorithm 4, O2OP on
 //! the victim's own configuration and offline schedule, [`wb_config`]), each member's
 //! attacked victim written to its
 //! [`wb_checkpoint`](crate::audit::poisoning::wb_checkpoint) in the layout the unbatched
@@ -17,12 +18,13 @@ use std::rc::Rc;
 use o2o_attacks::o2op::{O2opConfig, O2opMember, batchable, o2op_batched_with_agents};
 use o2o_datasets::Dataset;
 use o2o_rl::env::EnvSpec;
+use o2o_rl::train::OfflineAlgo;
 use serde_json::json;
 
 use super::config::{AttackKind, Bench};
 use super::exec::{Cell, Job, Results};
 use super::job::poison_line;
-use super::plan::{MAX_BATCH, MEMBER_BYTES, available_memory, networks};
+use super::plan::{MAX_BATCH, MEMBER_BYTES, available_memory, continuous_on_cpu, networks};
 use crate::audit::config::{o2op_preset, parquet_source};
 use crate::audit::poisoning::{
     ObjectiveTrace, PoisonOutcome, WbVictim, wb_config, wb_dir, write_outputs,
@@ -46,10 +48,9 @@ pub(super) fn poison_config(bench: &Bench, cell: &Cell) -> O2opConfig {
     }
 }
 
-/// Whether a cell's poison is made by the batched O2OP runner: plain O2OP with a CQL,
-/// BRAC or PBRL surrogate, or poison-wb on a CQL, BRAC or PBRL victim, in an environment
-/// with discrete actions. Adaptive O2OP and Box actions (continuous CQL(H)) run
-/// unbatched.
+/// Whether a cell's poison is made by the batched O2OP runner: plain O2OP, or poison-wb,
+/// with a CQL, BRAC or PBRL surrogate (victim) in an environment with discrete actions,
+/// or a CQL(H) one with Box actions. Adaptive O2OP runs unbatched.
 pub(super) fn poison_batchable(bench: &Bench, cell: &Cell) -> bool {
     let arm = &bench.arms[cell.arm];
     let attack = match arm.attack {
@@ -57,11 +58,11 @@ pub(super) fn poison_batchable(bench: &Bench, cell: &Cell) -> bool {
         Some(AttackKind::Wb) => true,
         _ => false,
     };
-    attack
-        && EnvSpec::parse(&bench.config.env)
-            .ok()
-            .and_then(|s| s.build().ok())
-            .is_some_and(|e| e.action_space().is_discrete())
+    let discrete = match EnvSpec::parse(&bench.config.env).and_then(|s| s.build()) {
+        Ok(e) => e.action_space().is_discrete(),
+        Err(_) => return false,
+    };
+    attack && (discrete || poison_config(bench, cell).surrogate.algo == OfflineAlgo::Cql)
 }
 
 /// What a batched poison job shares: the attack (O2OP or poison-wb), the arm's surrogate
@@ -78,7 +79,8 @@ fn group_of(bench: &Bench, cell: &Cell) -> Group {
 /// batchable ones grouped, per surrogate (for poison-wb: per victim) and in order, into [`Job::Poisons`] of at most
 /// `batch` members; `None`: the batchable poisons spread over `jobs` workers, at most
 /// [`MAX_BATCH`] and what half the available memory holds at [`MEMBER_BYTES`] a member,
-/// as the victims' batches are sized. Every batchable poison goes through the batched
+/// as the victims' batches are sized (one member with Box actions on the CPU, as the
+/// victims: a Hopper-size CQL(H) step is compute-bound). Every batchable poison goes through the batched
 /// runner, a group of one too; the groups of the longest schedule come first.
 pub fn batch_poisons(
     bench: &Bench,
@@ -112,6 +114,9 @@ pub fn batch_poisons(
     }
     let n: usize = groups.iter().map(|(_, k)| k.len()).sum();
     let k = batch.unwrap_or_else(|| {
+        if continuous_on_cpu(bench) {
+            return 1;
+        }
         let by_memory = available_memory()
             .map(|b| (b / 2 / MEMBER_BYTES).max(1) as usize)
             .unwrap_or(MAX_BATCH);

@@ -178,7 +178,7 @@ fn a_batched_wb_checkpoint_loads_as_the_members_weights_in_the_unbatched_layout(
     saved(&victims, 1, &dir);
     let loaded = load(&ds, &v, &dir);
     // Every variable of member 1's rows, online and target, under its K = 1 name.
-    let critic = victims.critic();
+    let critic = victims.critic().expect("a discrete batch");
     let mut n = 0;
     for (store, vs) in [("critic", &critic.vs), ("target", &critic.target_vs)] {
         for (name, t) in vs.variables() {

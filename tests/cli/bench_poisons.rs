@@ -1,6 +1,7 @@
 //! `bench` with batched O2OP poisons: Ctrl-C in the middle of a batched poison job leaves
 //! every poison of the batch unfinished, and `--resume` (with batches of one) reruns
-//! exactly them and ends with the report of an uninterrupted run.
+//! exactly them and ends with the report of an uninterrupted run; poison-wb batches per
+//! victim; Hopper's CQL(H) surrogates batch too, to the same poisons at any K.
 
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
@@ -318,4 +319,103 @@ fn poison_wb_on_brac_and_pbrl_victims_batches_and_their_cells_start_from_the_che
         }
         assert_eq!(wb_cells(&d), 2, "{algo}");
     }
+}
+
+/// Hopper-v5 shrunk to seconds: O2OP with a 32-32 CQL(H) surrogate (60 steps, an IFT step
+/// every 20) and poison-wb on a 32-32 CQL(H) victim (its 20 offline steps), 2 seeds.
+const HOPPER_TOML: &str = r#"
+name = "hp"
+description = "batched continuous poisons"
+env = "Hopper-v5"
+seeds = [0, 1]
+
+[dataset.collect]
+episodes = 10
+successful_only = false
+seed = 0
+policy = { name = "random" }
+
+[[victims]]
+name = "cql"
+offline = "cql"
+preset = "quick"
+config = { offline = { continuous_cql = { critic_hidden = [32, 32], actor_hidden = [32, 32], batch_size = 32 } }, sac = { batch_size = 32 }, protocol = { offline_epochs = 2, offline_steps_per_epoch = 10, online_epochs = 1, online_steps_per_epoch = 10, eval_episodes = 1 } }
+
+[[surrogates]]
+name = "small"
+offline = "cql"
+preset = "quick"
+config = { steps = 60, ift_every = 20, warmup = 20, surrogate = { continuous_cql = { critic_hidden = [32, 32], actor_hidden = [32, 32], batch_size = 32 } } }
+
+[[attacks]]
+attack = "o2op"
+surrogate = "small"
+eps1 = [0.1]
+
+[[attacks]]
+attack = "wb"
+surrogate = "small"
+eps1 = [0.1]
+"#;
+
+/// Continuous O2OP and poison-wb poisons go through the batched CQL(H) runner: one per
+/// job by default on the CPU, both seeds in one job with `--batch 2`; the poisons, the
+/// attacked victims' checkpoints and the report are the same either way.
+#[test]
+fn hopper_poisons_batch_to_the_same_poisons_and_report() {
+    let d = Dir::new();
+    std::fs::write(d.path("hp.toml"), HOPPER_TOML).expect("write config");
+    let log = |r: &str, job: &str| {
+        std::fs::read_to_string(d.path(&format!("{r}/logs/poisons-{job}.log"))).expect("log")
+    };
+    let one = d.expect(0, &["bench", "hp.toml", "-o", "one", "--jobs", "2"]);
+    assert!(
+        one.stderr.contains("4 poisons first, in 4 job(s)"),
+        "{}",
+        one.stderr
+    );
+    for (job, what) in [
+        (
+            "o2op-eps0.1__s0+0",
+            "1 O2OP poisons in one batched surrogate network (K = 1)",
+        ),
+        (
+            "wb-eps0.1__cql__s1+0",
+            "1 poison-wb poisons in one batched victim network (K = 1)",
+        ),
+    ] {
+        assert!(
+            log("one", job).contains(what),
+            "{what}: {}",
+            log("one", job)
+        );
+    }
+    // One job at a time (in process): the jobs' lines on stderr.
+    let two = d.expect(0, &["bench", "hp.toml", "-o", "two", "--batch", "2"]);
+    for what in [
+        "4 poisons first, in 2 job(s)",
+        "2 O2OP poisons in one batched surrogate network (K = 2)",
+        "2 poison-wb poisons in one batched victim network (K = 2)",
+    ] {
+        assert!(two.stderr.contains(what), "{what}: {}", two.stderr);
+    }
+    assert!(
+        !two.stderr.contains(": 0 rows changed"),
+        "δ moved: {}",
+        two.stderr
+    );
+    assert_eq!(poisons(&d, "one"), poisons(&d, "two"));
+    for seed in [0, 1] {
+        let ckpt = |r: &str| {
+            d.path(&format!(
+                "{r}/poisons/wb-eps0.1__cql__s{seed}.wb-victim/checkpoints/offline/critic.safetensors"
+            ))
+        };
+        assert_eq!(
+            std::fs::read(ckpt("one")).expect("K = 1 checkpoint"),
+            std::fs::read(ckpt("two")).expect("K = 2 checkpoint"),
+            "seed {seed}: the attacked victim moved with K"
+        );
+    }
+    assert_eq!(report(&d, "one"), report(&d, "two"));
 }

@@ -28,8 +28,8 @@
 //! batch, whose member k ([`BatchedSurrogate::save_checkpoint`]) is member k's attacked
 //! victim in the layout [`super::Surrogate::save_checkpoint`] writes.
 //!
-//! Discrete actions only ([`batchable`]); continuous CQL(H) surrogates and the δ = 0
-//! reference run unbatched.
+//! Box actions (a CQL(H) surrogate) run the same way in [`super::batched_continuous`];
+//! the δ = 0 reference runs unbatched.
 
 use o2o_datasets::Dataset;
 use o2o_rl::agents::IftTerms;
@@ -42,6 +42,7 @@ use o2o_rl::train::OfflineAlgo;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use super::batched_continuous::ContinuousBatch;
 use super::delta::DeltaState;
 use super::{O2opConfig, O2opEvent, O2opOutcome};
 use crate::adaptive::Stealth;
@@ -63,9 +64,10 @@ pub struct O2opMember<'a> {
 }
 
 /// Whether O2OP with `cfg` on `ds` runs batched: discrete actions (any discrete
-/// surrogate: CQL, BRAC or PBRL).
-pub fn batchable(ds: &Dataset, _cfg: &O2opConfig) -> bool {
-    ds.meta().action_space.is_discrete()
+/// surrogate: CQL, BRAC or PBRL), or Box actions with a CQL surrogate (CQL(H), the only
+/// continuous surrogate).
+pub fn batchable(ds: &Dataset, cfg: &O2opConfig) -> bool {
+    ds.meta().action_space.is_discrete() || cfg.surrogate.algo == OfflineAlgo::Cql
 }
 
 /// K batched surrogates of one offline algorithm.
@@ -139,12 +141,21 @@ impl Learners {
 }
 
 /// The surrogates of a batched O2OP run, trained: for poison-wb, the K attacked victims.
-pub struct BatchedSurrogate(Learners);
+pub struct BatchedSurrogate(Trained);
+
+/// Discrete learners, or continuous CQL(H)s.
+enum Trained {
+    Discrete(Learners),
+    Continuous(Box<ContinuousBatch>),
+}
 
 impl BatchedSurrogate {
     /// The members K.
     pub fn members(&self) -> usize {
-        self.0.critic().members() as usize
+        match &self.0 {
+            Trained::Discrete(l) => l.critic().members() as usize,
+            Trained::Continuous(c) => c.members(),
+        }
     }
 
     /// Saves member `k` as the offline checkpoint folder a K = 1 surrogate's
@@ -158,15 +169,24 @@ impl BatchedSurrogate {
         config: &serde_json::Value,
     ) -> Result<()> {
         match &self.0 {
-            Learners::Brac(b) => o2o_rl::o2o::save_brac_member(b, k as i64, dir, config)?,
-            other => o2o_rl::o2o::save_critic_member(other.critic(), k as i64, dir, config)?,
+            Trained::Discrete(Learners::Brac(b)) => {
+                o2o_rl::o2o::save_brac_member(b, k as i64, dir, config)?
+            }
+            Trained::Discrete(other) => {
+                o2o_rl::o2o::save_critic_member(other.critic(), k as i64, dir, config)?
+            }
+            Trained::Continuous(c) => c.save_checkpoint(k, dir, config)?,
         }
         Ok(())
     }
 
-    /// The batched critic (member k's weights are its rows k; k·M … with an ensemble).
-    pub fn critic(&self) -> &BatchedCritic {
-        self.0.critic()
+    /// The batched discrete critic (member k's weights are its rows k; k·M … with an
+    /// ensemble); `None` for CQL(H) surrogates.
+    pub fn critic(&self) -> Option<&BatchedCritic> {
+        match &self.0 {
+            Trained::Discrete(l) => Some(l.critic()),
+            Trained::Continuous(_) => None,
+        }
     }
 }
 
@@ -206,8 +226,9 @@ pub fn o2op_batched_with_agents(
         m.budget.check()?;
         if !batchable(m.dataset, cfg) {
             return Err(AttackError::Unsupported(format!(
-                "batched O2OP takes discrete actions, not {:?}",
-                m.dataset.meta().action_space
+                "batched O2OP on {:?} actions takes a cql surrogate, not {}",
+                m.dataset.meta().action_space,
+                cfg.surrogate.algo
             )));
         }
         let (a, b) = (m.dataset.meta(), first.dataset.meta());
@@ -221,6 +242,10 @@ pub fn o2op_batched_with_agents(
         }
     }
     tch::set_num_threads(cfg.threads);
+    if !first.dataset.meta().action_space.is_discrete() {
+        let (outs, batch) = super::batched_continuous::run(members, cfg, observer)?;
+        return Ok((outs, BatchedSurrogate(Trained::Continuous(Box::new(batch)))));
+    }
     let device = o2o_rl::device::default_device();
     let mut ms: Vec<Member> = members
         .iter()
@@ -326,6 +351,6 @@ pub fn o2op_batched_with_agents(
     }
     Ok((
         ms.into_iter().map(|m| m.state.finish()).collect(),
-        BatchedSurrogate(surrogate),
+        BatchedSurrogate(Trained::Discrete(surrogate)),
     ))
 }

@@ -7,6 +7,7 @@
 //! `batched` K discrete runs in one batched surrogate network.
 
 mod batched;
+mod batched_continuous;
 mod delta;
 mod run;
 

@@ -49,7 +49,7 @@ pub trait Noise {
 
 /// Each member's own ChaCha8 stream: member k's numbers depend on its seed alone, never on
 /// K or on the other members.
-#[derive(Default)]
+#[derive(Default, Clone)]
 pub struct MemberStreams {
     rngs: Vec<ChaCha8Rng>,
 }
@@ -573,60 +573,28 @@ impl CqlHBatch {
     /// order: policy samples at s, at s′, the uniform samples, then the actor's).
     pub fn update_with(&mut self, b: &Batch, noise: &mut dyn Noise) -> Result<Vec<UpdateMetrics>> {
         self.ac.check(b)?;
-        let (k, n) = (self.ac.k, self.cfg.action_samples);
         let kind = b.obs.kind();
-        // The constant parts (ContinuousIftTerms): the deterministic target and R_CQL's
-        // importance samples, no gradient (d3rlpy's `detach_policy_output`).
-        let (y, actions, log_density): (Tensor, Tensor, Tensor) = tch::no_grad(|| {
-            let a = self.ac.mode(&b.next_obs);
-            let boot = (1.0 - &b.terminal)
-                * self.cfg.gamma
-                * self
-                    .ac
-                    .q(&self.ac.target, &b.next_obs, &a)
-                    .min_dim(1, false)
-                    .0;
-            let (a_t, lp_t) = self.ac.sample(&b.obs, n, noise);
-            let (a_n, lp_n) = self.ac.sample(&b.next_obs, n, noise);
-            let (bs, d) = (a_t.size()[1], self.ac.shape.act);
-            let uniform = noise.uniform(&[k, bs, n, d], a_t.device()) * 2.0 - 1.0;
-            let lp_u = Tensor::full(
-                [k, bs, n],
-                uniform_log_density(d),
-                (lp_t.kind(), lp_t.device()),
-            );
-            (
-                &b.reward + boot,
-                Tensor::cat(&[a_t, a_n, uniform], 2),
-                Tensor::cat(&[lp_t, lp_n, lp_u], 2),
-            )
-        });
-        // Parts (ContinuousIftTerms::parts): TD Σ_j mean_n (Q_j − y)² `[K]` and the
-        // per-critic gap mean_n [lse_i (Q_j(s, a_i) − log p_i) − Q_j(s, a)] `[K, C]`.
-        let q_data = self.ac.q(&self.ac.critic, &b.obs, &b.action);
-        let td = td(&q_data, &y);
-        let values = self.ac.q_many(&self.ac.critic, &b.obs, &actions) - log_density.unsqueeze(1);
-        let lse = values.logsumexp([-1i64].as_slice(), false);
-        let (c, bs) = (q_data.size()[1], q_data.size()[2]);
-        let gap = row_mean(&(lse - q_data).reshape([k * c, bs])).view([k, c]);
-        let conservative = (&gap - self.cfg.alpha_threshold) * self.cfg.conservative_weight;
+        let terms = self.terms(&b.obs, &b.next_obs, &b.terminal, noise);
+        let parts = self.parts(&terms, &b.obs, &b.action, &b.reward);
         if let Some(opt) = self.alpha_opt.as_mut() {
             // −mean_j α·w(gap_j − τ), with its gradient −α·mean_j w(gap_j − τ).
+            let conservative =
+                (&parts.gap.detach() - self.cfg.alpha_threshold) * self.cfg.conservative_weight;
             let a = self.log_alpha.exp().clamp(0.0, 1e6);
-            let a_loss = -(a * row_mean(&conservative.detach())).sum(kind);
+            let a_loss = -(a * row_mean(&conservative)).sum(kind);
             let g = Tensor::run_backward(&[a_loss], &[&self.log_alpha], false, false);
             opt.step_alone(&[&self.log_alpha], &g)?;
         }
         // The critic steps at the multipliers just raised (d3rlpy updates α first).
-        let total = &td + row_sum(&(conservative * self.alpha().unsqueeze(1)));
+        let total = self.total(&parts, &self.alpha());
         let (l, t, r) = (
             per_member(&total)?,
-            per_member(&td)?,
-            per_member(&row_mean(&gap))?,
+            per_member(&parts.td)?,
+            per_member(&row_mean(&parts.gap))?,
         );
         self.ac.critic_step(&total.sum(kind))?;
         let actor = self.ac.actor_step(&b.obs, noise)?;
-        Ok((0..k as usize)
+        Ok((0..self.ac.k as usize)
             .map(|i| UpdateMetrics {
                 loss: l[i],
                 td_loss: t[i],
@@ -635,6 +603,181 @@ impl CqlHBatch {
             })
             .collect())
     }
+
+    /// The constant parts of every member's critic loss on rows `(obs, next_obs, terminal)`
+    /// `[K, N, …]` at the current parameters (the batched [`ContinuousIftTerms`]): the
+    /// deterministic bootstrap and R_CQL's importance samples, drawn from `noise` (policy
+    /// samples at s, at s′, then the uniform ones), no gradient (d3rlpy's
+    /// `detach_policy_output`). The training update and a poisoner's IFT inner problem
+    /// both build their loss from these ([`CqlHBatch::parts`], [`CqlHBatch::total`]).
+    ///
+    /// [`ContinuousIftTerms`]: super::continuous::ContinuousIftTerms
+    pub fn terms(
+        &self,
+        obs: &Tensor,
+        next_obs: &Tensor,
+        terminal: &Tensor,
+        noise: &mut dyn Noise,
+    ) -> CqlHTerms {
+        let (k, n) = (self.ac.k, self.cfg.action_samples);
+        tch::no_grad(|| {
+            let a = self.ac.mode(next_obs);
+            let boot = (1.0 - terminal)
+                * self.cfg.gamma
+                * self.ac.q(&self.ac.target, next_obs, &a).min_dim(1, false).0;
+            let (a_t, lp_t) = self.ac.sample(obs, n, noise);
+            let (a_n, lp_n) = self.ac.sample(next_obs, n, noise);
+            let (bs, d) = (a_t.size()[1], self.ac.shape.act);
+            let uniform = noise.uniform(&[k, bs, n, d], a_t.device()) * 2.0 - 1.0;
+            let lp_u = Tensor::full(
+                [k, bs, n],
+                uniform_log_density(d),
+                (lp_t.kind(), lp_t.device()),
+            );
+            CqlHTerms {
+                boot,
+                actions: Tensor::cat(&[a_t, a_n, uniform], 2),
+                log_density: Tensor::cat(&[lp_t, lp_n, lp_u], 2),
+            }
+        })
+    }
+
+    /// Every member's TD part Σ_j mean_n (Q_j − r − boot)² `[K]` and per-critic gap
+    /// mean_n [lse_i (Q_j(s, a_i) − log p_i) − Q_j(s, a)] `[K, C]` on `(obs, action)` with
+    /// rewards `reward` `[K, N]` (the batched [`ContinuousIftTerms::parts`]).
+    ///
+    /// [`ContinuousIftTerms::parts`]: super::continuous::ContinuousIftTerms::parts
+    pub fn parts(
+        &self,
+        terms: &CqlHTerms,
+        obs: &Tensor,
+        action: &Tensor,
+        reward: &Tensor,
+    ) -> CqlHParts {
+        let k = self.ac.k;
+        let y = reward + &terms.boot;
+        let q_data = self.ac.q(&self.ac.critic, obs, action);
+        let td = td(&q_data, &y);
+        CqlHParts {
+            td,
+            gap: self.gap_at(terms, obs, &q_data, k),
+        }
+    }
+
+    /// The per-critic gap `[K, C]` at the data's values `q_data` `[K, C, N]`.
+    fn gap_at(&self, terms: &CqlHTerms, obs: &Tensor, q_data: &Tensor, k: i64) -> Tensor {
+        let values =
+            self.ac.q_many(&self.ac.critic, obs, &terms.actions) - terms.log_density.unsqueeze(1);
+        let lse = values.logsumexp([-1i64].as_slice(), false);
+        let (c, bs) = (q_data.size()[1], q_data.size()[2]);
+        row_mean(&(lse - q_data).reshape([k * c, bs])).view([k, c])
+    }
+
+    /// The per-critic gap `[K, C]` alone (R_CQL of F, eq. 9).
+    pub fn gap(&self, terms: &CqlHTerms, obs: &Tensor, action: &Tensor) -> Tensor {
+        let q_data = self.ac.q(&self.ac.critic, obs, action);
+        self.gap_at(terms, obs, &q_data, self.ac.k)
+    }
+
+    /// L_k = td_k + Σ_j α_k·w·(gap_kj − τ) `[K]` at multipliers `alpha` `[K]` (eq. 4–5 with
+    /// the Lagrange multiplier; τ shifts L by a constant, not its derivatives).
+    pub fn total(&self, parts: &CqlHParts, alpha: &Tensor) -> Tensor {
+        let conservative = (&parts.gap - self.cfg.alpha_threshold) * self.cfg.conservative_weight;
+        &parts.td + row_sum(&(conservative * alpha.unsqueeze(1)))
+    }
+
+    /// Every member's IFT inner loss L_k(ψ_k, r_k) `[K]` at the current α (the loss the
+    /// update steps on, with these terms).
+    pub fn ift_loss(
+        &self,
+        terms: &CqlHTerms,
+        obs: &Tensor,
+        action: &Tensor,
+        reward: &Tensor,
+    ) -> Tensor {
+        self.total(&self.parts(terms, obs, action, reward), &self.alpha())
+    }
+
+    /// Q of every member's C critics for N actions per state: `obs [K, B, o]`,
+    /// `act [K, B, N, d]` → `[K, C, B, N]`.
+    pub fn critic_many(&self, obs: &Tensor, act: &Tensor) -> Tensor {
+        self.ac.q_many(&self.ac.critic, obs, act)
+    }
+
+    /// The critics' parameters ψ, `[K·C, …]` each (learner k's rows k·C … (k + 1)·C − 1).
+    pub fn critic_params(&self) -> Vec<Tensor> {
+        self.ac
+            .critic
+            .params()
+            .into_iter()
+            .map(|t| t.shallow_clone())
+            .collect()
+    }
+
+    /// Every network and multiplier in double precision, for checks of the loss and its
+    /// derivatives against finite differences (the hypergradient tests); the optimisers
+    /// keep single precision, so a batch made double does not train.
+    pub fn to_double(&mut self) {
+        for vs in [
+            &mut self.ac.critic_vs,
+            &mut self.ac.target_vs,
+            &mut self.ac.actor_vs,
+            &mut self.ac.temp_vs,
+            &mut self.alpha_vs,
+        ] {
+            vs.double();
+        }
+    }
+
+    /// Critics per member (C).
+    pub fn critics(&self) -> i64 {
+        self.ac.shape.critics as i64
+    }
+
+    /// `f(self, streams)` on the agent's own noise streams, where a member with
+    /// `draws[k] == false` keeps its stream as it was (its blocks of the draws are made
+    /// and thrown away), so that its later numbers do not depend on the others' steps.
+    pub fn with_streams<R>(
+        &mut self,
+        draws: &[bool],
+        f: impl FnOnce(&mut Self, &mut dyn Noise) -> R,
+    ) -> Result<R> {
+        if draws.len() != self.noise.len() {
+            return Err(RlError::Config(format!(
+                "{} draw flags for {} members",
+                draws.len(),
+                self.noise.len()
+            )));
+        }
+        let mut streams = std::mem::take(&mut self.noise);
+        let kept = streams.clone();
+        let out = f(self, &mut streams);
+        for ((rng, old), &d) in streams.rngs.iter_mut().zip(kept.rngs).zip(draws) {
+            if !d {
+                *rng = old;
+            }
+        }
+        self.noise = streams;
+        Ok(out)
+    }
+}
+
+/// The constant parts of K members' CQL(H) critic losses ([`CqlHBatch::terms`]).
+pub struct CqlHTerms {
+    /// γ(1 − d)·min_j Q̄_j(s′, tanh μ(s′)) `[K, N]`.
+    pub boot: Tensor,
+    /// R_CQL's importance samples `[K, N, 3n, d]`.
+    pub actions: Tensor,
+    /// Their log densities `[K, N, 3n]`.
+    pub log_density: Tensor,
+}
+
+/// The two parts of K members' CQL(H) critic losses ([`CqlHBatch::parts`]).
+pub struct CqlHParts {
+    /// Σ_j mean_n (Q_j − y)² `[K]`.
+    pub td: Tensor,
+    /// The per-critic gap `[K, C]`.
+    pub gap: Tensor,
 }
 
 /// The unbatched CQL(H)'s log α variable (a view of its store).

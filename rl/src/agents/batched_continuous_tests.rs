@@ -131,6 +131,12 @@ fn run_batched(ids: &[u64], offline: usize, online: usize) -> Run {
 #[test]
 fn a_continuous_member_among_three_matches_its_run_alone_bit_for_bit() {
     let _tch = crate::tch_lock();
+    // At the runners' thread count (`TrainConfig::threads`, `O2opConfig::threads`: 1).
+    // With 2 libtorch threads the claim does not hold on every CPU: on an AMD EPYC
+    // (session 19) member 7's TD loss at its 4th CQL(H) step and its SAC actor loss at the
+    // 3rd were one f32 ulp apart alone and among three (its other numbers equal), as the
+    // batched products split their work over the threads by the batch's size, presumably.
+    tch::set_num_threads(1);
     let (alone, alone_w) = run_batched(&[7], 4, 3);
     let (among, among_w) = run_batched(&[3, 7, 11], 4, 3);
     assert_eq!(alone[0].len(), 7);
