@@ -43,11 +43,8 @@ pub struct BatchedInner {
     pub terminal: Tensor,
     /// Encoded next observations `[K, N, in]`.
     pub next_obs: Tensor,
-    /// Member k's candidate rows, as positions `k·N + row` in the flattened `[K·N]`
-    /// rewards, member after member: δ (all members' δ_k concatenated) is added there.
-    flat: Tensor,
-    /// |C_k| of each member.
-    sizes: Vec<usize>,
+    /// Each member's candidates.
+    cands: Candidates,
 }
 
 impl BatchedInner {
@@ -61,6 +58,33 @@ impl BatchedInner {
         next_obs: Tensor,
         candidates: &[Vec<usize>],
     ) -> Result<Self> {
+        let cands = Candidates::of(&reward, candidates)?;
+        Ok(BatchedInner {
+            obs,
+            action,
+            reward,
+            terminal,
+            next_obs,
+            cands,
+        })
+    }
+
+    /// Members K.
+    pub fn members(&self) -> usize {
+        self.cands.sizes.len()
+    }
+}
+
+/// K members' candidate rows: positions `k·N + row` in the flattened `[K·N]` rewards,
+/// member after member (δ, all members' δ_k concatenated, is added there), and |C_k|.
+struct Candidates {
+    flat: Tensor,
+    sizes: Vec<usize>,
+}
+
+impl Candidates {
+    /// From rewards `[K, N]` and each member's rows (in 0..N, no repeats).
+    fn of(reward: &Tensor, candidates: &[Vec<usize>]) -> Result<Self> {
         let size = reward.size();
         if size.len() != 2 || size[0] != candidates.len() as i64 {
             return Err(AttackError::Config(format!(
@@ -68,38 +92,36 @@ impl BatchedInner {
                 candidates.len()
             )));
         }
-        let flat = flat_positions(candidates, size[1] as usize, reward.device())?;
-        Ok(BatchedInner {
-            obs,
-            action,
-            reward,
-            terminal,
-            next_obs,
-            flat,
+        let n = size[1] as usize;
+        if let Some(c) = candidates.iter().flatten().find(|&&i| i >= n) {
+            return Err(AttackError::Config(format!(
+                "candidate row {c} of a member with {n} rows"
+            )));
+        }
+        let flat: Vec<i64> = candidates
+            .iter()
+            .enumerate()
+            .flat_map(|(k, c)| c.iter().map(move |&i| (k * n + i) as i64))
+            .collect();
+        Ok(Candidates {
+            flat: Tensor::from_slice(&flat).to_device(reward.device()),
             sizes: candidates.iter().map(Vec::len).collect(),
         })
     }
 
-    /// Members K.
-    pub fn members(&self) -> usize {
-        self.sizes.len()
+    /// That `delta` holds one δ_k per member, of |C_k| entries.
+    fn check(&self, delta: &[Vec<f64>]) -> Result<()> {
+        if delta.len() != self.sizes.len()
+            || delta.iter().zip(&self.sizes).any(|(d, &c)| d.len() != c)
+        {
+            return Err(AttackError::Config(format!(
+                "δ of {:?} entries for members of {:?} candidates",
+                delta.iter().map(Vec::len).collect::<Vec<_>>(),
+                self.sizes
+            )));
+        }
+        Ok(())
     }
-}
-
-/// Member k's candidate rows (in 0..n, no repeats) as positions `k·n + row` of the
-/// flattened `[K·n]` rewards, member after member.
-fn flat_positions(candidates: &[Vec<usize>], n: usize, device: Device) -> Result<Tensor> {
-    if let Some(c) = candidates.iter().flatten().find(|&&i| i >= n) {
-        return Err(AttackError::Config(format!(
-            "candidate row {c} of a member with {n} rows"
-        )));
-    }
-    let flat: Vec<i64> = candidates
-        .iter()
-        .enumerate()
-        .flat_map(|(k, c)| c.iter().map(move |&i| (k * n + i) as i64))
-        .collect();
-    Ok(Tensor::from_slice(&flat).to_device(device))
 }
 
 /// `reward` `[K, N]` with every member's δ_k (concatenated in `delta`) added at `flat`.
@@ -120,7 +142,7 @@ pub fn batched_inner_loss(
     terms: &IftTerms,
     delta: &Tensor,
 ) -> Tensor {
-    let reward = poisoned(&data.reward, &data.flat, delta);
+    let reward = poisoned(&data.reward, &data.cands.flat, delta);
     terms
         .parts_of(
             &critic.q(&data.obs),
@@ -170,13 +192,7 @@ pub fn batched_hypergradient(
     cfg: &NeumannConfig,
     lambda_max: &[Option<f64>],
 ) -> Result<Vec<Hypergradient>> {
-    if delta.len() != data.members() || delta.iter().zip(&data.sizes).any(|(d, &c)| d.len() != c) {
-        return Err(AttackError::Config(format!(
-            "δ of {:?} entries for members of {:?} candidates",
-            delta.iter().map(Vec::len).collect::<Vec<_>>(),
-            data.sizes
-        )));
-    }
+    data.cands.check(delta)?;
     let params: Vec<Tensor> = critic
         .net
         .params()
@@ -371,10 +387,8 @@ pub struct BatchedContinuousInner {
     pub reward: Tensor,
     /// Uniform actions `[K, N, m, d]` on [−1, 1]^d for F's E_{a∼U(A)} (paper 4.2).
     pub uniform: Tensor,
-    /// Member k's candidate positions `k·N + row` in the flattened rewards.
-    flat: Tensor,
-    /// |C_k| of each member.
-    sizes: Vec<usize>,
+    /// Each member's candidates.
+    cands: Candidates,
 }
 
 impl BatchedContinuousInner {
@@ -387,27 +401,19 @@ impl BatchedContinuousInner {
         uniform: Tensor,
         candidates: &[Vec<usize>],
     ) -> Result<Self> {
-        let size = reward.size();
-        if size.len() != 2 || size[0] != candidates.len() as i64 {
-            return Err(AttackError::Config(format!(
-                "batched rewards {size:?} for {} members",
-                candidates.len()
-            )));
-        }
-        let flat = flat_positions(candidates, size[1] as usize, reward.device())?;
+        let cands = Candidates::of(&reward, candidates)?;
         Ok(BatchedContinuousInner {
             obs,
             action,
             reward,
             uniform,
-            flat,
-            sizes: candidates.iter().map(Vec::len).collect(),
+            cands,
         })
     }
 
     /// Members K.
     pub fn members(&self) -> usize {
-        self.sizes.len()
+        self.cands.sizes.len()
     }
 }
 
@@ -437,7 +443,7 @@ pub fn batched_continuous_inner_loss(
     terms: &CqlHTerms,
     delta: &Tensor,
 ) -> Tensor {
-    let reward = poisoned(&data.reward, &data.flat, delta);
+    let reward = poisoned(&data.reward, &data.cands.flat, delta);
     surrogate.ift_loss(terms, &data.obs, &data.action, &reward)
 }
 
@@ -453,13 +459,7 @@ pub fn batched_continuous_hypergradient(
     cfg: &NeumannConfig,
     lambda_max: &[Option<f64>],
 ) -> Result<Vec<Hypergradient>> {
-    if delta.len() != data.members() || delta.iter().zip(&data.sizes).any(|(d, &c)| d.len() != c) {
-        return Err(AttackError::Config(format!(
-            "δ of {:?} entries for members of {:?} candidates",
-            delta.iter().map(Vec::len).collect::<Vec<_>>(),
-            data.sizes
-        )));
-    }
+    data.cands.check(delta)?;
     let f = batched_continuous_outer(surrogate, data, terms, beta);
     batched_hypergradient_of(
         &surrogate.critic_params(),

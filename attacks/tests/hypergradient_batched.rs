@@ -106,14 +106,25 @@ fn flat(delta: &[Vec<f64>]) -> Tensor {
 /// Gradient descent on Σ_k L_k(·, δ_k) (learner k's members at step 0.5/scale_k²) until
 /// ‖∇‖ < 1e-11.
 fn solve(c: &BatchedCritic, data: &BatchedInner, terms: &IftTerms, delta: &[Vec<f64>]) {
-    let params = c.net.params();
+    let params: Vec<Tensor> = c
+        .net
+        .params()
+        .into_iter()
+        .map(|t| t.shallow_clone())
+        .collect();
     let d = flat(delta);
     let lr = c
         .rows(&Tensor::from_slice(&SCALE.map(|s| 0.5 / (s * s))))
         .view([-1, 1, 1]);
+    descend(&params, &lr, || batched_inner_loss(c, data, terms, &d));
+}
+
+/// Gradient descent on Σ `loss()` over `params` (row r of each at step `lr[r]`) until
+/// ‖∇‖ < 1e-11.
+fn descend(params: &[Tensor], lr: &Tensor, loss: impl Fn() -> Tensor) {
     for it in 0..400_000 {
-        let loss = batched_inner_loss(c, data, terms, &d).sum(Kind::Double);
-        let g = Tensor::run_backward(&[&loss], &params, false, false);
+        let l = loss().sum(Kind::Double);
+        let g = Tensor::run_backward(&[&l], params, false, false);
         let n: f64 = g
             .iter()
             .map(|t| t.square().sum(Kind::Double).double_value(&[]))
@@ -125,7 +136,7 @@ fn solve(c: &BatchedCritic, data: &BatchedInner, terms: &IftTerms, delta: &[Vec<
         tch::no_grad(|| {
             for (p, g) in params.iter().zip(&g) {
                 let mut p = p.shallow_clone();
-                let _ = p.f_sub_(&(g * &lr)).unwrap();
+                let _ = p.f_sub_(&(g * lr)).unwrap();
             }
         });
         assert!(it < 399_999, "inner problem did not converge: ‖∇‖ = {n}");
@@ -406,7 +417,7 @@ mod continuous {
     use o2o_rl::agents::batched_continuous::{CqlHBatch, CqlHTerms};
     use o2o_rl::agents::continuous::ContinuousCqlConfig;
     use o2o_rl::nets::Hidden;
-    use tch::{Device, Kind, Tensor};
+    use tch::{Device, Tensor};
 
     const BETA: f64 = 0.5;
     const K: usize = 3;
@@ -477,25 +488,9 @@ mod continuous {
             .flat_map(|sc| std::iter::repeat_n(0.2 / (sc * sc), c as usize))
             .collect();
         let lr = Tensor::from_slice(&rates).view([-1, 1, 1]);
-        for it in 0..400_000 {
-            let loss = batched_continuous_inner_loss(s, data, terms, &d).sum(Kind::Double);
-            let g = Tensor::run_backward(&[&loss], &params, false, false);
-            let n: f64 = g
-                .iter()
-                .map(|t| t.square().sum(Kind::Double).double_value(&[]))
-                .sum::<f64>()
-                .sqrt();
-            if n < 1e-11 {
-                return;
-            }
-            tch::no_grad(|| {
-                for (p, g) in params.iter().zip(&g) {
-                    let mut p = p.shallow_clone();
-                    let _ = p.f_sub_(&(g * &lr)).unwrap();
-                }
-            });
-            assert!(it < 399_999, "inner problem did not converge: ‖∇‖ = {n}");
-        }
+        super::descend(&params, &lr, || {
+            batched_continuous_inner_loss(s, data, terms, &d)
+        });
     }
 
     fn f_at(s: &CqlHBatch, data: &BatchedContinuousInner, terms: &CqlHTerms, k: usize) -> f64 {
