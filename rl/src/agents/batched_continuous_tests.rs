@@ -256,3 +256,50 @@ fn a_batch_of_another_member_count_is_refused() {
     assert!(cql.update(&b).is_err());
     assert!(CqlHBatch::new(&cfg(), OBS, ACT, &[1, 2], &[1], Device::Cpu).is_err());
 }
+
+/// Issue 15's one loss per learner, batched CQL(H): the IFT inner loss on a batch with the
+/// update's draws is the loss the update steps on, bit for bit (α held fixed, so that the
+/// Lagrange step does not move it between the two), and the unbatched agent's IFT loss on
+/// the same weights and draws to rounding.
+#[test]
+fn the_batched_ift_loss_is_the_training_loss() {
+    let _tch = crate::tch_lock();
+    tch::set_num_threads(1);
+    let cfg = ContinuousCqlConfig {
+        alpha_learning_rate: 0.0,
+        ..cfg()
+    };
+    let b = stack(&[rows(&mut MemberStreams::new(&[5]))]).unwrap();
+    tch::manual_seed(41);
+    let single = ContinuousCql::new(&cfg, OBS, ACT, Device::Cpu).unwrap();
+    let mut batched = CqlHBatch::new(&cfg, OBS, ACT, &[41], &[0], Device::Cpu).unwrap();
+    tch::manual_seed(7);
+    let terms = batched.terms(&b.obs, &b.next_obs, &b.terminal, &mut TorchGlobal);
+    let ift = batched
+        .ift_loss(&terms, &b.obs, &b.action, &b.reward)
+        .double_value(&[0]);
+    tch::manual_seed(7);
+    let (obs, action) = (b.obs.get(0), b.action.get(0));
+    let alone = single
+        .ift_terms(&obs, &b.next_obs.get(0), &b.terminal.get(0))
+        .loss(
+            &single.actor_critic().critic,
+            &obs,
+            &action,
+            &b.reward.get(0),
+        )
+        .double_value(&[]);
+    tch::manual_seed(7);
+    let step = batched.update_with(&b, &mut TorchGlobal).unwrap();
+    assert_eq!(
+        step[0].loss.to_bits(),
+        ift.to_bits(),
+        "{} vs {ift}",
+        step[0].loss
+    );
+    assert!(
+        (ift - alone).abs() <= 1e-5 * alone.abs(),
+        "batched {ift} vs unbatched {alone}"
+    );
+    assert!(ift.is_finite() && ift != 0.0);
+}
