@@ -77,9 +77,10 @@ pub struct BenchArgs {
     pub resume: bool,
     /// Cells per batched job: cells of one discrete CQL, BRAC or PBRL victim, or of one
     /// continuous CQL(H) victim, train as the K members of one batched network (K ≤ this;
-    /// cells with the same defended data, victim and seed share a member) [default: the
-    /// batched cells over --jobs, at most 16 and what half the available memory holds at
-    /// 256 MiB a member; 1 for continuous victims on the CPU].
+    /// cells with the same defended data, victim and seed share a member); the O2OP
+    /// poisons of one surrogate and the poison-wb poisons of one victim batch likewise
+    /// [default: the batched cells over --jobs, at most 16 and what half the available
+    /// memory holds at 256 MiB a member; 1 with Box actions on the CPU].
     #[arg(long, value_name = "K")]
     pub batch: Option<usize>,
     /// Run only units I, I+N, I+2N, … (0 ≤ I < N) of the matrix (a unit: a batched
