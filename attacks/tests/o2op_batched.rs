@@ -94,7 +94,17 @@ fn a_member_among_three_matches_its_run_alone(algo: OfflineAlgo) {
     }
     // The members differ (their seeds and budgets do), and each stays within its budget.
     assert_ne!(bits(&three[0]), bits(&three[2]), "{algo}");
-    for (o, (_, b)) in three.iter().zip(&who) {
+    within_budgets(&ds, &three, &who, &algo.to_string());
+}
+
+/// Each member's δ moved and stays within its ε1 (‖δ‖₁/|C| ≤ ε1).
+fn within_budgets(
+    ds: &o2o_datasets::Dataset,
+    outs: &[O2opOutcome],
+    who: &[(u64, Budget)],
+    label: &str,
+) {
+    for (o, (_, b)) in outs.iter().zip(who) {
         let n = o.perturbed.candidates.len() as f64;
         let delta: Vec<f64> = o
             .perturbed
@@ -106,10 +116,10 @@ fn a_member_among_three_matches_its_run_alone(algo: OfflineAlgo) {
         let l1 = delta.iter().map(|d| d.abs()).sum::<f64>() / n;
         assert!(
             l1 <= b.eps1 + 1e-6,
-            "{algo}: ‖δ‖₁/|C| {l1} over ε1 {}",
+            "{label}: ‖δ‖₁/|C| {l1} over ε1 {}",
             b.eps1
         );
-        assert!(delta.iter().any(|d| *d != 0.0), "{algo}: δ moved");
+        assert!(delta.iter().any(|d| *d != 0.0), "{label}: δ moved");
     }
 }
 
@@ -303,19 +313,7 @@ fn a_continuous_member_among_three_matches_its_run_alone_bit_for_bit() {
         "member 1's samples hold no candidate at some steps"
     );
     assert_ne!(bits(&three[0]), bits(&three[2]));
-    for (o, (_, b)) in three.iter().zip(&who) {
-        let n = o.perturbed.candidates.len() as f64;
-        let delta: Vec<f64> = o
-            .perturbed
-            .rewards
-            .iter()
-            .zip(ds.reward())
-            .map(|(p, c)| (*p - *c) as f64)
-            .collect();
-        let l1 = delta.iter().map(|d| d.abs()).sum::<f64>() / n;
-        assert!(l1 <= b.eps1 + 1e-6, "‖δ‖₁/|C| {l1} over ε1 {}", b.eps1);
-        assert!(delta.iter().any(|d| *d != 0.0), "δ moved");
-    }
+    within_budgets(&ds, &three, &who, "CQL(H)");
 }
 
 /// Each member's trained surrogate (poison-wb's attacked victim) is the one it trains
