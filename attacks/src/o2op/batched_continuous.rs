@@ -39,7 +39,7 @@ use crate::{AttackError, Result};
 
 /// K trained CQL(H) surrogates with what their checkpoints need.
 pub(super) struct ContinuousBatch {
-    pub(super) agents: CqlHBatch,
+    agents: CqlHBatch,
     cfg: o2o_rl::agents::continuous::ContinuousCqlConfig,
     obs: i64,
     act: i64,

@@ -165,16 +165,26 @@ fn td(q: &Tensor, y: &Tensor) -> Tensor {
     row_sum(&per_critic.view([k, c]))
 }
 
-/// `step(agent, b, streams)` with the agent's own streams (`noise(agent)`), taken out for
-/// the step and put back.
-fn own_noise<A>(
+/// `f(agent, streams)` with the agent's own streams (`noise(agent)`), taken out for the
+/// call and put back; a member with `keep[k] == true` gets its stream back as it was
+/// before the call (its blocks of the draws are made and thrown away). An empty `keep`
+/// keeps none.
+fn own_noise<A, R>(
     agent: &mut A,
-    b: &Batch,
     noise: fn(&mut A) -> &mut MemberStreams,
-    step: fn(&mut A, &Batch, &mut dyn Noise) -> Result<Vec<UpdateMetrics>>,
-) -> Result<Vec<UpdateMetrics>> {
+    keep: &[bool],
+    f: impl FnOnce(&mut A, &mut dyn Noise) -> R,
+) -> R {
     let mut streams = std::mem::take(noise(agent));
-    let out = step(agent, b, &mut streams);
+    let before = keep.contains(&true).then(|| streams.clone());
+    let out = f(agent, &mut streams);
+    if let Some(before) = before {
+        for ((rng, old), &k) in streams.rngs.iter_mut().zip(before.rngs).zip(keep) {
+            if k {
+                *rng = old;
+            }
+        }
+    }
     *noise(agent) = streams;
     out
 }
@@ -566,7 +576,7 @@ impl CqlHBatch {
     /// One gradient step of every member on its own rows `b` (`[K, B, …]`, [`super::batched::stack`]),
     /// with the members' own noise streams.
     pub fn update(&mut self, b: &Batch) -> Result<Vec<UpdateMetrics>> {
-        own_noise(self, b, |a| &mut a.noise, Self::update_with)
+        own_noise(self, |a| &mut a.noise, &[], |a, n| a.update_with(b, n))
     }
 
     /// [`CqlHBatch::update`] drawing from `noise` (the draws in the unbatched update's
@@ -576,10 +586,9 @@ impl CqlHBatch {
         let kind = b.obs.kind();
         let terms = self.terms(&b.obs, &b.next_obs, &b.terminal, noise);
         let parts = self.parts(&terms, &b.obs, &b.action, &b.reward);
+        let conservative = self.conservative(&parts.gap.detach());
         if let Some(opt) = self.alpha_opt.as_mut() {
             // −mean_j α·w(gap_j − τ), with its gradient −α·mean_j w(gap_j − τ).
-            let conservative =
-                (&parts.gap.detach() - self.cfg.alpha_threshold) * self.cfg.conservative_weight;
             let a = self.log_alpha.exp().clamp(0.0, 1e6);
             let a_loss = -(a * row_mean(&conservative)).sum(kind);
             let g = Tensor::run_backward(&[a_loss], &[&self.log_alpha], false, false);
@@ -654,18 +663,18 @@ impl CqlHBatch {
         action: &Tensor,
         reward: &Tensor,
     ) -> CqlHParts {
-        let k = self.ac.k;
         let y = reward + &terms.boot;
         let q_data = self.ac.q(&self.ac.critic, obs, action);
         let td = td(&q_data, &y);
         CqlHParts {
             td,
-            gap: self.gap_at(terms, obs, &q_data, k),
+            gap: self.gap_at(terms, obs, &q_data),
         }
     }
 
     /// The per-critic gap `[K, C]` at the data's values `q_data` `[K, C, N]`.
-    fn gap_at(&self, terms: &CqlHTerms, obs: &Tensor, q_data: &Tensor, k: i64) -> Tensor {
+    fn gap_at(&self, terms: &CqlHTerms, obs: &Tensor, q_data: &Tensor) -> Tensor {
+        let k = self.ac.k;
         let values =
             self.ac.q_many(&self.ac.critic, obs, &terms.actions) - terms.log_density.unsqueeze(1);
         let lse = values.logsumexp([-1i64].as_slice(), false);
@@ -676,14 +685,19 @@ impl CqlHBatch {
     /// The per-critic gap `[K, C]` alone (R_CQL of F, eq. 9).
     pub fn gap(&self, terms: &CqlHTerms, obs: &Tensor, action: &Tensor) -> Tensor {
         let q_data = self.ac.q(&self.ac.critic, obs, action);
-        self.gap_at(terms, obs, &q_data, self.ac.k)
+        self.gap_at(terms, obs, &q_data)
     }
 
     /// L_k = td_k + Σ_j α_k·w·(gap_kj − τ) `[K]` at multipliers `alpha` `[K]` (eq. 4–5 with
     /// the Lagrange multiplier; τ shifts L by a constant, not its derivatives).
     pub fn total(&self, parts: &CqlHParts, alpha: &Tensor) -> Tensor {
-        let conservative = (&parts.gap - self.cfg.alpha_threshold) * self.cfg.conservative_weight;
-        &parts.td + row_sum(&(conservative * alpha.unsqueeze(1)))
+        &parts.td + row_sum(&(self.conservative(&parts.gap) * alpha.unsqueeze(1)))
+    }
+
+    /// The conservative term per critic before α, `w·(gap_kj − τ)` `[K, C]` (the
+    /// Lagrange step's and the critic loss's).
+    fn conservative(&self, gap: &Tensor) -> Tensor {
+        (gap - self.cfg.alpha_threshold) * self.cfg.conservative_weight
     }
 
     /// Every member's IFT inner loss L_k(ψ_k, r_k) `[K]` at the current α (the loss the
@@ -749,16 +763,8 @@ impl CqlHBatch {
                 self.noise.len()
             )));
         }
-        let mut streams = std::mem::take(&mut self.noise);
-        let kept = streams.clone();
-        let out = f(self, &mut streams);
-        for ((rng, old), &d) in streams.rngs.iter_mut().zip(kept.rngs).zip(draws) {
-            if !d {
-                *rng = old;
-            }
-        }
-        self.noise = streams;
-        Ok(out)
+        let keep: Vec<bool> = draws.iter().map(|&d| !d).collect();
+        Ok(own_noise(self, |a| &mut a.noise, &keep, f))
     }
 }
 
@@ -850,7 +856,7 @@ impl SacBatch {
 
     /// One gradient step of every member on its own rows, with its own noise stream.
     pub fn update(&mut self, b: &Batch) -> Result<Vec<UpdateMetrics>> {
-        own_noise(self, b, |a| &mut a.noise, Self::update_with)
+        own_noise(self, |a| &mut a.noise, &[], |a, n| a.update_with(b, n))
     }
 
     /// [`SacBatch::update`] drawing from `noise` (the target's a′ first, then the actor's).
