@@ -200,7 +200,8 @@ pub fn hypergradient_of(
         .to_kind(kind)
         .to_device(device)
         .set_requires_grad(true);
-    let loss = loss_of(&d);
+    // The Hessian-vector products differentiate this graph's backward: BLAS products.
+    let loss = o2o_rl::nets::twice_differentiable(|| loss_of(&d));
     let g = grads(&loss, &params, true, true)?;
     let hvp = |v: &[Tensor]| -> Result<Vec<Tensor>> {
         let hv = grads(&dot(&g, v), &params, true, false)?;

@@ -565,4 +565,60 @@ mod continuous {
             );
         }
     }
+
+    /// Hopper-size surrogates multiply their critics' many rows through oneDNN
+    /// (`o2o_rl::nets::Gemm::OneDnn`), whose backward cannot be differentiated again: the
+    /// hypergradient builds its Hessian-vector products on BLAS products, and comes out as
+    /// the all-BLAS one to float rounding.
+    #[test]
+    fn a_onednn_surrogate_gets_the_blas_hypergradient() {
+        let _tch = super::tch_lock();
+        const M: i64 = 2;
+        const ROWS: i64 = 64;
+        const SAMPLES: i64 = 20; // 64 × 20 = 1280 rows per critic in L and F: oneDNN's
+        assert!(ROWS * SAMPLES >= o2o_rl::nets::ONEDNN_MIN_ROWS);
+        let f32 = |v: Vec<f64>, shape: &[i64]| t(&v, shape).to_kind(tch::Kind::Float);
+        let cfg = ContinuousCqlConfig {
+            critic_hidden: Hidden(vec![64, 64]),
+            actor_hidden: Hidden(vec![4]),
+            ..ContinuousCqlConfig::default()
+        };
+        let s = CqlHBatch::new(&cfg, 2, 1, &[3, 4], &[3, 4], Device::Cpu).unwrap();
+        let candidates = vec![vec![0, 5, 9, 30], vec![2, 7, 63]];
+        let data = BatchedContinuousInner::new(
+            f32(values(M * ROWS * 2, 1), &[M, ROWS, 2]),
+            f32(values(M * ROWS, 2), &[M, ROWS, 1]),
+            f32(values(M * ROWS, 3), &[M, ROWS]),
+            f32(values(M * ROWS * SAMPLES, 4), &[M, ROWS, SAMPLES, 1]),
+            &candidates,
+        )
+        .unwrap();
+        let terms = CqlHTerms {
+            boot: f32(values(M * ROWS, 5), &[M, ROWS]) * 0.2,
+            actions: f32(values(M * ROWS * SAMPLES, 6), &[M, ROWS, SAMPLES, 1]),
+            log_density: f32(values(M * ROWS * SAMPLES, 7), &[M, ROWS, SAMPLES]) * 0.3 - 0.7,
+        };
+        let delta = vec![vec![0.1, -0.2, 0.0, 0.3], vec![0.2, 0.1, -0.1]];
+        let ncfg = NeumannConfig {
+            terms: 30,
+            ..NeumannConfig::default()
+        };
+        let hg = || {
+            batched_continuous_hypergradient(&s, &data, &terms, &delta, BETA, &ncfg, &[None; 2])
+                .unwrap()
+        };
+        let q = || s.critic_many(&data.obs, &data.uniform);
+        let q_blas = o2o_rl::nets::twice_differentiable(q);
+        assert!(!q().equal(&q_blas), "F's critic values did not take oneDNN");
+        let dnn = hg();
+        let blas = o2o_rl::nets::twice_differentiable(hg);
+        for (a, b) in dnn.iter().zip(&blas) {
+            assert!((a.f - b.f).abs() <= 1e-5 * b.f.abs());
+            let scale = b.grad.iter().fold(0.0f64, |m, g| m.max(g.abs()));
+            assert!(scale > 0.0);
+            for (x, y) in a.grad.iter().zip(&b.grad) {
+                assert!((x - y).abs() <= 1e-3 * scale, "oneDNN {x} vs BLAS {y}");
+            }
+        }
+    }
 }

@@ -1,7 +1,9 @@
 //! Q-networks: MLPs built from `&nn::Path` with named sub-paths, and ensembles of them.
 
+use std::cell::Cell;
+
 use serde::{Deserialize, Serialize};
-use tch::{Kind, Tensor, nn, nn::Module};
+use tch::{Device, Kind, Tensor, nn, nn::Module};
 
 use o2o_datasets::Space;
 
@@ -32,10 +34,102 @@ impl Hidden {
     }
 }
 
+/// Which kernel multiplies a network's rows by its weights.
+///
+/// libtorch's CPU `addmm`/`baddbmm` call MKL's sgemm, which is known to take its AVX2 code
+/// on AMD processors even where they have AVX-512; oneDNN (also inside libtorch) picks its
+/// kernels by the CPU's features alone. On session 21's AMD EPYC (Zen 5, AVX-512), torch
+/// 2.13 from Python: a
+/// `[7680, 256] × [256, 256]` product ran at 77–82 GFLOP/s on one thread through
+/// `torch.mm` and at 176 through oneDNN's inner product (`torch._C._nn.mkldnn_linear`); a
+/// 14-256-256-1 ReLU MLP on 7680 rows, forward and backward of two such networks, at 101
+/// GFLOP/s through `baddbmm` against 237 through `mkldnn_linear` with the activations kept
+/// in oneDNN's layout (122 when converted back to dense after every layer), on two threads.
+/// d3rlpy's `nn.Linear` takes the MKL path. A Hopper-size CQL(H) step is compute-bound
+/// (≈ 7 GFLOP, most of it the critics on the 30 × 256 conservative samples), so the
+/// continuous agents' networks multiply through oneDNN on the CPU in f32. On Intel CPUs,
+/// where MKL has its AVX-512 code, the two are expected to be close (not measured here).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Gemm {
+    /// libtorch's `addmm`/`baddbmm`: twice differentiable, and one call for K members.
+    #[default]
+    Blas,
+    /// On the CPU, one member at a time (so that a member's values never depend on K):
+    /// oneDNN's inner product (`mkldnn_linear`) for f32 inputs of at least
+    /// [`ONEDNN_MIN_ROWS`] rows, with the activations kept in oneDNN's layout between
+    /// layers (ReLU included) and converted only at the network's input and output;
+    /// `addmm` otherwise, and inside [`twice_differentiable`] (oneDNN's backward cannot be
+    /// differentiated again). Off the CPU, as [`Gemm::Blas`].
+    OneDnn,
+}
+
+thread_local! {
+    static TWICE: Cell<u32> = const { Cell::new(0) };
+}
+
+/// Runs `f` with no network multiplying through oneDNN (see [`Gemm::OneDnn`]): for graphs
+/// that are differentiated twice (the IFT's Hessian-vector products), which oneDNN's
+/// inner-product backward does not support. Nests, and ends with `f` even if it panics.
+pub fn twice_differentiable<T>(f: impl FnOnce() -> T) -> T {
+    struct Scope;
+    impl Drop for Scope {
+        fn drop(&mut self) {
+            TWICE.with(|t| t.set(t.get().saturating_sub(1)));
+        }
+    }
+    TWICE.with(|t| t.set(t.get() + 1));
+    let _scope = Scope;
+    f()
+}
+
+/// The fewest rows per member a [`Gemm::OneDnn`] forward runs through oneDNN: at 256 rows
+/// of the 14-256-256-1 MLP on two threads MKL's `baddbmm` was faster (95 against 76
+/// GFLOP/s forward and backward), at 1024 oneDNN (122 against 75); session 21's Zen 5. So
+/// CQL(H)'s 30 × 256 conservative rows take oneDNN and SAC's 256-row batches stay on BLAS.
+/// The rule reads only shapes, so a run's kernels, and its values, do not depend on timing.
+pub const ONEDNN_MIN_ROWS: i64 = 1024;
+
+impl Gemm {
+    /// Whether a batched forward of `xs` runs member by member.
+    fn per_member(self, xs: &Tensor) -> bool {
+        self == Gemm::OneDnn && xs.device() == Device::Cpu
+    }
+
+    /// Whether a forward of `xs` takes oneDNN's products.
+    fn onednn_for(self, xs: &Tensor) -> bool {
+        let size = xs.size();
+        self == Gemm::OneDnn
+            && size.len() >= 2
+            && size[size.len() - 2] >= ONEDNN_MIN_ROWS
+            && xs.device() == Device::Cpu
+            && xs.kind() == Kind::Float
+            && TWICE.with(|t| t.get() == 0)
+            && tch::utils::has_mkldnn()
+    }
+}
+
+/// A ReLU MLP through oneDNN: `xs` `[B, in]` (f32, CPU) and each layer's nn::Linear-shaped
+/// `[out, in]` weight and `[out]` bias → `[B, out]` dense.
+fn onednn_mlp(
+    xs: &Tensor,
+    layers: impl ExactSizeIterator<Item = (Tensor, Option<Tensor>)>,
+) -> Tensor {
+    let last = layers.len().saturating_sub(1);
+    let mut h = xs.contiguous().to_mkldnn();
+    for (i, (w, b)) in layers.enumerate() {
+        h = h.mkldnn_linear(&w, b.as_ref());
+        if i < last {
+            h = h.relu();
+        }
+    }
+    h.to_dense(None, false)
+}
+
 /// A ReLU MLP: `input → hidden… → output`, linear output.
 #[derive(Debug)]
 pub struct Mlp {
     layers: Vec<nn::Linear>,
+    gemm: Gemm,
 }
 
 impl Mlp {
@@ -49,12 +143,32 @@ impl Mlp {
             .enumerate()
             .map(|(i, w)| nn::linear(p / format!("l{i}"), w[0], w[1], Default::default()))
             .collect();
-        Mlp { layers }
+        Mlp {
+            layers,
+            gemm: Gemm::Blas,
+        }
+    }
+
+    /// The same network multiplying through `gemm`.
+    pub fn with_gemm(mut self, gemm: Gemm) -> Self {
+        self.gemm = gemm;
+        self
     }
 }
 
 impl Module for Mlp {
     fn forward(&self, xs: &Tensor) -> Tensor {
+        if self.gemm.onednn_for(xs) && xs.dim() == 2 {
+            return onednn_mlp(
+                xs,
+                self.layers.iter().map(|l| {
+                    (
+                        l.ws.shallow_clone(),
+                        l.bs.as_ref().map(Tensor::shallow_clone),
+                    )
+                }),
+            );
+        }
         let last = self.layers.len() - 1;
         let mut h = xs.shallow_clone();
         for (i, l) in self.layers.iter().enumerate() {
@@ -90,6 +204,7 @@ pub struct BatchedMlp {
     input: i64,
     hidden: Hidden,
     output: i64,
+    gemm: Gemm,
 }
 
 impl BatchedMlp {
@@ -116,7 +231,14 @@ impl BatchedMlp {
             input,
             hidden: hidden.clone(),
             output,
+            gemm: Gemm::Blas,
         }
+    }
+
+    /// The same networks multiplying through `gemm`.
+    pub fn with_gemm(mut self, gemm: Gemm) -> Self {
+        self.gemm = gemm;
+        self
     }
 
     /// Members K.
@@ -164,6 +286,24 @@ impl BatchedMlp {
 
     /// Member-wise forward: `[K, B, in]` → `[K, B, out]`.
     pub fn forward(&self, xs: &Tensor) -> Tensor {
+        if self.gemm.per_member(xs) && xs.dim() == 3 {
+            let outs: Vec<Tensor> = (0..self.members)
+                .map(|k| {
+                    let x = xs.get(k);
+                    if self.gemm.onednn_for(&x) {
+                        onednn_mlp(
+                            &x,
+                            self.layers
+                                .iter()
+                                .map(|(w, b)| (w.get(k).tr(), Some(b.get(k).squeeze_dim(0)))),
+                        )
+                    } else {
+                        self.forward_member(k, &x)
+                    }
+                })
+                .collect();
+            return Tensor::stack(&outs, 0);
+        }
         let last = self.layers.len() - 1;
         let mut h = xs.shallow_clone();
         for (i, (w, b)) in self.layers.iter().enumerate() {
@@ -366,3 +506,7 @@ pub fn polyak(target: &nn::VarStore, source: &nn::VarStore, tau: f64) {
         }
     });
 }
+
+#[cfg(test)]
+#[path = "nets_tests.rs"]
+mod tests;

@@ -34,7 +34,7 @@ use super::continuous::{
     ActorCritic, ContinuousAgent, ContinuousCql, ContinuousCqlConfig, ContinuousShape, LOG_STD_MAX,
     LOG_STD_MIN, SacConfig, squashed, uniform_log_density,
 };
-use crate::nets::BatchedMlp;
+use crate::nets::{BatchedMlp, Gemm};
 use crate::replay::Batch;
 use crate::{Result, RlError};
 
@@ -228,6 +228,7 @@ impl BatchedActorCritic {
                 &shape.critic_hidden,
                 1,
             )
+            .with_gemm(Gemm::OneDnn)
         };
         let critic_vs = nn::VarStore::new(device);
         let critic = critic_net(&critic_vs);
@@ -241,7 +242,8 @@ impl BatchedActorCritic {
             shape.obs,
             &shape.actor_hidden,
             2 * shape.act,
-        );
+        )
+        .with_gemm(Gemm::OneDnn);
         let temp_vs = nn::VarStore::new(device);
         let log_temp = temp_vs.root().zeros("log_temp", &[k]);
         let (critic_lr, actor_lr, temp_lr) = rates;

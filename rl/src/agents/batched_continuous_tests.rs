@@ -10,7 +10,7 @@ use crate::nets::Hidden;
 
 const OBS: i64 = 11;
 const ACT: i64 = 3;
-const B: i64 = 16;
+const B: i64 = 32;
 
 fn cfg() -> ContinuousCqlConfig {
     ContinuousCqlConfig {
@@ -21,7 +21,9 @@ fn cfg() -> ContinuousCqlConfig {
         temp_learning_rate: 1e-3,
         alpha_learning_rate: 1e-3,
         batch_size: B as usize,
-        action_samples: 4,
+        // 32 × 3 × 11 = 1056 conservative rows per critic: oneDNN's products
+        // (`nets::ONEDNN_MIN_ROWS`), as at Hopper size.
+        action_samples: 11,
         ..ContinuousCqlConfig::default()
     }
 }
@@ -132,10 +134,17 @@ fn run_batched(ids: &[u64], offline: usize, online: usize) -> Run {
 fn a_continuous_member_among_three_matches_its_run_alone_bit_for_bit() {
     let _tch = crate::tch_lock();
     // At the runners' thread count (`TrainConfig::threads`, `O2opConfig::threads`: 1).
-    // With 2 libtorch threads the claim does not hold on every CPU: on an AMD EPYC
-    // (session 19) member 7's TD loss at its 4th CQL(H) step and its SAC actor loss at the
-    // 3rd were one f32 ulp apart alone and among three (its other numbers equal), as the
-    // batched products split their work over the threads by the batch's size, presumably.
+    // The networks run member by member on the CPU (`nets::Gemm::OneDnn`), so their
+    // products cannot see K. What can is libtorch's element-wise kernels: they run a
+    // tensor's last partial chunk of two vectors (32 f32 under AVX-512) through scalar
+    // code, and softplus's scalar code rounds otherwise than its vector code (session 21,
+    // torch 2.13 on a Zen 5: softplus of 48 values alone and as the first 48 of 96 differed
+    // in 612 of 14,400 elements; exp and tanh in none). At B = 16 a member's SAC
+    // log-density (softplus of [B, 1, 3]: 48 elements, a scalar tail at K = 1, vector
+    // lanes among more) came out one f32 ulp apart alone and among two. Per-member blocks
+    // of a multiple of 32 elements, as here (B = 32) and at paper size (B = 256), never
+    // start a tail, and neither do two threads' halves of them; session 19's 2-thread
+    // failures at B = 16 were presumably such tails at the threads' split.
     tch::set_num_threads(1);
     let (alone, alone_w) = run_batched(&[7], 4, 3);
     let (among, among_w) = run_batched(&[3, 7, 11], 4, 3);

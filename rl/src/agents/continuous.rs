@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor, nn, nn::Module, nn::OptimizerConfig};
 
 use super::{UpdateMetrics, check_common, scalar};
-use crate::nets::{Hidden, Mlp, polyak};
+use crate::nets::{Gemm, Hidden, Mlp, polyak};
 use crate::replay::Batch;
 use crate::{Result, RlError};
 
@@ -43,7 +43,9 @@ impl ContinuousQ {
     pub fn new(p: &nn::Path, obs: i64, act: i64, hidden: &Hidden, members: usize) -> Self {
         ContinuousQ {
             members: (0..members)
-                .map(|i| Mlp::new(&(p / format!("q{i}")), obs + act, hidden, 1))
+                .map(|i| {
+                    Mlp::new(&(p / format!("q{i}")), obs + act, hidden, 1).with_gemm(Gemm::OneDnn)
+                })
                 .collect(),
         }
     }
