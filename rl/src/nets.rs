@@ -89,6 +89,12 @@ pub fn twice_differentiable<T>(f: impl FnOnce() -> T) -> T {
 /// The rule reads only shapes, so a run's kernels, and its values, do not depend on timing.
 pub const ONEDNN_MIN_ROWS: i64 = 1024;
 
+/// Whether [`Gemm::OneDnn`] networks on `device` can take oneDNN's products at all (the
+/// CPU, with a libtorch built with oneDNN).
+pub fn onednn_available(device: Device) -> bool {
+    device == Device::Cpu && tch::utils::has_mkldnn()
+}
+
 impl Gemm {
     /// Whether a batched forward of `xs` runs member by member.
     fn per_member(self, xs: &Tensor) -> bool {
@@ -104,7 +110,7 @@ impl Gemm {
             && xs.device() == Device::Cpu
             && xs.kind() == Kind::Float
             && TWICE.with(|t| t.get() == 0)
-            && tch::utils::has_mkldnn()
+            && onednn_available(xs.device())
     }
 }
 

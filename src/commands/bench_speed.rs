@@ -91,6 +91,14 @@ fn continuous_table(steps: u32, members: usize) -> Result<()> {
         "Hopper-v5 size ({obs} observations, {act} actions), twin critics, {} random rows",
         ds.len()
     );
+    if o2o_rl::nets::onednn_available(device) {
+        println!(
+            "products: oneDNN's inner product where a critic runs on {} rows or more (CQL(H)'s conservative samples), libtorch's BLAS below",
+            o2o_rl::nets::ONEDNN_MIN_ROWS
+        );
+    } else {
+        println!("products: libtorch's BLAS (no oneDNN on {device:?})");
+    }
     println!(
         "{:<10} {:>8} {:>12} {:>10} {:>14}",
         "update", "batch", "network", "samples", "steps/s"

@@ -187,6 +187,14 @@ fn bench_speed_prints_steps_per_second() {
             }
         }
     }
+    // Which kernels multiply the continuous critics (oneDNN on a CPU, BLAS on a GPU).
+    assert!(
+        r.stdout.lines().any(|l| l
+            .starts_with("products: oneDNN's inner product where a critic runs on")
+            || l.starts_with("products: libtorch's BLAS (no oneDNN on")),
+        "no products line:\n{}",
+        r.stdout
+    );
     // The continuous rows: unbatched CQL(H) and SAC, then batched at K = 1 and K = 2.
     let after = r
         .stdout
