@@ -104,13 +104,12 @@ impl Gemm {
     /// Whether a forward of `xs` takes oneDNN's products.
     fn onednn_for(self, xs: &Tensor) -> bool {
         let size = xs.size();
-        self == Gemm::OneDnn
+        self.per_member(xs)
             && size.len() >= 2
             && size[size.len() - 2] >= ONEDNN_MIN_ROWS
-            && xs.device() == Device::Cpu
             && xs.kind() == Kind::Float
             && TWICE.with(|t| t.get() == 0)
-            && onednn_available(xs.device())
+            && tch::utils::has_mkldnn()
     }
 }
 
