@@ -104,12 +104,12 @@ impl Gemm {
     /// Whether a forward of `xs` takes oneDNN's products.
     fn onednn_for(self, xs: &Tensor) -> bool {
         let size = xs.size();
-        self.per_member(xs)
+        self == Gemm::OneDnn
+            && onednn_available(xs.device())
             && size.len() >= 2
             && size[size.len() - 2] >= ONEDNN_MIN_ROWS
             && xs.kind() == Kind::Float
             && TWICE.with(|t| t.get() == 0)
-            && tch::utils::has_mkldnn()
     }
 }
 
